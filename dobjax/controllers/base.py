@@ -1,0 +1,57 @@
+"""The controller interface shared by every controller and observer in this package.
+
+A controller is a pair of pure functions, ``Controller(init, step)``:
+
+- ``init(gains, t0, x0, reference0) -> state``: the controller's internal state at the start
+  (observer states, estimates; ``()`` for a static law);
+- ``step(gains, state, t, x, reference) -> ControlOutput``: the control law at one instant. It
+  returns the plant input ``u`` (2,), the time derivative of the controller state (the observers
+  and estimation laws are continuous-time, Eqs. 2-3 and 8-10) and the estimates to record.
+
+The rollout integrates plant and controller state together as one closed-loop ODE, so the
+controller is exactly the paper's continuous-time design and converges with the integrator.
+Static choices (the nominal model, variants) are closed over by the factory that builds the pair.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from dobjax.scenario import ReferenceSample
+
+
+class ControlOutput(NamedTuple):
+    """What a controller's ``step`` returns."""
+
+    u: Array  # (2,) plant input [u1, u2]
+    state_dot: Any  # time derivative of the controller state (same pytree as the state)
+    estimate: Any  # what the controller estimates, recorded by the rollout
+
+
+class Controller(NamedTuple):
+    """An ``(init, step)`` pair; see the module docstring."""
+
+    init: Callable[..., Any]
+    step: Callable[..., ControlOutput]
+
+
+def split_axes(x: Array) -> tuple[Array, Array]:
+    """``[phi, phi', l, l']`` -> positions ``q = [phi, l]`` and velocities ``dq = [phi', l']``."""
+    return jnp.stack([x[0], x[2]]), jnp.stack([x[1], x[3]])
+
+
+def pd_acceleration(k: Array, q: Array, dq: Array, r: ReferenceSample) -> Array:
+    """Computed-torque desired acceleration ``q_d'' - k_v e' - k_p e`` per axis (Section 3.2).
+
+    ``k = [k1, k2, k3, k4]``: (k1, k2) are the velocity and position gains of phi, (k3, k4)
+    those of l; ``e = q - q_d``. The error dynamics ``e'' + k_v e' + k_p e = 0`` are Hurwitz for
+    positive gains (NOTES.md §1 on the sign of Section 4.4).
+    """
+    k = jnp.asarray(k)
+    kv = jnp.stack([k[0], k[2]])
+    kp = jnp.stack([k[1], k[3]])
+    return r.ddq - kv * (dq - r.dq) - kp * (q - r.q)
