@@ -28,6 +28,7 @@ _GL_W = 0.5 * _GL_W
 class Metrics(NamedTuple):
     rms_error: Array  # (2,) RMS tracking error over the horizon
     rms_error_after_1s: Array  # (2,) RMS tracking error over t >= 1 s (after transients)
+    mean_error_after_1s: Array  # (2,) time average of q - q_d over t >= 1 s (steady-state part)
     max_abs_error: Array  # (2,) largest |q - q_d|
     rms_control: Array  # (2,) RMS of u
     control_variation_per_s: Array  # (2,) total variation of u divided by the horizon
@@ -67,9 +68,10 @@ def _turning_points(c) -> tuple[Array, Array]:
     return jnp.clip(r1, 0.0, 1.0), jnp.clip(r2, 0.0, 1.0)
 
 
-def _mean_square(t: Array, c, weight: Array) -> Array:
+def _time_average(t: Array, c, weight: Array, power: int) -> Array:
+    """Time average of the cubic to the given power over the steps where ``weight`` is 1."""
     h = jnp.diff(t)
-    per_step = sum(w * _eval(c, s) ** 2 for s, w in zip(_GL_S, _GL_W, strict=True))
+    per_step = sum(w * _eval(c, s) ** power for s, w in zip(_GL_S, _GL_W, strict=True))
     return jnp.sum((weight * h)[:, None] * per_step, axis=0) / jnp.sum(weight * h)
 
 
@@ -95,10 +97,11 @@ def compute_metrics(traj: Trajectory, *, settle_time: float = 1.0) -> Metrics:
     after = (t[:-1] >= settle_time - 1e-9 * t[-1]).astype(t.dtype)
     horizon = t[-1] - t[0]
     return Metrics(
-        rms_error=jnp.sqrt(_mean_square(t, ce, everywhere)),
-        rms_error_after_1s=jnp.sqrt(_mean_square(t, ce, after)),
+        rms_error=jnp.sqrt(_time_average(t, ce, everywhere, 2)),
+        rms_error_after_1s=jnp.sqrt(_time_average(t, ce, after, 2)),
+        mean_error_after_1s=_time_average(t, ce, after, 1),
         max_abs_error=_max_abs(ce),
-        rms_control=jnp.sqrt(_mean_square(t, cu, everywhere)),
+        rms_control=jnp.sqrt(_time_average(t, cu, everywhere, 2)),
         control_variation_per_s=_total_variation(cu) / horizon,
         diverged=traj.diverged,
     )

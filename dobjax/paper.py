@@ -96,12 +96,18 @@ def dob_gains() -> ctl.DOBGains:
     return ctl.make_dob_gains(*dob_design())
 
 
+#: The adaptive closed loop is stiff (closed-loop Jacobian eigenvalues up to ~1e3 1/s along the
+#: paper's scenario): its metrics converge to 1e-6 only from about this step on.
+DT_ADAPTIVE = 5e-5
+
+
 class Setup(NamedTuple):
     """A controller on the nominal model with its gains, as compared in Section 5."""
 
     controller: ctl.Controller
     gains: Any
     description: str
+    dt: float = DT  # integration step at which this closed loop's metrics are converged
 
 
 def setups(model: ArmParams = NOMINAL_PARAMS) -> dict[str, Setup]:
@@ -111,7 +117,9 @@ def setups(model: ArmParams = NOMINAL_PARAMS) -> dict[str, Setup]:
         "computed_torque": Setup(
             ctl.computed_torque(model), computed_torque_gains(), "computed torque (Sec. 3.2)"
         ),
-        "adaptive": Setup(ctl.adaptive(model), adaptive_gains(), "adaptive observer (Sec. 4.2)"),
+        "adaptive": Setup(
+            ctl.adaptive(model), adaptive_gains(), "adaptive observer (Sec. 4.2)", DT_ADAPTIVE
+        ),
         "sliding_mode": Setup(
             ctl.sliding_mode(model), sliding_mode_gains(), "sliding mode (Sec. 4.3)"
         ),

@@ -1,0 +1,123 @@
+"""Shared helpers of the test suite: an independent numpy arm model, scenarios, fixed-step loops.
+
+Nothing here reuses the code under test except where a test says so: the numpy arm model is
+written from the paper's implicit form (NOTES.md §1), and the fixed-step loop only uses the
+integrator steps and the closed-loop vector field that the tests check separately.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dobjax import integrate, paper
+from dobjax.scenario import Disturbance
+from dobjax.simulation import closed_loop
+from dobjax.scenario import initial_state, reference_at
+
+PARAM_NAMES = ("M", "alpha_m", "alpha_s", "alpha_f", "k_m", "k_s", "k_f", "g")
+
+
+def np_arm_accel(p, x, u, d):
+    """``[phi'', l'']`` of the arm from the paper's implicit form, in numpy.
+
+    ``M l^2 / alpha_m (phi'' + a1 phi' + a2 phi + g/l sin phi + d1) = u1`` and
+    ``M / k_m (l'' + a3 l' + a4 l - g cos phi + d2) = u2``, with ``a1 = alpha_f/(M l^2) + 2 l'/l``,
+    ``a2 = alpha_s/(M l^2)``, ``a3 = k_f/M``, ``a4 = k_s/M - phi'^2``; ``p`` is a dict or an
+    object with those attributes.
+    """
+    get = p.__getitem__ if isinstance(p, dict) else functools.partial(getattr, p)
+    M, am, as_, af, km, ks, kf, g = (float(np.asarray(get(n))) for n in PARAM_NAMES)
+    phi, dphi, l, dl = (float(v) for v in x)
+    a1 = af / (M * l * l) + 2.0 * dl / l
+    a2 = as_ / (M * l * l)
+    a3 = kf / M
+    a4 = ks / M - dphi * dphi
+    ddphi = u[0] * am / (M * l * l) - a1 * dphi - a2 * phi - g / l * np.sin(phi) - d[0]
+    ddl = u[1] * km / M - a3 * dl - a4 * l + g * np.cos(phi) - d[1]
+    return np.array([ddphi, ddl])
+
+
+def np_arm_scale(p, x, u, d):
+    """Sum of the absolute values of the terms of :func:`np_arm_accel`: a scale for rel. errors."""
+    get = p.__getitem__ if isinstance(p, dict) else functools.partial(getattr, p)
+    M, am, as_, af, km, ks, kf, g = (float(np.asarray(get(n))) for n in PARAM_NAMES)
+    phi, dphi, l, dl = (float(v) for v in x)
+    s_phi = (
+        abs(u[0] * am / (M * l * l))
+        + abs(af / (M * l * l) * dphi)
+        + abs(2.0 * dl / l * dphi)
+        + abs(as_ / (M * l * l) * phi)
+        + abs(g / l * np.sin(phi))
+        + abs(d[0])
+    )
+    s_l = (
+        abs(u[1] * km / M)
+        + abs(kf / M * dl)
+        + abs(ks / M * l)
+        + abs(dphi * dphi * l)
+        + abs(g * np.cos(phi))
+        + abs(d[1])
+    )
+    return np.array([s_phi, s_l])
+
+
+def disturbance(bias=(0.0, 0.0), amplitude=None, frequency=None, phase=None):
+    """A :class:`Disturbance`; without harmonics, one zero-amplitude harmonic per axis."""
+    if amplitude is None:
+        amplitude = np.zeros((2, 1))
+        frequency = np.ones((2, 1))
+        phase = np.zeros((2, 1))
+    amplitude = np.asarray(amplitude, float)
+    frequency = np.ones_like(amplitude) if frequency is None else np.asarray(frequency, float)
+    phase = np.zeros_like(amplitude) if phase is None else np.asarray(phase, float)
+    return Disturbance(
+        bias=jnp.asarray(bias, float),
+        amplitude=jnp.asarray(amplitude),
+        frequency=jnp.asarray(frequency),
+        phase=jnp.asarray(phase),
+    )
+
+
+def scenario(params=paper.TRUE_PARAMS, bias=None, sinusoids=True, initial_offset=None):
+    """The paper's scenario, optionally on other params, with a constant bias, without sines."""
+    sc = paper.scenario(params)
+    if not sinusoids:
+        sc = sc._replace(disturbance=disturbance(bias if bias is not None else (0.0, 0.0)))
+    elif bias is not None:
+        sc = sc._replace(disturbance=sc.disturbance._replace(bias=jnp.asarray(bias, float)))
+    if initial_offset is not None:
+        sc = sc._replace(initial_offset=jnp.asarray(initial_offset, float))
+    return sc
+
+
+@functools.cache
+def fixed_step_solver(controller, integrator="rk4"):
+    """A jitted ``(gains, scenario, dt, n) -> y_n`` of the closed loop (traced dt and n).
+
+    A ``lax.fori_loop`` over the integrator step, independent of :func:`dobjax.rollout`'s scan,
+    so that one compilation serves every step size.
+    """
+    step = integrate.INTEGRATORS[integrator]
+
+    @jax.jit
+    def solve(gains, sc, dt, n):
+        f = closed_loop(controller, gains, sc)
+        x0 = initial_state(sc)
+        c0 = controller.init(gains, 0.0, x0, reference_at(sc.reference, 0.0))
+
+        def body(k, y):
+            return step(f, k * dt, y, dt)[0]
+
+        return jax.lax.fori_loop(0, n, body, (x0, c0))
+
+    return solve
+
+
+def rel_err(a, b):
+    """max |a - b| / max |b| over all leaves."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300))

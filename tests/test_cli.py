@@ -1,0 +1,72 @@
+"""The command line end to end: outputs, and one-line errors with exit code 2."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tuning import cli
+
+
+def run_cli(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "tuning.cli", *args], capture_output=True, text=True, cwd=cwd
+    )
+
+
+@pytest.fixture(scope="module")
+def reproduced(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rep")
+    proc = run_cli("reproduce", "--out", str(out), "--horizon", "1.2", "--no-step-check")
+    return proc, out
+
+
+def test_reproduce_writes_every_output(reproduced):
+    proc, out = reproduced
+    assert proc.returncode == 0, proc.stderr
+    names = {p.name for p in out.iterdir()}
+    assert {
+        "metrics.json",
+        "claims.md",
+        "fig_tracking.png",
+        "fig_errors.png",
+        "fig_control.png",
+        "fig_dob_correction.png",
+    } <= names
+    assert not [n for n in names if n.endswith(".tmp")]
+    doc = json.loads((out / "metrics.json").read_text())
+    for name in ("computed_torque", "adaptive", "sliding_mode", "dob", "dob_uncorrected"):
+        m = doc["controllers"][name]
+        assert isinstance(m["diverged"], bool)
+        if not m["diverged"]:
+            for key in (
+                "rms_error",
+                "rms_error_after_1s",
+                "max_abs_error",
+                "rms_control",
+                "control_variation_per_s",
+            ):
+                assert len(m[key]) == 2
+                assert all(v >= 0 for v in m[key])
+    assert doc["derived"]["K_o"] == pytest.approx([47.97, 7.546], abs=0.01)
+    assert doc["derived"]["P"][0] == pytest.approx([37.92, 0.21], abs=0.01)
+    assert "| dob |" in proc.stdout
+    assert "Holds:" in (out / "claims.md").read_text()
+
+
+def test_out_is_a_file_gives_one_line_error(tmp_path):
+    f = tmp_path / "taken"
+    f.write_text("x")
+    proc = run_cli("reproduce", "--out", str(f))
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "not a folder" in lines[0]
+    assert "Traceback" not in proc.stderr
+    assert f.read_text() == "x"
+
+
+def test_bad_horizon_is_rejected(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert cli.main(["reproduce", "--out", str(out), "--horizon", "-1"]) == 2
+    assert "--horizon must be positive" in capsys.readouterr().err

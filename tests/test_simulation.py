@@ -1,0 +1,269 @@
+"""Tests of dobjax.simulation: the scan rollout, batching, an independent ODE solver, divergence,
+step convergence of the defaults and input validation."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import fixed_step_solver, rel_err, scenario
+from jax.flatten_util import ravel_pytree
+from scipy.integrate import solve_ivp
+
+from dobjax import compute_metrics, paper, rollout
+from dobjax.integrate import rk4
+from dobjax.scenario import initial_state, reference_at
+from dobjax.simulation import closed_loop, num_steps
+
+SETUPS = paper.setups()
+
+
+@functools.cache
+def jitted_rollout(name, horizon, dt, **kw):
+    setup = SETUPS[name]
+    kw = dict(kw)
+    return jax.jit(
+        lambda gains, sc: rollout(setup.controller, gains, sc, horizon=horizon, dt=dt, **kw)
+    )
+
+
+def run(name, sc, horizon, dt, **kw):
+    return jitted_rollout(name, horizon, dt, **kw)(SETUPS[name].gains, sc)
+
+
+def batch(scenarios):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *scenarios)
+
+
+def three_scenarios():
+    base = paper.scenario()
+    p2 = base.params._replace(alpha_m=jnp.asarray(0.5), k_s=jnp.asarray(1.1))
+    return [
+        base,
+        base._replace(
+            params=p2,
+            disturbance=base.disturbance._replace(phase=jnp.array([[0.3, 1.0], [-0.5, 2.0]])),
+        ),
+        base._replace(
+            disturbance=base.disturbance._replace(phase=jnp.array([[1.5, 0.0], [0.0, -1.0]])),
+            initial_offset=jnp.array([0.1, -0.5, 0.05, 0.2]),
+        ),
+    ]
+
+
+# ----------------------------------------------------------------------------- scan vs loop
+
+
+@pytest.mark.parametrize("name", ["dob", "adaptive"])
+def test_rollout_equals_python_loop_of_rk4_steps(name):
+    setup = SETUPS[name]
+    sc = three_scenarios()[2]  # with an initial offset
+    horizon, dt = 0.2, 1e-3
+    traj = run(name, sc, horizon, dt)
+
+    f = closed_loop(setup.controller, setup.gains, sc)
+    step = jax.jit(lambda t, y: rk4(f, t, y, dt))
+    x0 = initial_state(sc)
+    y = (x0, setup.controller.init(setup.gains, 0.0, x0, reference_at(sc.reference, 0.0)))
+    xs, us, ests = [], [], []
+    n = round(horizon / dt)
+    for k in range(n):
+        xs.append(y[0])
+        y, aux = step(jnp.asarray(k * dt), y)
+        us.append(aux.u)
+        ests.append(aux.estimate)
+    xs.append(y[0])
+    _, aux = jax.jit(f)(jnp.asarray(n * dt), y)
+    us.append(aux.u)
+    ests.append(aux.estimate)
+
+    assert traj.x.shape == (n + 1, 4) and traj.t.shape == (n + 1,)
+    np.testing.assert_allclose(traj.t, np.arange(n + 1) * dt, rtol=1e-15, atol=0)
+    assert rel_err(traj.x, np.stack(xs)) < 1e-12
+    assert rel_err(traj.u, np.stack(us)) < 1e-12
+    assert rel_err(traj.estimate, np.stack(ests)) < 1e-12
+    r = reference_at(sc.reference, traj.t[:, None])
+    np.testing.assert_allclose(traj.reference.q, r.q, rtol=1e-14)
+    np.testing.assert_allclose(traj.reference.ddq, r.ddq, rtol=1e-12, atol=1e-12)
+    assert not bool(traj.diverged) and np.isinf(float(traj.diverged_at))
+
+
+def test_u_dot_is_the_time_derivative_of_u():
+    """u_dot (one jvp along the flow) against a 4th-order finite difference of the samples."""
+    sc = paper.scenario()
+    dt = 1e-4
+    traj = run("dob", sc, 0.05, dt)
+    u, u_dot = np.asarray(traj.u), np.asarray(traj.u_dot)
+    fd = (u[:-4] - 8 * u[1:-3] + 8 * u[3:-1] - u[4:]) / (12 * dt)
+    assert rel_err(fd, u_dot[2:-2]) < 1e-6
+
+
+def test_vmap_over_scenarios_equals_loop():
+    scs = three_scenarios()
+    horizon, dt = 0.2, 1e-3
+    setup = SETUPS["dob"]
+    one = jitted_rollout("dob", horizon, dt)
+    many = jax.jit(
+        jax.vmap(lambda sc: rollout(setup.controller, setup.gains, sc, horizon=horizon, dt=dt))
+    )(batch(scs))
+    for i, sc in enumerate(scs):
+        single = one(setup.gains, sc)
+        for a, b in zip(jax.tree.leaves(many), jax.tree.leaves(single), strict=True):
+            np.testing.assert_allclose(a[i], b, rtol=1e-13, atol=1e-13)
+    # The scenarios do differ.
+    assert rel_err(many.x[0], many.x[1]) > 1e-3 and rel_err(many.x[0], many.x[2]) > 1e-3
+
+
+# ----------------------------------------------------------------------------- solve_ivp
+
+
+def test_dob_agrees_with_solve_ivp_dop853():
+    setup = SETUPS["dob"]
+    sc = paper.scenario()
+    horizon, dt = 0.5, 1e-3
+    traj = run("dob", sc, horizon, dt)
+
+    f = closed_loop(setup.controller, setup.gains, sc)
+    x0 = initial_state(sc)
+    y0 = (x0, setup.controller.init(setup.gains, 0.0, x0, reference_at(sc.reference, 0.0)))
+    flat0, unravel = ravel_pytree(y0)
+    flat_f = jax.jit(lambda t, y: ravel_pytree(f(t, unravel(y))[0])[0])
+    sol = solve_ivp(
+        lambda t, y: np.asarray(flat_f(t, y)),
+        (0.0, horizon),
+        np.asarray(flat0),
+        method="DOP853",
+        rtol=1e-12,
+        atol=1e-12,
+        t_eval=np.asarray(traj.t),
+    )
+    assert sol.success
+    x_ref = np.stack([np.asarray(unravel(y)[0]) for y in sol.y.T])
+    err = np.max(np.abs(np.asarray(traj.x) - x_ref), axis=0)
+    scale = np.max(np.abs(x_ref), axis=0)
+    print("solve_ivp max abs err per state", err, "relative", err / scale)
+    assert np.all(err < 1e-8 * np.maximum(scale, 1.0))
+    # The controller state (observer, d_hat_o) at the end, from the same RK4 steps.
+    y_end = fixed_step_solver(setup.controller, "rk4")(setup.gains, sc, dt, round(horizon / dt))
+    assert rel_err(ravel_pytree(y_end)[0], sol.y[:, -1]) < 1e-8
+
+
+# ----------------------------------------------------------------------------- divergence
+
+
+def _bad_scenario():
+    """Computed torque on the nominal plant with d2 = 1000: steady l error -2.5 m, l hits 0."""
+    return scenario(paper.NOMINAL_PARAMS, bias=(0.0, 1000.0), sinusoids=False)
+
+
+def test_divergence_is_flagged_and_frozen():
+    traj = run("computed_torque", _bad_scenario(), 1.0, 1e-3)
+    assert bool(traj.diverged)
+    t_div = float(traj.diverged_at)
+    assert 0.0 < t_div < 1.0
+    for leaf in (traj.x, traj.u, traj.u_dot, traj.reference.q):
+        assert np.all(np.isfinite(np.asarray(leaf))), leaf
+    # Frozen at the last valid state: l > min_length there, constant from then on.
+    k = int(round(t_div / 1e-3))
+    x = np.asarray(traj.x)
+    assert np.all(x[k - 1 :] == x[k - 1])
+    assert x[k - 1, 2] > 1e-3
+    assert np.all(x[: k - 1, 2] > x[k - 1, 2])  # l decreased monotonically on the way down
+    m = compute_metrics(traj)
+    assert bool(m.diverged)
+
+
+def test_no_divergence_flag_on_paper_scenario():
+    traj = run("computed_torque", paper.scenario(), 0.5, 1e-3)
+    assert not bool(traj.diverged)
+    assert float(traj.diverged_at) == np.inf
+
+
+def test_only_the_bad_scenario_is_flagged_in_a_batch():
+    good = scenario(paper.NOMINAL_PARAMS, bias=(0.0, 5.0), sinusoids=False)
+    scs = [good, _bad_scenario(), paper.scenario(paper.NOMINAL_PARAMS)._replace(disturbance=good.disturbance)]
+    setup = SETUPS["computed_torque"]
+    trajs = jax.jit(
+        jax.vmap(lambda sc: rollout(setup.controller, setup.gains, sc, horizon=1.0, dt=1e-3))
+    )(batch(scs))
+    np.testing.assert_array_equal(trajs.diverged, [False, True, False])
+    assert np.isinf(trajs.diverged_at[0]) and np.isinf(trajs.diverged_at[2])
+    assert np.isfinite(trajs.diverged_at[1])
+    assert np.all(np.isfinite(trajs.x))
+    single = run("computed_torque", _bad_scenario(), 1.0, 1e-3)
+    np.testing.assert_allclose(trajs.x[1], single.x, rtol=1e-13, atol=1e-13)
+    assert float(trajs.diverged_at[1]) == float(single.diverged_at)
+
+
+def test_length_limits_trigger_at_the_first_crossing():
+    """min_length and max_length flag at the first step whose state crosses them."""
+    sc = scenario(paper.NOMINAL_PARAMS, sinusoids=False)  # l tracks 1 + 0.2 sin(2 pi t)
+    dt = 1e-3
+    free = run("computed_torque", sc, 1.0, dt)
+    l = np.asarray(free.x[:, 2])
+    assert not bool(free.diverged)
+    for kw, crossed in (
+        ({"max_length": 1.1}, l > 1.1),
+        ({"min_length": 0.9}, l <= 0.9),
+    ):
+        traj = run("computed_torque", sc, 1.0, dt, **kw)
+        k = int(np.argmax(crossed))  # first sample past the limit
+        assert bool(traj.diverged), kw
+        assert float(traj.diverged_at) == pytest.approx(k * dt, abs=1e-12), kw
+        np.testing.assert_array_equal(traj.x[:k], free.x[:k])
+        assert np.all(traj.x[k:] == traj.x[k - 1])
+
+
+def test_nonfinite_state_is_flagged():
+    """A velocity offset that throws l through zero within the first steps: NaN never escapes."""
+    sc = scenario(paper.NOMINAL_PARAMS, sinusoids=False, initial_offset=(0.0, 0.0, 0.0, -500.0))
+    traj = run("dob", sc, 0.1, 1e-3)
+    assert bool(traj.diverged) and np.isfinite(float(traj.diverged_at))
+    assert np.all(np.isfinite(np.asarray(traj.x)))
+    assert np.all(np.isfinite(np.asarray(traj.u)))
+
+
+# ----------------------------------------------------------------------------- step convergence
+
+
+@pytest.mark.parametrize("name", ["computed_torque", "dob", "dob_uncorrected"])
+def test_default_step_is_converged(name):
+    sc = paper.scenario()
+    setup = SETUPS[name]
+
+    def metrics(dt):
+        f = jax.jit(
+            lambda g, s: compute_metrics(rollout(setup.controller, g, s, horizon=5.0, dt=dt))
+        )
+        return f(setup.gains, sc)
+
+    coarse, fine = metrics(paper.DT), metrics(paper.DT / 4)
+    assert not bool(coarse.diverged) and not bool(fine.diverged)
+    worst = 0.0
+    for field in coarse._fields:
+        if field == "diverged":
+            continue
+        a, b = np.asarray(getattr(coarse, field)), np.asarray(getattr(fine, field))
+        rel = np.max(np.abs(a - b) / np.abs(b))
+        worst = max(worst, rel)
+        assert rel < 1e-6, (field, a, b)
+    print(name, "worst relative metric change dt=1e-3 vs 2.5e-4:", worst)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def test_bad_inputs_raise():
+    setup = SETUPS["dob"]
+    sc = paper.scenario()
+    with pytest.raises(ValueError, match="whole number"):
+        rollout(setup.controller, setup.gains, sc, horizon=1.0, dt=0.3)
+    with pytest.raises(ValueError, match="positive"):
+        rollout(setup.controller, setup.gains, sc, horizon=1.0, dt=-1e-3)
+    with pytest.raises(ValueError, match="positive"):
+        rollout(setup.controller, setup.gains, sc, horizon=0.0, dt=1e-3)
+    with pytest.raises(ValueError, match="integrator"):
+        rollout(setup.controller, setup.gains, sc, horizon=0.1, dt=1e-3, integrator="rk45")
+    assert num_steps(5.0, 1e-3) == 5000
+    assert num_steps(0.3, 0.1) == 3  # 0.3 / 0.1 is 2.9999999999999996 in floating point

@@ -1,0 +1,318 @@
+"""``dobjax reproduce``: every controller of Section 5 on the paper's scenario, with its gains.
+
+:func:`reproduce` runs the closed loops and checks the step (numbers only); :func:`assess_claims`
+turns Section 5's claims into measured statements; :func:`write_outputs` writes
+``metrics.json``, ``claims.md`` and the figures. Nothing here bends a controller to make a claim
+hold: a claim that fails is reported as failing, with the reason.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+import dobjax
+from dobjax import paper
+from tuning import io
+
+#: Metrics written per controller, in this order.
+METRIC_FIELDS = (
+    "rms_error",
+    "rms_error_after_1s",
+    "mean_error_after_1s",
+    "max_abs_error",
+    "rms_control",
+    "control_variation_per_s",
+)
+
+
+class Result(NamedTuple):
+    name: str
+    description: str
+    dt: float
+    trajectory: dobjax.Trajectory  # numpy leaves
+    metrics: dict[str, Any]  # plain Python numbers and lists
+    step_change: float | None  # largest relative change of any metric when dt is quartered
+
+
+def _to_numpy(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def _metrics_dict(m: dobjax.Metrics) -> dict[str, Any]:
+    """Plain numbers; a diverged run's metrics are None: they describe no valid trajectory."""
+    diverged = bool(m.diverged)
+    out = {}
+    for f in METRIC_FIELDS:
+        v = np.asarray(getattr(m, f))
+        # None, not NaN: a diverged run, or "after 1 s" on a horizon shorter than 1 s.
+        out[f] = None if diverged or not np.all(np.isfinite(v)) else v.tolist()
+    out["diverged"] = diverged
+    return out
+
+
+def _relative_change(a: dobjax.Metrics, b: dobjax.Metrics) -> float:
+    worst = 0.0
+    for f in METRIC_FIELDS:
+        x, y = np.asarray(getattr(a, f)), np.asarray(getattr(b, f))
+        scale = np.maximum(np.abs(y), 1e-12 * np.max(np.abs(y)) + 1e-300)
+        worst = max(worst, float(np.max(np.abs(x - y) / scale)))
+    return worst
+
+
+def simulate(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HORIZON):
+    """One jitted rollout and its metrics."""
+
+    @jax.jit
+    def run(gains, scenario):
+        traj = dobjax.rollout(setup.controller, gains, scenario, horizon=horizon, dt=dt)
+        return traj, dobjax.compute_metrics(traj)
+
+    return run(setup.gains, scenario)
+
+
+def reproduce(
+    setups: dict[str, paper.Setup] | None = None,
+    scenario=None,
+    *,
+    horizon: float = paper.HORIZON,
+    check_step: bool = True,
+    progress=None,
+) -> dict[str, Result]:
+    """Runs every setup on the scenario; with ``check_step`` also at a quarter of its step."""
+    setups = paper.setups() if setups is None else setups
+    scenario = paper.scenario() if scenario is None else scenario
+    results = {}
+    for name, setup in setups.items():
+        if progress is not None:
+            progress(name)
+        traj, m = simulate(setup, scenario, setup.dt, horizon)
+        change = None
+        if check_step and not bool(m.diverged):
+            _, m_fine = simulate(setup, scenario, setup.dt / 4, horizon)
+            change = _relative_change(m, m_fine)
+        results[name] = Result(
+            name, setup.description, setup.dt, _to_numpy(traj), _metrics_dict(m), change
+        )
+    return results
+
+
+class Claim(NamedTuple):
+    claim: str  # the paper's claim, in words
+    test: str  # how it is tested here
+    numbers: str  # the measured numbers
+    holds: bool
+    why: str  # the explanation, most of all when it does not hold
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+
+
+def assess_claims(results: dict[str, Result]) -> list[Claim]:
+    """Section 5's claims as measured statements on ``results`` (needs the default setups)."""
+    m = {k: r.metrics for k, r in results.items()}
+    ct, ad, smc, dob, unc = (
+        m["computed_torque"],
+        m["adaptive"],
+        m["sliding_mode"],
+        m["dob"],
+        m["dob_uncorrected"],
+    )
+    after = "rms_error_after_1s"
+    claims = []
+
+    th = np.asarray(results["adaptive"].trajectory.estimate)[-1]
+    true = np.array(
+        [
+            [paper.TRUE_PARAMS.alpha_s, paper.TRUE_PARAMS.alpha_f, paper.TRUE_PARAMS.alpha_m],
+            [paper.TRUE_PARAMS.k_s, paper.TRUE_PARAMS.k_f, paper.TRUE_PARAMS.k_m],
+        ]
+    )
+    fails = ad["diverged"] or all(a > c for a, c in zip(ad[after], ct[after], strict=True))
+    claims.append(
+        Claim(
+            claim="Adaptive control fails to drive the system to the desired trajectory under "
+            "external disturbances, because the parameter estimation does not work properly.",
+            test="'fails' = diverged, or RMS error after 1 s worse than plain computed torque "
+            "on both axes; the estimates are compared with the true parameters.",
+            numbers=f"adaptive RMS error after 1 s {_fmt(ad[after])} vs computed torque "
+            f"{_fmt(ct[after])} and DOB {_fmt(dob[after])}; final estimates [s, f, m] per axis "
+            f"{_fmt(th[0])}, {_fmt(th[1])} vs true {_fmt(true[0])}, {_fmt(true[1])}.",
+            holds=bool(fails),
+            why="The estimates do drift away from the true parameters (that part holds), but the "
+            "gradient law with the input in its regressor acts as a high-gain disturbance "
+            "estimator: tracking is the best of all controllers here, at the price of the roughest "
+            "control. The paper's P = 0.1 is read as 0.1 I (NOTES §5); other readings may differ."
+            if not fails
+            else "The adaptive loop does not track under the disturbances.",
+        )
+    )
+
+    smc_ok = (not smc["diverged"]) and all(
+        s < 2.0 * d for s, d in zip(smc[after], dob[after], strict=True)
+    )
+    chatter = (not smc["diverged"]) and all(
+        s > 2.0 * d
+        for s, d in zip(smc["control_variation_per_s"], dob["control_variation_per_s"], strict=True)
+    )
+    t_div = float(results["sliding_mode"].trajectory.diverged_at)
+    claims.append(
+        Claim(
+            claim="Sliding-mode control tracks adequately (except the arm extension rate), but its "
+            "control chatters excessively.",
+            test="'adequate' = not diverged and RMS error after 1 s within twice the DOB's on both "
+            "axes; 'chatters' = control variation per second more than twice the DOB's.",
+            numbers=(
+                f"SMC diverged at t = {t_div:.3f} s (arm length beyond the 100 m bound)."
+                if smc["diverged"]
+                else f"SMC RMS error after 1 s {_fmt(smc[after])} vs DOB {_fmt(dob[after])}; "
+                f"control variation {_fmt(smc['control_variation_per_s'])} vs DOB "
+                f"{_fmt(dob['control_variation_per_s'])} per s."
+            ),
+            holds=bool(smc_ok and chatter),
+            why="With the nominal-model inverse the true input gain is 0.35 of the nominal one, "
+            "so the switching gain kappa = 25 acts as about 8.75 outside the boundary layer. That "
+            "does not cover the uncertainty (the disturbances alone reach 60 and 40), and in the "
+            "length axis the uncancelled part of the centrifugal term, 0.65 phi'^2 l, grows "
+            "with l: the error leaves the layer and l grows exponentially. With a continuous "
+            "boundary-layer law there is no chattering in continuous time."
+            if smc["diverged"]
+            else "",
+        )
+    )
+
+    better = smc["diverged"] or all(d < s for d, s in zip(dob[after], smc[after], strict=True))
+    smoother = smc["diverged"] or all(
+        d < s
+        for d, s in zip(dob["control_variation_per_s"], smc["control_variation_per_s"], strict=True)
+    )
+    vs_ct = all(d < c for d, c in zip(dob[after], ct[after], strict=True))
+    claims.append(
+        Claim(
+            claim="The DOB tracks better than sliding-mode control, with a smoother control "
+            "(superior tracking overall).",
+            test="DOB RMS error after 1 s below SMC's on both axes and control variation below "
+            "SMC's; also compared with the computed-torque baseline it enhances.",
+            numbers=f"DOB RMS error after 1 s {_fmt(dob[after])}, control variation "
+            f"{_fmt(dob['control_variation_per_s'])} per s; SMC "
+            + ("diverged" if smc["diverged"] else _fmt(smc[after]))
+            + f"; computed torque {_fmt(ct[after])}; adaptive {_fmt(ad[after])}.",
+            holds=bool(better and smoother),
+            why=("It holds against SMC only because SMC diverges. " if smc["diverged"] else "")
+            + (
+                "Against computed torque the DOB is better on both axes. "
+                if vs_ct
+                else "Against computed torque the DOB improves l but not phi: with observer poles "
+                "(-6, -8) and Q = 20 I the estimate has a bandwidth near 1 Hz, so the 1 Hz part "
+                "of the disturbance is estimated with a large phase lag and the 10 Hz part "
+                "not at all. "
+            )
+            + "It is not superior to the adaptive controller in tracking here.",
+        )
+    )
+
+    ratio = unc[after][1] / dob[after][1]
+    steady = abs(unc["mean_error_after_1s"][1]) > abs(dob["mean_error_after_1s"][1])
+    holds = ratio > 1.2 and steady
+    claims.append(
+        Claim(
+            claim="Without the correction a steady-state error remains in the length tracking; the "
+            "correction eliminates it.",
+            test="length-axis mean error over t >= 1 s (the steady part) and RMS error after 1 s, "
+            "DOB without vs with correction.",
+            numbers=f"l mean error after 1 s: without {unc['mean_error_after_1s'][1]:.4g} m, with "
+            f"{dob['mean_error_after_1s'][1]:.4g} m; l RMS error after 1 s: without "
+            f"{unc[after][1]:.4g} m, with {dob[after][1]:.4g} m ({ratio:.2f}x).",
+            holds=bool(holds),
+            why="The uncorrected estimate follows -B^T P e alone, whose slowest mode has a time "
+            "constant of about 230 s for the paper's P (eigenvalue -0.0043), so within 5 s it "
+            "estimates almost nothing and the controller behaves like plain computed torque; the "
+            "correction -K_o e supplies the estimate at once.",
+        )
+    )
+    return claims
+
+
+def claims_markdown(claims: list[Claim]) -> str:
+    lines = ["# Section 5's claims, tested", ""]
+    lines.append("Produced by `dobjax reproduce`; numbers from the paper's scenario and gains.")
+    lines.append("")
+    for i, c in enumerate(claims, 1):
+        lines += [
+            f"## {i}. {c.claim}",
+            "",
+            f"- **Holds:** {'yes' if c.holds else 'no'}",
+            f"- **Test:** {c.test}",
+            f"- **Measured:** {c.numbers}",
+        ]
+        if c.why:
+            lines.append(f"- **Why:** {c.why}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def metrics_document(results: dict[str, Result], derived: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "controllers": {
+            name: {
+                **r.metrics,
+                "description": r.description,
+                "dt": r.dt,
+                "step_change_when_quartered": r.step_change,
+                "diverged_at": None
+                if not r.metrics["diverged"]
+                else float(r.trajectory.diverged_at),
+            }
+            for name, r in results.items()
+        },
+        "derived": derived,
+        "scenario": {
+            "horizon_s": float(next(iter(results.values())).trajectory.t[-1]),
+            "g": paper.TRUE_PARAMS.g,
+        },
+    }
+
+
+def metrics_table(results: dict[str, Result]) -> str:
+    """A markdown table of the main metrics, one row per controller."""
+    head = (
+        "| controller | RMS error phi [rad] | RMS error l [m] | RMS after 1 s phi | l "
+        "| RMS u1 | RMS u2 | variation u1 [1/s] | u2 | diverged |"
+    )
+    rows = [head, "|" + "---|" * 10]
+    for name, r in results.items():
+        m = r.metrics
+        if m["diverged"]:
+            at = float(r.trajectory.diverged_at)
+            rows.append(f"| {name} | diverged at t = {at:.3f} s |" + " |" * 8 + " yes |")
+            continue
+        rows.append(
+            f"| {name} | {m['rms_error'][0]:.4g} | {m['rms_error'][1]:.4g} "
+            f"| {m['rms_error_after_1s'][0]:.4g} | {m['rms_error_after_1s'][1]:.4g} "
+            f"| {m['rms_control'][0]:.4g} | {m['rms_control'][1]:.4g} "
+            f"| {m['control_variation_per_s'][0]:.4g} | {m['control_variation_per_s'][1]:.4g} "
+            f"| {'yes' if m['diverged'] else 'no'} |"
+        )
+    return "\n".join(rows)
+
+
+def derived_gains() -> dict[str, Any]:
+    g = paper.dob_gains()
+    return {"P": np.asarray(g.P[0]).tolist(), "K_o": np.asarray(g.K_o[0]).tolist()}
+
+
+def write_outputs(out_dir, results: dict[str, Result], claims: list[Claim]) -> list[str]:
+    """Writes metrics.json, claims.md and the figures into ``out_dir``; returns the paths."""
+    from tuning import plots
+
+    doc = metrics_document(results, derived_gains())
+    written = [
+        io.write_text_atomic(out_dir / "metrics.json", json.dumps(doc, indent=2) + "\n"),
+        io.write_text_atomic(out_dir / "claims.md", claims_markdown(claims)),
+    ]
+    written += plots.reproduction_figures(out_dir, results)
+    return [str(p) for p in written]
