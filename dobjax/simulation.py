@@ -2,7 +2,12 @@
 
 The closed loop is one ODE in ``y = (x, controller_state)``; a fixed-step integrator (RK4 by
 default) advances it. Written for one scenario; batch it with ``jax.vmap`` over the scenario (and,
-if wanted, the gains). A rollout whose state stops being finite or whose arm length falls to
+if wanted, the gains). Two entry points share one scan: :func:`rollout` returns the sampled
+:class:`Trajectory`; :func:`rollout_summary` keeps only running integrals (a :class:`Summary`,
+the same numbers the metrics of a trajectory give) so that memory does not grow with the horizon
+and, with ``checkpoint=True``, reverse-mode gradients store only the carry per step.
+
+A rollout whose state stops being finite or whose arm length falls to
 ``min_length`` has diverged (NOTES.md §7): from that step on the state is frozen at its last valid
 value and ``diverged`` is set, so a batch never fills with NaN and every consumer can tell. An arm
 longer than ``max_length`` (100 m for a 1 m arm by default) counts as diverged too: the state is
@@ -17,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from dobjax import integrate
+from dobjax import hermite, integrate
 from dobjax.controllers.base import Controller
 from dobjax.plant import arm_dynamics
 from dobjax.scenario import ReferenceSample, Scenario, disturbance_at, initial_state, reference_at
@@ -79,6 +84,71 @@ class _Sample(NamedTuple):
     reference: ReferenceSample
 
 
+def _check_options(horizon: float, dt: float, integrator: str) -> int:
+    n = num_steps(horizon, dt)
+    if integrator not in integrate.INTEGRATORS:
+        raise ValueError(
+            f"integrator must be one of {sorted(integrate.INTEGRATORS)}, got {integrator!r}"
+        )
+    return n
+
+
+def _scan(
+    controller,
+    gains,
+    scenario,
+    *,
+    n,
+    dt,
+    integrator,
+    min_length,
+    max_length,
+    emit,
+    emit_init,
+    checkpoint=False,
+):
+    """The shared scan: integrates, flags divergence and folds ``emit`` over the samples.
+
+    ``emit(acc, k, t, x, sample) -> (acc, out)`` sees the sample at the start of each step (and,
+    after the scan, the final one); ``out`` is stacked over the steps.
+    """
+    step_fn = integrate.INTEGRATORS[integrator]
+    f = closed_loop(controller, gains, scenario)
+    x0 = initial_state(scenario)
+    c0 = controller.init(gains, 0.0, x0, reference_at(scenario.reference, 0.0))
+    y0 = (x0, c0)
+    dtype = x0.dtype
+
+    def is_bad(y):
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(y)]))
+        return ~finite | (y[0][2] <= min_length) | (y[0][2] > max_length)
+
+    def body(carry, k):
+        y, diverged, diverged_at, acc = carry
+        t = k * jnp.asarray(dt, dtype)
+        y_new, sample = step_fn(f, t, y, dt)
+        acc, out = emit(acc, k, t, y[0], sample)
+        bad = is_bad(y_new)
+        diverged_at = jnp.where(bad & ~diverged, t + dt, diverged_at)
+        diverged = diverged | bad
+        y_next = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), y, y_new)
+        return (y_next, diverged, diverged_at, acc), out
+
+    if checkpoint:
+        body = jax.checkpoint(body)
+    # An initial state outside the valid region has diverged at t = 0 (it is frozen there).
+    bad0 = is_bad(y0)
+    at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
+    init = (y0, bad0, at0, emit_init(dtype))
+    (y_final, diverged, diverged_at, acc), outs = jax.lax.scan(
+        body, init, jnp.arange(n, dtype=dtype)
+    )
+    t_final = jnp.asarray(n * dt, dtype)
+    _, sample_final = f(t_final, y_final)
+    acc, out_final = emit(acc, jnp.asarray(n, dtype), t_final, y_final[0], sample_final)
+    return acc, outs, out_final, diverged, diverged_at
+
+
 def rollout(
     controller: Controller,
     gains: Any,
@@ -90,7 +160,7 @@ def rollout(
     min_length: float = 1e-3,
     max_length: float = 100.0,
 ) -> Trajectory:
-    """Simulates one closed-loop scenario.
+    """Simulates one closed-loop scenario and returns its sampled trajectory.
 
     Args:
       controller: an ``(init, step)`` pair from :mod:`dobjax.controllers`.
@@ -105,42 +175,145 @@ def rollout(
     Returns:
       The :class:`Trajectory` with its divergence flag.
     """
-    n = num_steps(horizon, dt)
-    if integrator not in integrate.INTEGRATORS:
-        raise ValueError(f"integrator must be one of {sorted(integrate.INTEGRATORS)}")
-    step_fn = integrate.INTEGRATORS[integrator]
-    f = closed_loop(controller, gains, scenario)
-    x0 = initial_state(scenario)
-    c0 = controller.init(gains, 0.0, x0, reference_at(scenario.reference, 0.0))
-    y0 = (x0, c0)
-    dtype = x0.dtype
+    n = _check_options(horizon, dt, integrator)
 
-    def body(carry, k):
-        y, diverged, diverged_at = carry
-        t = k * jnp.asarray(dt, dtype)
-        y_new, aux = step_fn(f, t, y, dt)
-        x_new = y_new[0]
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(y_new)]))
-        bad = ~finite | (x_new[2] <= min_length) | (x_new[2] > max_length)
-        newly = bad & ~diverged
-        diverged_at = jnp.where(newly, t + dt, diverged_at)
-        diverged = diverged | bad
-        y_next = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), y, y_new)
-        return (y_next, diverged, diverged_at), (y[0], aux)
+    def emit(acc, k, t, x, sample):
+        return acc, (x, sample)
 
-    init = (y0, jnp.asarray(False), jnp.asarray(jnp.inf, dtype))
-    (y_final, diverged, diverged_at), (xs, aux) = jax.lax.scan(
-        body, init, jnp.arange(n, dtype=dtype)
+    _, (xs, samples), (x_final, sample_final), diverged, diverged_at = _scan(
+        controller,
+        gains,
+        scenario,
+        n=n,
+        dt=dt,
+        integrator=integrator,
+        min_length=min_length,
+        max_length=max_length,
+        emit=emit,
+        emit_init=lambda dtype: (),
     )
-    t_final = jnp.asarray(n * dt, dtype)
-    _, aux_final = f(t_final, y_final)
 
     def append(seq, last):
         return jax.tree.map(lambda s, v: jnp.concatenate([s, v[None]], axis=0), seq, last)
 
-    x = append(xs, y_final[0])
-    sample = append(aux, aux_final)
-    t = jnp.arange(n + 1, dtype=dtype) * jnp.asarray(dt, dtype)
+    x = append(xs, x_final)
+    sample = append(samples, sample_final)
+    t = jnp.arange(n + 1, dtype=x.dtype) * jnp.asarray(dt, x.dtype)
     return Trajectory(
         t, x, sample.reference, sample.u, sample.u_dot, sample.estimate, diverged, diverged_at
+    )
+
+
+class Summary(NamedTuple):
+    """Running integrals of one rollout over the Hermite-cubic interpolant (``dobjax.hermite``).
+
+    ``dobjax.metrics.summarize`` computes the same from a :class:`Trajectory`.
+    """
+
+    horizon: Array  # () T
+    settle_span: Array  # () length of the interval t >= settle_time
+    sq_error: Array  # (2,) integral of e^2 over [0, T]
+    sq_error_after: Array  # (2,) integral of e^2 over t >= settle_time
+    error_after: Array  # (2,) integral of e over t >= settle_time
+    max_abs_error: Array  # (2,)
+    sq_control: Array  # (2,) integral of u^2
+    control_variation: Array  # (2,) integral of |u'|
+    sq_control_rate: Array  # (2,) integral of u'^2
+    diverged: Array  # () bool
+    diverged_at: Array  # () time of divergence, +inf if none
+
+
+def step_summary(h, e0, de0, e1, de1, u0, du0, u1, du1, after):
+    """One step's contributions to a :class:`Summary` (``after``: 1 if the step counts as
+    t >= settle_time, else 0). Broadcasts over leading axes (axis 0 = steps for a trajectory)."""
+    ce = hermite.cubic(h, e0, de0, e1, de1)
+    cu = hermite.cubic(h, u0, du0, u1, du1)
+    sq_e = hermite.integral_of_power(h, ce, 2)
+    return dict(
+        sq_error=sq_e,
+        sq_error_after=after * sq_e,
+        error_after=after * hermite.integral_of_power(h, ce, 1),
+        max_abs_error=hermite.max_abs(ce),
+        sq_control=hermite.integral_of_power(h, cu, 2),
+        control_variation=hermite.total_variation(cu),
+        sq_control_rate=0.5 * h * (du0**2 + du1**2),
+        settle_span=after * h,
+    )
+
+
+def _errors(x, r: ReferenceSample):
+    e = jnp.stack([x[0], x[2]]) - r.q
+    de = jnp.stack([x[1], x[3]]) - r.dq
+    return e, de
+
+
+def rollout_summary(
+    controller: Controller,
+    gains: Any,
+    scenario: Scenario,
+    *,
+    horizon: float = 5.0,
+    dt: float = 1e-3,
+    settle_time: float = 1.0,
+    integrator: str = "rk4",
+    min_length: float = 1e-3,
+    max_length: float = 100.0,
+    checkpoint: bool = False,
+) -> Summary:
+    """Simulates one closed-loop scenario keeping only its :class:`Summary`.
+
+    Arguments as for :func:`rollout`; ``settle_time`` starts the "after transients" interval and
+    ``checkpoint`` rematerialises each step in reverse mode (memory O(carry) per step).
+    ``sq_control_rate`` uses the trapezoidal rule (it needs ``u''``, which is not recorded).
+    """
+    n = _check_options(horizon, dt, integrator)
+    h = dt
+
+    def emit(acc, k, t, x, sample):
+        prev, sums = acc
+        e, de = _errors(x, sample.reference)
+        cur = (e, de, sample.u, sample.u_dot)
+        after = (t - h >= settle_time - 1e-9 * horizon).astype(t.dtype)
+        terms = step_summary(h, *prev[:2], *cur[:2], *prev[2:], *cur[2:], after)
+        use = (k > 0).astype(t.dtype)
+        new = {
+            key: (
+                jnp.maximum(sums[key], use * v) if key == "max_abs_error" else sums[key] + use * v
+            )
+            for key, v in terms.items()
+        }
+        return (cur, new), ()
+
+    def emit_init(dtype):
+        z2 = jnp.zeros(2, dtype)
+        sums = dict(
+            sq_error=z2,
+            sq_error_after=z2,
+            error_after=z2,
+            max_abs_error=z2,
+            sq_control=z2,
+            control_variation=z2,
+            sq_control_rate=z2,
+            settle_span=jnp.zeros((), dtype),
+        )
+        return (z2, z2, z2, z2), sums
+
+    (_, sums), _, _, diverged, diverged_at = _scan(
+        controller,
+        gains,
+        scenario,
+        n=n,
+        dt=dt,
+        integrator=integrator,
+        min_length=min_length,
+        max_length=max_length,
+        emit=emit,
+        emit_init=emit_init,
+        checkpoint=checkpoint,
+    )
+    return Summary(
+        horizon=jnp.asarray(n * dt, diverged_at.dtype),
+        diverged=diverged,
+        diverged_at=diverged_at,
+        **sums,
     )

@@ -13,10 +13,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dobjax import integrate, paper
-from dobjax.scenario import Disturbance
+from dobjax import integrate, paper, rollout
+from dobjax.scenario import Disturbance, initial_state, reference_at
 from dobjax.simulation import closed_loop
-from dobjax.scenario import initial_state, reference_at
+
+#: One set of the paper's controllers for the whole suite, so that jitted rollouts are shared
+#: between test modules (compilation dominates the suite's time).
+SETUPS = paper.setups()
 
 PARAM_NAMES = ("M", "alpha_m", "alpha_s", "alpha_f", "k_m", "k_s", "k_f", "g")
 
@@ -94,13 +97,36 @@ def scenario(params=paper.TRUE_PARAMS, bias=None, sinusoids=True, initial_offset
     return sc
 
 
+def jitted_rollout(controller, horizon, dt, **kw):
+    """``jit(rollout)`` as a function of ``(gains, scenario)``; a controller may be given by its
+    name in :data:`SETUPS`. Cached, so each configuration compiles once per session."""
+    if isinstance(controller, str):
+        controller = SETUPS[controller].controller
+    return _jitted_rollout(controller, horizon, dt, tuple(sorted(kw.items())))
+
+
 @functools.cache
+def _jitted_rollout(controller, horizon, dt, kw):
+    kw = dict(kw)
+    return jax.jit(lambda gains, sc: rollout(controller, gains, sc, horizon=horizon, dt=dt, **kw))
+
+
+def run(name, sc, horizon, dt, **kw):
+    """The rollout of the setup ``name`` of :data:`SETUPS` with its paper gains."""
+    return jitted_rollout(name, horizon, dt, **kw)(SETUPS[name].gains, sc)
+
+
 def fixed_step_solver(controller, integrator="rk4"):
     """A jitted ``(gains, scenario, dt, n) -> y_n`` of the closed loop (traced dt and n).
 
     A ``lax.fori_loop`` over the integrator step, independent of :func:`dobjax.rollout`'s scan,
     so that one compilation serves every step size.
     """
+    return _fixed_step_solver(controller, integrator)
+
+
+@functools.cache
+def _fixed_step_solver(controller, integrator):
     step = integrate.INTEGRATORS[integrator]
 
     @jax.jit

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import fixed_step_solver
+from helpers import SETUPS, fixed_step_solver
 
 from dobjax import integrate, paper
 
@@ -65,6 +65,7 @@ def test_order_on_smooth_ode(name, test_problem_errors):
     errs = np.array(errs[name])
     assert np.all(errs > 1e-14), errs  # still above round-off: the slope is meaningful
     order = fitted_order(dts, errs)
+    print(name, "order", order, "errors", errs)
     assert abs(order - ORDERS[name]) < 0.3, (name, order, errs)
     assert np.all(np.diff(errs) < 0)
 
@@ -106,12 +107,16 @@ DOB_HORIZON = 0.5
 
 @pytest.fixture(scope="module")
 def dob_closed_loop_errors():
-    setup = paper.setups()["dob"]
+    setup = SETUPS["dob"]
     sc = paper.scenario()
     ref_solver = fixed_step_solver(setup.controller, "rk4")
     n_ref = 16000
     ref = ref_solver(setup.gains, sc, DOB_HORIZON / n_ref, n_ref)
-    steps = {"euler": [1000, 2000, 4000, 8000], "heun": [250, 500, 1000, 2000], "rk4": [50, 100, 200, 400]}
+    steps = {
+        "euler": [1000, 2000, 4000, 8000],
+        "heun": [250, 500, 1000, 2000],
+        "rk4": [50, 100, 200, 400],
+    }
     out = {}
     for name, ns in steps.items():
         solver = fixed_step_solver(setup.controller, name)

@@ -97,7 +97,7 @@ def test_nominal_inverse_is_exact(case):
 
 
 def test_input_gain_and_drift_split_the_dynamics():
-    p, x, u, d = CASES[3]
+    p, x, _u, _d = CASES[3]
     x = jnp.asarray(x)
     b = np.asarray(input_gain(p, x))
     np.testing.assert_allclose(b, [p.alpha_m / (p.M * x[2] ** 2), p.k_m / p.M], rtol=1e-15)

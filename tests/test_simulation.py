@@ -1,13 +1,11 @@
 """Tests of dobjax.simulation: the scan rollout, batching, an independent ODE solver, divergence,
 step convergence of the defaults and input validation."""
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import fixed_step_solver, rel_err, scenario
+from helpers import SETUPS, fixed_step_solver, jitted_rollout, rel_err, run, scenario
 from jax.flatten_util import ravel_pytree
 from scipy.integrate import solve_ivp
 
@@ -15,21 +13,6 @@ from dobjax import compute_metrics, paper, rollout
 from dobjax.integrate import rk4
 from dobjax.scenario import initial_state, reference_at
 from dobjax.simulation import closed_loop, num_steps
-
-SETUPS = paper.setups()
-
-
-@functools.cache
-def jitted_rollout(name, horizon, dt, **kw):
-    setup = SETUPS[name]
-    kw = dict(kw)
-    return jax.jit(
-        lambda gains, sc: rollout(setup.controller, gains, sc, horizon=horizon, dt=dt, **kw)
-    )
-
-
-def run(name, sc, horizon, dt, **kw):
-    return jitted_rollout(name, horizon, dt, **kw)(SETUPS[name].gains, sc)
 
 
 def batch(scenarios):
@@ -83,7 +66,7 @@ def test_rollout_equals_python_loop_of_rk4_steps(name):
     assert rel_err(traj.x, np.stack(xs)) < 1e-12
     assert rel_err(traj.u, np.stack(us)) < 1e-12
     assert rel_err(traj.estimate, np.stack(ests)) < 1e-12
-    r = reference_at(sc.reference, traj.t[:, None])
+    r = jax.vmap(lambda t: reference_at(sc.reference, t))(traj.t)
     np.testing.assert_allclose(traj.reference.q, r.q, rtol=1e-14)
     np.testing.assert_allclose(traj.reference.ddq, r.ddq, rtol=1e-12, atol=1e-12)
     assert not bool(traj.diverged) and np.isinf(float(traj.diverged_at))
@@ -165,7 +148,7 @@ def test_divergence_is_flagged_and_frozen():
     for leaf in (traj.x, traj.u, traj.u_dot, traj.reference.q):
         assert np.all(np.isfinite(np.asarray(leaf))), leaf
     # Frozen at the last valid state: l > min_length there, constant from then on.
-    k = int(round(t_div / 1e-3))
+    k = round(t_div / 1e-3)
     x = np.asarray(traj.x)
     assert np.all(x[k - 1 :] == x[k - 1])
     assert x[k - 1, 2] > 1e-3
@@ -175,14 +158,18 @@ def test_divergence_is_flagged_and_frozen():
 
 
 def test_no_divergence_flag_on_paper_scenario():
-    traj = run("computed_torque", paper.scenario(), 0.5, 1e-3)
+    traj = run("computed_torque", paper.scenario(), 1.0, 1e-3)
     assert not bool(traj.diverged)
     assert float(traj.diverged_at) == np.inf
 
 
 def test_only_the_bad_scenario_is_flagged_in_a_batch():
     good = scenario(paper.NOMINAL_PARAMS, bias=(0.0, 5.0), sinusoids=False)
-    scs = [good, _bad_scenario(), paper.scenario(paper.NOMINAL_PARAMS)._replace(disturbance=good.disturbance)]
+    scs = [
+        good,
+        _bad_scenario(),
+        paper.scenario(paper.NOMINAL_PARAMS)._replace(disturbance=good.disturbance),
+    ]
     setup = SETUPS["computed_torque"]
     trajs = jax.jit(
         jax.vmap(lambda sc: rollout(setup.controller, setup.gains, sc, horizon=1.0, dt=1e-3))
@@ -211,14 +198,15 @@ def test_length_limits_trigger_at_the_first_crossing():
         k = int(np.argmax(crossed))  # first sample past the limit
         assert bool(traj.diverged), kw
         assert float(traj.diverged_at) == pytest.approx(k * dt, abs=1e-12), kw
-        np.testing.assert_array_equal(traj.x[:k], free.x[:k])
-        assert np.all(traj.x[k:] == traj.x[k - 1])
+        x = np.asarray(traj.x)
+        np.testing.assert_array_equal(x[:k], free.x[:k])
+        assert np.all(x[k:] == x[k - 1])
 
 
 def test_nonfinite_state_is_flagged():
     """A velocity offset that throws l through zero within the first steps: NaN never escapes."""
     sc = scenario(paper.NOMINAL_PARAMS, sinusoids=False, initial_offset=(0.0, 0.0, 0.0, -500.0))
-    traj = run("dob", sc, 0.1, 1e-3)
+    traj = run("dob", sc, 0.2, 1e-3)
     assert bool(traj.diverged) and np.isfinite(float(traj.diverged_at))
     assert np.all(np.isfinite(np.asarray(traj.x)))
     assert np.all(np.isfinite(np.asarray(traj.u)))
@@ -245,7 +233,9 @@ def test_default_step_is_converged(name):
         if field == "diverged":
             continue
         a, b = np.asarray(getattr(coarse, field)), np.asarray(getattr(fine, field))
-        rel = np.max(np.abs(a - b) / np.abs(b))
+        # A signed mean error sits near zero: its natural scale is the RMS error it belongs to.
+        scale = np.asarray(fine.rms_error_after_1s) if field.startswith("mean_") else np.abs(b)
+        rel = np.max(np.abs(a - b) / scale)
         worst = max(worst, rel)
         assert rel < 1e-6, (field, a, b)
     print(name, "worst relative metric change dt=1e-3 vs 2.5e-4:", worst)
@@ -267,3 +257,14 @@ def test_bad_inputs_raise():
         rollout(setup.controller, setup.gains, sc, horizon=0.1, dt=1e-3, integrator="rk45")
     assert num_steps(5.0, 1e-3) == 5000
     assert num_steps(0.3, 0.1) == 3  # 0.3 / 0.1 is 2.9999999999999996 in floating point
+
+
+@pytest.mark.parametrize("l_offset", [-0.9995, -2.0])
+def test_invalid_initial_state_has_diverged_at_zero(l_offset):
+    """l(0) = 5e-4 (below min_length, then pushed back up) and l(0) = -1 are flagged at t = 0."""
+    sc = scenario(paper.NOMINAL_PARAMS, sinusoids=False, initial_offset=(0.0, 0.0, l_offset, 0.0))
+    traj = run("dob", sc, 0.2, 1e-3)
+    assert bool(traj.diverged)
+    assert float(traj.diverged_at) == 0.0
+    x = np.asarray(traj.x)
+    assert np.all(x == x[0])

@@ -143,10 +143,12 @@ def assess_claims(results: dict[str, Result]) -> list[Claim]:
             f"{_fmt(ct[after])} and DOB {_fmt(dob[after])}; final estimates [s, f, m] per axis "
             f"{_fmt(th[0])}, {_fmt(th[1])} vs true {_fmt(true[0])}, {_fmt(true[1])}.",
             holds=bool(fails),
-            why="The estimates do drift away from the true parameters (that part holds), but the "
-            "gradient law with the input in its regressor acts as a high-gain disturbance "
-            "estimator: tracking is the best of all controllers here, at the price of the roughest "
-            "control. The paper's P = 0.1 is read as 0.1 I (NOTES §5); other readings may differ."
+            why="The estimates do not converge to the true parameters (that part holds), but "
+            "the tracking does not fail: the adaptive controller has the smallest tracking error "
+            "of all here, at the price of the roughest control. Its adaptation is fast "
+            "(closed-loop Jacobian eigenvalues up to about 1e3 1/s along this run) and the "
+            "drifting estimates absorb the disturbances. The paper's P = 0.1 is read as 0.1 I "
+            "(NOTES §5)."
             if not fails
             else "The adaptive loop does not track under the disturbances.",
         )

@@ -1,0 +1,82 @@
+"""Distributions of scenarios: plant parameters, disturbances, initial offsets, drawn from a key.
+
+A :class:`ScenarioDistribution` is a pytree of :class:`Range` leaves around a centre scenario
+(by default the paper's, Section 5). :func:`sample_scenarios` draws a batch: the returned
+:class:`~dobjax.scenario.Scenario` has a leading axis of size ``n`` on every leaf, ready for
+``jax.vmap``. The same key gives the same draws on every machine and device count.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from dobjax.plant import ArmParams
+from dobjax.scenario import Disturbance, Scenario
+
+
+class Range(NamedTuple):
+    """A scalar range: uniform on ``[low, high]``, or log-uniform if ``log``; fixed if equal."""
+
+    low: float
+    high: float
+    log: bool = False
+
+
+def fixed(value: float) -> Range:
+    return Range(value, value, False)
+
+
+class ScenarioDistribution(NamedTuple):
+    """Independent draws around ``centre``; disturbance amplitudes and frequencies are scaled.
+
+    - ``params``: one range per plant parameter (an :class:`ArmParams` of ranges).
+    - ``amplitude_scale`` / ``frequency_scale``: one factor per axis and harmonic multiplying the
+      centre's disturbance amplitudes and frequencies.
+    - ``phase``: each harmonic's phase [rad]; ``bias``: constant disturbance per axis.
+    - ``initial_offset``: per state component ``[phi, phi', l, l']``, added to the start.
+    """
+
+    centre: Scenario
+    params: ArmParams
+    amplitude_scale: Range
+    frequency_scale: Range
+    phase: Range
+    bias: Range
+    initial_offset: tuple[Range, Range, Range, Range]
+
+
+def _draw(key: Array, r: Range, shape, dtype) -> Array:
+    u = jax.random.uniform(key, shape, dtype)
+    if r.log:
+        lo, hi = jnp.log(jnp.asarray(r.low, dtype)), jnp.log(jnp.asarray(r.high, dtype))
+        return jnp.exp(lo + (hi - lo) * u)
+    return r.low + (r.high - r.low) * u
+
+
+def sample_scenarios(dist: ScenarioDistribution, key: Array, n: int) -> Scenario:
+    """Draws ``n`` scenarios; every leaf of the result has a leading axis of size ``n``."""
+    c = dist.centre
+    dtype = jnp.asarray(c.disturbance.amplitude).dtype
+    keys = jax.random.split(key, 6)
+    pkeys = jax.random.split(keys[0], len(ArmParams._fields))
+    params = ArmParams(*(_draw(k, r, (n,), dtype) for k, r in zip(pkeys, dist.params, strict=True)))
+    amp0 = jnp.asarray(c.disturbance.amplitude, dtype)
+    freq0 = jnp.asarray(c.disturbance.frequency, dtype)
+    shape = (n, *amp0.shape)
+    disturbance = Disturbance(
+        bias=_draw(keys[1], dist.bias, (n, 2), dtype),
+        amplitude=amp0 * _draw(keys[2], dist.amplitude_scale, shape, dtype),
+        frequency=freq0 * _draw(keys[3], dist.frequency_scale, shape, dtype),
+        phase=_draw(keys[4], dist.phase, shape, dtype),
+    )
+    okeys = jax.random.split(keys[5], 4)
+    offset = jnp.stack(
+        [_draw(k, r, (n,), dtype) for k, r in zip(okeys, dist.initial_offset, strict=True)],
+        axis=-1,
+    )
+    reference = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), c.reference)
+    return Scenario(params, reference, disturbance, offset)

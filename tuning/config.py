@@ -1,0 +1,247 @@
+"""Job configuration: embedded defaults, a JSON file merged over them, and strict validation.
+
+Every problem is a :class:`ConfigError` whose one-line message names the offending key. A range
+is written as a number (fixed), ``[low, high]`` (uniform) or ``{"low": .., "high": .., "log":
+true}`` (log-uniform).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from dobjax import paper
+from dobjax.plant import ArmParams
+from dobjax.sampling import Range, ScenarioDistribution
+
+CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
+AGGREGATES = ("mean", "cvar", "max")
+METHODS = ("adam", "cmaes")
+SCHEDULES = ("constant", "cosine")
+
+
+class ConfigError(ValueError):
+    """An invalid configuration; the message names the key."""
+
+
+#: Reference amplitudes of Section 5 (pi/2 rad, 0.2 m): the error weights 1/amplitude^2 make an
+#: error of one reference amplitude cost 1 on either axis.
+_ERROR_WEIGHTS = [1.0 / (math.pi / 2) ** 2, 1.0 / 0.2**2]
+
+DEFAULTS: dict[str, Any] = {
+    "controller": "dob",
+    "seed": 0,
+    "simulation": {"horizon": 5.0, "dt": 1e-3, "checkpoint": True},
+    "objective": {
+        "error_weights": _ERROR_WEIGHTS,
+        "control_weight": 0.0,
+        "smoothness_weight": 0.0,
+        "aggregate": "mean",
+        "cvar_alpha": 0.9,
+    },
+    "training": {"batch": 16, "heldout_batch": 64},
+    "optimizer": {
+        "method": "adam",
+        "steps": 150,
+        "learning_rate": 0.05,
+        "schedule": "cosine",
+        "warmup_steps": 10,
+        "clip_norm": 1.0,
+        "checkpoint_every": 10,
+    },
+    "cmaes": {"popsize": 8, "sigma0": 0.3},
+    "constraints": {"max_pole_dt": 0.2, "min_margin": 0.05},
+    "distribution": {
+        "params": {
+            "M": [1.3, 1.7],
+            "alpha_m": {"low": 0.25, "high": 0.5, "log": True},
+            "alpha_s": [0.65, 1.05],
+            "alpha_f": [0.3, 0.6],
+            "k_m": {"low": 0.25, "high": 0.5, "log": True},
+            "k_s": [0.65, 1.05],
+            "k_f": [0.3, 0.6],
+            "g": 9.81,
+        },
+        "amplitude_scale": [0.75, 1.25],
+        "frequency_scale": [0.9, 1.1],
+        "phase": [0.0, 2.0 * math.pi],
+        "bias": 0.0,
+        "initial_offset": {"phi": 0.0, "dphi": 0.0, "l": 0.0, "dl": 0.0},
+    },
+}
+
+_POSITIVE_PARAMS = {"M", "alpha_m", "k_m"}
+
+
+def _merge(base: dict, over: dict, path: str) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        key = f"{path}{k}"
+        if k not in base:
+            raise ConfigError(f"unknown config key '{key}'")
+        if isinstance(base[k], dict) and not _is_range_dict(base[k]):
+            if not isinstance(v, dict):
+                raise ConfigError(f"config key '{key}' must be an object")
+            out[k] = _merge(base[k], v, key + ".")
+        else:
+            out[k] = v
+    return out
+
+
+def _is_range_dict(v) -> bool:
+    return isinstance(v, dict) and set(v) <= {"low", "high", "log"} and "low" in v
+
+
+def _number(v, key: str, *, positive=False, nonneg=False, integer=False) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ConfigError(f"config key '{key}' must be a number, got {json.dumps(v)}")
+    if not math.isfinite(v):
+        raise ConfigError(f"config key '{key}' must be finite, got {v}")
+    if integer and int(v) != v:
+        raise ConfigError(f"config key '{key}' must be a whole number, got {v}")
+    if positive and not v > 0:
+        raise ConfigError(f"config key '{key}' must be positive, got {v}")
+    if nonneg and v < 0:
+        raise ConfigError(f"config key '{key}' must not be negative, got {v}")
+    return int(v) if integer else float(v)
+
+
+def _choice(v, key: str, options) -> str:
+    if v not in options:
+        raise ConfigError(f"config key '{key}' must be one of {list(options)}, got {json.dumps(v)}")
+    return v
+
+
+def parse_range(v, key: str, *, positive=False, nonneg=False) -> Range:
+    """A range from its JSON form; errors name the key."""
+    if isinstance(v, dict):
+        unknown = set(v) - {"low", "high", "log"}
+        if unknown:
+            raise ConfigError(f"unknown config key '{key}.{sorted(unknown)[0]}'")
+        if "low" not in v or "high" not in v:
+            raise ConfigError(f"config key '{key}' needs both 'low' and 'high'")
+        low, high, log = v["low"], v["high"], v.get("log", False)
+        if not isinstance(log, bool):
+            raise ConfigError(f"config key '{key}.log' must be true or false")
+    elif isinstance(v, list):
+        if len(v) != 2:
+            raise ConfigError(f"config key '{key}' must be [low, high], got {len(v)} values")
+        (low, high), log = v, False
+    else:
+        low = high = v
+        log = False
+    low = _number(low, key, positive=positive, nonneg=nonneg)
+    high = _number(high, key, positive=positive, nonneg=nonneg)
+    if low > high:
+        raise ConfigError(f"config key '{key}' is an empty range: low {low} > high {high}")
+    if log and not low > 0:
+        raise ConfigError(f"config key '{key}' is log-uniform and needs low > 0, got {low}")
+    return Range(low, high, log)
+
+
+def validate(cfg: dict) -> dict:
+    """Checks every value of a merged config; returns it unchanged or raises ConfigError."""
+    _choice(cfg["controller"], "controller", CONTROLLERS)
+    _number(cfg["seed"], "seed", nonneg=True, integer=True)
+    s = cfg["simulation"]
+    _number(s["horizon"], "simulation.horizon", positive=True)
+    _number(s["dt"], "simulation.dt", positive=True)
+    if not isinstance(s["checkpoint"], bool):
+        raise ConfigError("config key 'simulation.checkpoint' must be true or false")
+    n = round(s["horizon"] / s["dt"])
+    if abs(n * s["dt"] - s["horizon"]) > 1e-9 * s["horizon"]:
+        raise ConfigError("config key 'simulation.horizon' is not a whole number of steps dt")
+    o = cfg["objective"]
+    w = o["error_weights"]
+    if not isinstance(w, list) or len(w) != 2:
+        raise ConfigError("config key 'objective.error_weights' must be [w_phi, w_l]")
+    for i, wi in enumerate(w):
+        _number(wi, f"objective.error_weights[{i}]", nonneg=True)
+    _number(o["control_weight"], "objective.control_weight", nonneg=True)
+    _number(o["smoothness_weight"], "objective.smoothness_weight", nonneg=True)
+    _choice(o["aggregate"], "objective.aggregate", AGGREGATES)
+    a = _number(o["cvar_alpha"], "objective.cvar_alpha", nonneg=True)
+    if not a < 1:
+        raise ConfigError(f"config key 'objective.cvar_alpha' must be in [0, 1), got {a}")
+    t = cfg["training"]
+    _number(t["batch"], "training.batch", positive=True, integer=True)
+    _number(t["heldout_batch"], "training.heldout_batch", positive=True, integer=True)
+    p = cfg["optimizer"]
+    _choice(p["method"], "optimizer.method", METHODS)
+    _number(p["steps"], "optimizer.steps", nonneg=True, integer=True)
+    _number(p["learning_rate"], "optimizer.learning_rate", positive=True)
+    _choice(p["schedule"], "optimizer.schedule", SCHEDULES)
+    _number(p["warmup_steps"], "optimizer.warmup_steps", nonneg=True, integer=True)
+    _number(p["clip_norm"], "optimizer.clip_norm", positive=True)
+    _number(p["checkpoint_every"], "optimizer.checkpoint_every", positive=True, integer=True)
+    c = cfg["cmaes"]
+    pop = _number(c["popsize"], "cmaes.popsize", positive=True, integer=True)
+    if pop < 2:
+        raise ConfigError(f"config key 'cmaes.popsize' must be at least 2, got {pop}")
+    _number(c["sigma0"], "cmaes.sigma0", positive=True)
+    k = cfg["constraints"]
+    _number(k["max_pole_dt"], "constraints.max_pole_dt", positive=True)
+    _number(k["min_margin"], "constraints.min_margin", nonneg=True)
+    distribution(cfg)  # validates the ranges
+    return cfg
+
+
+def distribution(cfg: dict) -> ScenarioDistribution:
+    """The scenario distribution of a config, centred on the paper's scenario."""
+    d = cfg["distribution"]
+    params = ArmParams(
+        *(
+            parse_range(
+                d["params"][f],
+                f"distribution.params.{f}",
+                positive=f in _POSITIVE_PARAMS,
+                nonneg=f not in _POSITIVE_PARAMS,
+            )
+            for f in ArmParams._fields
+        )
+    )
+    offsets = tuple(
+        parse_range(d["initial_offset"][k], f"distribution.initial_offset.{k}")
+        for k in ("phi", "dphi", "l", "dl")
+    )
+    return ScenarioDistribution(
+        centre=paper.scenario(),
+        params=params,
+        amplitude_scale=parse_range(
+            d["amplitude_scale"], "distribution.amplitude_scale", nonneg=True
+        ),
+        frequency_scale=parse_range(
+            d["frequency_scale"], "distribution.frequency_scale", positive=True
+        ),
+        phase=parse_range(d["phase"], "distribution.phase"),
+        bias=parse_range(d["bias"], "distribution.bias"),
+        initial_offset=offsets,
+    )
+
+
+def load(path: str | Path | None = None, overrides: dict | None = None) -> dict:
+    """Defaults, merged with the JSON file at ``path`` and then ``overrides``; validated."""
+    cfg = copy.deepcopy(DEFAULTS)
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text()
+        except FileNotFoundError:
+            raise ConfigError(f"config file '{p}' does not exist") from None
+        except OSError as e:
+            raise ConfigError(f"cannot read config file '{p}': {e.strerror}") from None
+        try:
+            user = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(
+                f"config file '{p}' is not valid JSON: {e.msg} at line {e.lineno}"
+            ) from None
+        if not isinstance(user, dict):
+            raise ConfigError(f"config file '{p}' must hold a JSON object")
+        cfg = _merge(cfg, user, "")
+    if overrides:
+        cfg = _merge(cfg, overrides, "")
+    return validate(cfg)
