@@ -28,7 +28,20 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     if not args.horizon > 0:
         raise UsageError(f"--horizon must be positive, got {args.horizon}")
+    setups = None
+    if args.gains is not None:
+        from dobjax import paper
+        from tuning import gainset
+        from tuning.objective import controller_for
+
+        name, _, gains, _ = gainset.read(args.gains)
+        setups = paper.setups()
+        dt = setups["adaptive"].dt if name == "adaptive" else paper.DT
+        setups[f"{name}_tuned"] = paper.Setup(
+            controller_for(name), gains, f"{name} with the gains of {args.gains}", dt
+        )
     results = reproduce.reproduce(
+        setups,
         horizon=args.horizon,
         check_step=not args.no_step_check,
         progress=lambda name: print(f"  simulating {name} ...", file=sys.stderr, flush=True),
@@ -41,6 +54,44 @@ def cmd_reproduce(args) -> int:
         print(f"- [{'holds' if c.holds else 'does not hold'}] {c.claim}")
     print()
     print(f"wrote {len(written)} files to {out} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_tune(args) -> int:
+    from pathlib import Path
+
+    from tuning import config, gainset, io, tune
+    from tuning.progress import Progress
+
+    overrides: dict = {}
+    if args.controller is not None:
+        overrides["controller"] = args.controller
+    if args.method is not None:
+        overrides.setdefault("optimizer", {})["method"] = args.method
+    if args.steps is not None:
+        overrides.setdefault("optimizer", {})["steps"] = args.steps
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    cfg = config.load(args.config, overrides)
+    out = Path(args.out)
+    io.prepare_out_dir(out.parent)
+    if out.exists() and out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
+    init_z = None
+    if args.init is not None:
+        _, init_z, _, _ = gainset.read(args.init, expect_controller=cfg["controller"])
+    bar = Progress(
+        cfg["optimizer"]["steps"], f"tune {cfg['controller']} ({cfg['optimizer']['method']})"
+    )
+    doc = tune.tune(
+        cfg, init_z=init_z, out=out, resume=args.resume,
+        progress=lambda done, total, text: bar.update(done, text),
+    )  # fmt: skip
+    bar.close()
+    gainset.write(out, doc)
+    tune.checkpoint_path(out).unlink(missing_ok=True)
+    print(tune.report(doc))
+    print(f"wrote {out}")
     return 0
 
 
@@ -59,7 +110,19 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="skip the rerun at a quarter of the step that shows the step is converged",
     )
+    r.add_argument("--gains", default=None, help="also run a gain-set file from dobjax tune")
     r.set_defaults(func=cmd_reproduce)
+
+    t = sub.add_parser("tune", help="tune a controller's gains by gradient descent (or CMA-ES)")
+    t.add_argument("--config", default=None, help="JSON config merged over the defaults")
+    t.add_argument("--controller", choices=["dob", "sliding_mode", "adaptive", "computed_torque"])
+    t.add_argument("--method", choices=["adam", "cmaes"])
+    t.add_argument("--steps", type=int, default=None, help="optimiser steps (rollout budget)")
+    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--out", default="out/tuned.json", help="gain-set file (default out/tuned.json)")
+    t.add_argument("--init", default=None, help="start from this gain-set file")
+    t.add_argument("--resume", action="store_true", help="continue from the checkpoint of --out")
+    t.set_defaults(func=cmd_tune)
     return p
 
 

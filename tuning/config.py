@@ -41,6 +41,7 @@ DEFAULTS: dict[str, Any] = {
         "smoothness_weight": 0.0,
         "aggregate": "mean",
         "cvar_alpha": 0.9,
+        "divergence_penalty": 10.0,
     },
     "training": {"batch": 16, "heldout_batch": 64},
     "optimizer": {
@@ -163,6 +164,7 @@ def validate(cfg: dict) -> dict:
     _number(o["control_weight"], "objective.control_weight", nonneg=True)
     _number(o["smoothness_weight"], "objective.smoothness_weight", nonneg=True)
     _choice(o["aggregate"], "objective.aggregate", AGGREGATES)
+    _number(o["divergence_penalty"], "objective.divergence_penalty", nonneg=True)
     a = _number(o["cvar_alpha"], "objective.cvar_alpha", nonneg=True)
     if not a < 1:
         raise ConfigError(f"config key 'objective.cvar_alpha' must be in [0, 1), got {a}")

@@ -1,0 +1,109 @@
+"""Gain-set files (JSON): what ``dobjax tune`` writes and ``--gains`` / ``--init`` read.
+
+A file holds the controller, its gains as named plain numbers, the derived P and K_o for the
+DOB, the full config and seed, package versions, a summary of the cost history, and held-out
+metrics of the starting and the tuned gains. ``"variables"`` stores the unconstrained
+parameterisation exactly (``tuning.parameterisation``), from which the gains are rebuilt.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tuning import io
+from tuning import parameterisation as pz
+
+FORMAT = "dobjax-gainset/1"
+
+
+class GainSetError(ValueError):
+    """A gain-set file that cannot be used; the message names the file and the problem."""
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("dobjax", "jax", "jaxlib", "optax", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def _plain(tree):
+    return jax.tree.map(lambda v: np.asarray(v).tolist(), tree)
+
+
+def variables_to_json(z) -> dict[str, Any]:
+    return {k: np.asarray(v).tolist() for k, v in z._asdict().items()}
+
+
+def describe_gains(controller: str, gains) -> dict[str, Any]:
+    """Named plain numbers for a gains pytree; for the DOB also the derived P and K_o."""
+    param = pz.for_controller(controller)
+    named = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in param.names(gains).items()}
+    out: dict[str, Any] = {"gains": named}
+    if controller == "dob":
+        Q = pz._q_of(gains)
+        out["gains"]["Q_phi"] = np.asarray(Q[0]).tolist()
+        out["gains"]["Q_l"] = np.asarray(Q[1]).tolist()
+        out["derived"] = {"P": _plain(gains.P), "K_o": _plain(gains.K_o)}
+    return out
+
+
+def write(path, document: dict[str, Any]) -> Path:
+    document = {"format": FORMAT, **document, "versions": versions()}
+    return io.write_text_atomic(Path(path), json.dumps(document, indent=2) + "\n")
+
+
+def read(path, *, expect_controller: str | None = None):
+    """Reads a gain-set file; returns ``(controller, variables, gains, document)``."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise GainSetError(f"gain file '{p}' does not exist") from None
+    except json.JSONDecodeError as e:
+        raise GainSetError(
+            f"gain file '{p}' is not valid JSON: {e.msg} at line {e.lineno}"
+        ) from None
+    except OSError as e:
+        raise GainSetError(f"cannot read gain file '{p}': {e.strerror}") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise GainSetError(f"gain file '{p}' is not a dobjax gain set (format {FORMAT})")
+    controller = doc.get("controller")
+    try:
+        param = pz.for_controller(controller)
+    except ValueError:
+        raise GainSetError(f"gain file '{p}' names an unknown controller {controller!r}") from None
+    if expect_controller is not None and controller != expect_controller:
+        raise GainSetError(
+            f"gain file '{p}' holds gains for {controller!r}, not for {expect_controller!r}"
+        )
+    template = param.from_gains(pz.paper_gains(controller))
+    raw = doc.get("variables")
+    if not isinstance(raw, dict) or set(raw) != set(template._fields):
+        raise GainSetError(f"gain file '{p}' has malformed 'variables' for {controller!r}")
+    fields = {}
+    for k, ref in template._asdict().items():
+        try:
+            v = jnp.asarray(np.asarray(raw[k], dtype=float))
+        except (TypeError, ValueError):
+            raise GainSetError(f"gain file '{p}': variables.{k} is not numeric") from None
+        if v.shape != ref.shape:
+            raise GainSetError(
+                f"gain file '{p}': variables.{k} has shape {v.shape}, expected {ref.shape}"
+            )
+        if not bool(jnp.all(jnp.isfinite(v))):
+            raise GainSetError(f"gain file '{p}': variables.{k} is not finite")
+        fields[k] = v
+    z = type(template)(**fields)
+    return controller, z, param.to_gains(z), doc

@@ -1,0 +1,118 @@
+"""The tuning objective: a tracking cost over a batch of scenarios, aggregated across the batch.
+
+Per scenario, over the horizon T (from :func:`dobjax.simulation.rollout_summary`):
+
+    J = (1/T) [ w_phi int e_phi^2 + w_l int e_l^2
+                + control_weight int |u|^2 + smoothness_weight int |u'|^2 ] dt
+
+with per-axis weights ``w`` that make rad and m comparable (by default 1/amplitude^2 of the
+paper's references). Across the batch: the mean, the CVaR at level alpha (the mean of the
+worst ``1 - alpha`` fraction) or the worst case. A diverged scenario is never averaged in
+silently: its cost is replaced by the constant ``divergence_penalty`` (no gradient flows from it),
+the loss reports how many diverged, and the tuner rejects any step that makes more of them
+diverge.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from dobjax import paper
+from dobjax.controllers import base
+from dobjax.sampling import ScenarioDistribution, sample_scenarios
+from dobjax.simulation import Summary, rollout_summary
+from tuning import parameterisation as pz
+
+
+class LossInfo(NamedTuple):
+    per_scenario: Array  # (B,) J of each scenario
+    diverged: Array  # () number of diverged scenarios in the batch
+    rms_error: Array  # (2,) per-axis RMS tracking error, mean over the non-diverged scenarios
+
+
+def scenario_cost(s: Summary, error_weights, control_weight: float, smoothness_weight: float):
+    w = jnp.asarray(error_weights, s.sq_error.dtype)
+    J = jnp.sum(w * s.sq_error)
+    if control_weight:
+        J = J + control_weight * jnp.sum(s.sq_control)
+    if smoothness_weight:
+        J = J + smoothness_weight * jnp.sum(s.sq_control_rate)
+    return J / s.horizon
+
+
+def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
+    """``mean``, ``cvar`` (mean of the worst ``ceil((1 - alpha) B)``) or ``max`` of ``J``."""
+    if how == "mean":
+        return jnp.mean(J)
+    if how == "max":
+        return jnp.max(J)
+    if how == "cvar":
+        k = max(1, math.ceil((1.0 - alpha) * J.shape[0]))
+        return jnp.mean(jax.lax.top_k(J, k)[0])
+    raise ValueError(f"unknown aggregate {how!r}")
+
+
+def controller_for(name: str) -> base.Controller:
+    """The controller of that name, designed on the paper's nominal model."""
+    from dobjax import controllers as ctl
+
+    factories = {
+        "dob": ctl.dob,
+        "sliding_mode": ctl.sliding_mode,
+        "adaptive": ctl.adaptive,
+        "computed_torque": ctl.computed_torque,
+    }
+    return factories[name](paper.NOMINAL_PARAMS)
+
+
+class Objective(NamedTuple):
+    """``loss(z, key) -> (cost, LossInfo)`` and what it was built from."""
+
+    loss: Any
+    batch_loss: Any  # loss(z, scenarios) on a given batch
+    sample: Any  # key -> batch of scenarios
+    param: pz.Parameterisation
+
+
+def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None = None):
+    """The objective of a validated config (see :mod:`tuning.config`)."""
+    name = cfg["controller"]
+    controller = controller_for(name)
+    param = pz.for_controller(name)
+    sim, obj = cfg["simulation"], cfg["objective"]
+    batch = cfg["training"]["batch"] if batch is None else batch
+
+    def summary(gains, scenario):
+        return rollout_summary(
+            controller, gains, scenario, horizon=sim["horizon"], dt=sim["dt"],
+            checkpoint=sim["checkpoint"],
+        )  # fmt: skip
+
+    def batch_loss(z, scenarios):
+        gains = param.to_gains(z)
+        s = jax.vmap(summary, in_axes=(None, 0))(gains, scenarios)
+        J = jax.vmap(
+            lambda si: scenario_cost(si, obj["error_weights"], obj["control_weight"],
+                                     obj["smoothness_weight"])
+        )(s)  # fmt: skip
+        penalty = jnp.asarray(obj["divergence_penalty"], J.dtype)
+        J = jnp.where(s.diverged, penalty, J)
+        cost = aggregate(J, obj["aggregate"], obj["cvar_alpha"])
+        ok = (~s.diverged).astype(J.dtype)[:, None]
+        rms = jnp.sum(ok * jnp.sqrt(s.sq_error / s.horizon[:, None]), axis=0) / jnp.maximum(
+            jnp.sum(ok), 1.0
+        )
+        return cost, LossInfo(J, jnp.sum(s.diverged), rms)
+
+    def sample(key):
+        return sample_scenarios(dist, key, batch)
+
+    def loss(z, key):
+        return batch_loss(z, sample(key))
+
+    return Objective(loss, batch_loss, sample, param)

@@ -1,0 +1,278 @@
+"""``dobjax tune``: the tuning job, from config to gain-set file.
+
+:func:`tune` samples the training and held-out batches from the config's distribution, starts
+from the paper's gains (or a gain-set file), checks that the start is feasible, runs the
+gradient tuner (:mod:`tuning.optimise`) or CMA-ES (:mod:`tuning.cmaes`), checkpoints, and
+evaluates the starting and the tuned gains on the held-out batch, the tuned ones also at a
+quarter of the step. It returns the gain-set document; the caller writes it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dobjax import design
+from dobjax.metrics import from_summary
+from dobjax.sampling import sample_scenarios
+from dobjax.simulation import rollout_summary
+from tuning import config as cfglib
+from tuning import gainset, io, optimise
+from tuning import parameterisation as pz
+from tuning.objective import controller_for, make_objective
+
+
+class InfeasibleStart(ValueError):  # noqa: N818 - reads as the message
+    """The starting gains violate a constraint (no K_o, or a pole too fast for the step)."""
+
+
+def _keys(seed: int):
+    """Training and held-out batches come from different seeds (seed and seed + 1)."""
+    return jax.random.PRNGKey(seed), jax.random.fold_in(jax.random.PRNGKey(seed + 1), 1)
+
+
+def check_start(param, z, cfg) -> None:
+    """Raises :class:`InfeasibleStart` naming the violated constraint."""
+    dt = cfg["simulation"]["dt"]
+    c = cfg["constraints"]
+    if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(z)):
+        raise InfeasibleStart("starting gains are not finite")
+    pole = float(param.fastest_pole(z))
+    if pole * dt > c["max_pole_dt"]:
+        raise InfeasibleStart(
+            f"starting gains have a pole at {pole:.4g} 1/s: |pole| dt = {pole * dt:.3g} exceeds "
+            f"constraints.max_pole_dt = {c['max_pole_dt']}"
+        )
+    margin = float(param.margin(z))
+    if not margin > c["min_margin"]:
+        raise InfeasibleStart(
+            "starting gains have no usable correction gain K_o: Eq. (5) margin "
+            f"{margin:.3g} <= constraints.min_margin = {c['min_margin']}"
+        )
+    try:
+        param.to_gains(z)
+    except design.DesignError as e:
+        raise InfeasibleStart(f"starting gains are infeasible: {e}") from None
+
+
+def heldout_metrics(controller_name: str, gains, scenarios, *, horizon: float, dt: float):
+    """Per-axis mean RMS error, RMS control, control variation and divergence count."""
+    controller = controller_for(controller_name)
+
+    @jax.jit
+    def run(gains, scenarios):
+        s = jax.vmap(lambda sc: rollout_summary(controller, gains, sc, horizon=horizon, dt=dt))(
+            scenarios
+        )
+        return jax.vmap(from_summary)(s)
+
+    m = jax.tree.map(np.asarray, run(gains, scenarios))
+    ok = ~m.diverged
+    n_ok = int(ok.sum())
+
+    def mean(v):
+        return np.mean(v[ok], axis=0).tolist() if n_ok else None
+
+    return {
+        "n": int(ok.size),
+        "diverged": int((~ok).sum()),
+        "diverged_index": np.flatnonzero(~ok).tolist(),
+        "rms_error": mean(m.rms_error),
+        "max_rms_error": np.max(m.rms_error[ok], axis=0).tolist() if n_ok else None,
+        "rms_control": mean(m.rms_control),
+        "control_variation_per_s": mean(m.control_variation_per_s),
+    }
+
+
+def _fingerprint(cfg, z0) -> str:
+    blob = json.dumps({"config": cfg, "z0": gainset.variables_to_json(z0)}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _save_checkpoint(path: Path, state, history, fingerprint: str) -> None:
+    leaves = jax.tree.leaves(state)
+    arrays = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(leaves)}
+    meta = json.dumps({"fingerprint": fingerprint, "history": history})
+    import io as _io
+
+    buf = _io.BytesIO()
+    np.savez(buf, meta=np.asarray(meta), **arrays)
+    io.write_bytes_atomic(path, buf.getvalue())
+
+
+def _load_checkpoint(path: Path, template, fingerprint: str):
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        if meta["fingerprint"] != fingerprint:
+            raise ValueError(
+                f"checkpoint '{path}' belongs to another config or start: "
+                "remove it or drop --resume"
+            )
+        leaves, treedef = jax.tree.flatten(template)
+        new = [jnp.asarray(data[f"leaf_{i}"], dtype=t.dtype) for i, t in enumerate(leaves)]
+    return jax.tree.unflatten(treedef, new), meta["history"]
+
+
+def checkpoint_path(out: Path) -> Path:
+    return out.with_name(out.name + ".ckpt.npz")
+
+
+def tune(
+    cfg: dict,
+    *,
+    init_z=None,
+    out: Path,
+    resume: bool = False,
+    progress=None,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Runs the job of a validated config; see the module docstring.
+
+    ``stop_after`` ends the run after that many steps without writing a result (as an
+    interruption would, leaving the checkpoint): for testing ``--resume``.
+    """
+    name = cfg["controller"]
+    sim, opt_cfg = cfg["simulation"], cfg["optimizer"]
+    dist = cfglib.distribution(cfg)
+    objective = make_objective(cfg, dist)
+    param = objective.param
+    z0 = param.from_gains(pz.paper_gains(name)) if init_z is None else init_z
+    check_start(param, z0, cfg)
+    train_key, heldout_key = _keys(cfg["seed"])
+    train = objective.sample(train_key)
+    heldout = sample_scenarios(dist, heldout_key, cfg["training"]["heldout_batch"])
+    t0 = time.perf_counter()
+    method = opt_cfg["method"]
+    if method == "adam":
+        z, history, summary = _run_adam(
+            cfg, objective, z0, train, out=out, resume=resume, progress=progress,
+            stop_after=stop_after,
+        )  # fmt: skip
+        if z is None:
+            return {}
+    else:
+        from tuning import cmaes
+
+        budget = opt_cfg["steps"] * cfg["training"]["batch"]
+        z, history = cmaes.run_cmaes(
+            objective, z0, train, budget=budget, popsize=cfg["cmaes"]["popsize"],
+            sigma0=cfg["cmaes"]["sigma0"], seed=cfg["seed"], dt=sim["dt"],
+            constraints=cfg["constraints"],
+            progress=None if progress is None else lambda r, b, c: progress(r, b, f"cost {c:.4g}"),
+        )  # fmt: skip
+        summary = {
+            "method": "cmaes",
+            "generations": len(history),
+            "rollouts": history[-1]["rollouts"] if history else 0,
+            "final_cost": history[-1]["best_cost"] if history else None,
+        }
+    wall = time.perf_counter() - t0
+    gains = param.to_gains(z)
+    gains0 = param.to_gains(z0)
+    h, dt = sim["horizon"], sim["dt"]
+    start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt)
+    tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt)
+    fine = heldout_metrics(name, gains, heldout, horizon=h, dt=dt / 4)
+    step_change = None
+    if tuned["rms_error"] is not None and fine["rms_error"] is not None:
+        step_change = float(
+            np.max(np.abs(np.subtract(tuned["rms_error"], fine["rms_error"]))
+                   / np.abs(fine["rms_error"]))
+        )  # fmt: skip
+    doc = {
+        "controller": name,
+        **gainset.describe_gains(name, gains),
+        "variables": gainset.variables_to_json(z),
+        "seed": cfg["seed"],
+        "config": cfg,
+        "history": {**summary, "wall_s": wall, "per_step": history},
+        "heldout": {
+            "seed": cfg["seed"] + 1,
+            "start": start,
+            "tuned": tuned,
+            "tuned_quarter_step": fine,
+            "rms_error_change_at_quarter_step": step_change,
+        },
+    }
+    return doc
+
+
+def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
+    opt_cfg = cfg["optimizer"]
+    optimizer = optimise.make_optimizer(opt_cfg)
+    state = optimise.init_state(z0, optimizer)
+    step = optimise.make_step(
+        objective, optimizer, train, dt=cfg["simulation"]["dt"], constraints=cfg["constraints"]
+    )
+    ckpt = checkpoint_path(out)
+    fingerprint = _fingerprint(cfg, z0)
+    history: list[dict[str, Any]] = []
+    if resume and ckpt.exists():
+        state, history = _load_checkpoint(ckpt, state, fingerprint)
+    total = opt_cfg["steps"]
+    every = opt_cfg["checkpoint_every"]
+    done = int(state.step)
+    while done < total:
+        state, info = step(state)
+        done = int(state.step)
+        row = {
+            "step": done, "cost": float(info.cost), "grad_norm": float(info.grad_norm),
+            "valid": bool(info.valid), "diverged": int(info.diverged),
+            "backtracks": int(info.backtracks), "slack": float(info.slack),
+            "rms_error": np.asarray(info.rms_error).tolist(),
+        }  # fmt: skip
+        history.append(row)
+        if progress is not None:
+            progress(done, total, f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}")
+        if done % every == 0 or done == total:
+            _save_checkpoint(ckpt, state, history, fingerprint)
+        if stop_after is not None and done >= stop_after and done < total:
+            return None, history, {}
+    valid = [r for r in history if r["valid"]]
+    z = state.best_z if np.isfinite(float(state.best_cost)) else z0
+    summary = {
+        "method": "adam",
+        "steps": total,
+        "rollouts": total * cfg["training"]["batch"],
+        "initial_cost": valid[0]["cost"] if valid else None,
+        "final_cost": float(state.best_cost) if valid else None,
+        "rejected_steps": sum(not r["valid"] for r in history),
+    }
+    return z, history, summary
+
+
+def report(doc: dict[str, Any]) -> str:
+    """A short markdown table: held-out metrics of the starting and the tuned gains."""
+    h = doc["heldout"]
+
+    def fmt(v):
+        return "n/a" if v is None else ", ".join(f"{x:.4g}" for x in v)
+
+    rows = [
+        "| gains | mean RMS error [phi, l] | RMS control [u1, u2] | variation [1/s] | diverged |",
+        "|---|---|---|---|---|",
+    ]
+    for label, key in (
+        ("start", "start"),
+        ("tuned", "tuned"),
+        ("tuned, dt/4", "tuned_quarter_step"),
+    ):
+        m = h[key]
+        rows.append(
+            f"| {label} | {fmt(m['rms_error'])} | {fmt(m['rms_control'])} "
+            f"| {fmt(m['control_variation_per_s'])} | {m['diverged']}/{m['n']} |"
+        )
+    change = h["rms_error_change_at_quarter_step"]
+    rows.append("")
+    rows.append(
+        "held-out RMS error change at a quarter of the step: "
+        + ("n/a" if change is None else f"{100 * change:.3g}%")
+    )
+    return "\n".join(rows)
