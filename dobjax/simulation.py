@@ -55,25 +55,29 @@ def closed_loop(controller: Controller, gains: Any, scenario: Scenario):
     """The closed-loop vector field ``f(t, (x, c)) -> ((x', c'), Sample)``.
 
     The sample records the control, its time derivative along the closed-loop flow (one
-    forward-mode product; dead code where unused), the estimates and the reference.
+    forward-mode product), the estimates and the reference. ``f.dynamics(t, y) -> (x', c')`` is
+    the same field without the sample, for the integrator's later stages.
     """
 
     def law(t, x, c):
         r = reference_at(scenario.reference, t)
         return controller.step(gains, c, t, x, r), r
 
-    def f(t, y):
+    def dynamics_and_law(t, y):
         x, c = y
         out, r = law(t, x, c)
         d = disturbance_at(scenario.disturbance, t)
         x_dot = arm_dynamics(scenario.params, x, out.u, d)
-        _, u_dot = jax.jvp(
-            lambda t_, x_, c_: law(t_, x_, c_)[0].u,
-            (t, x, c),
-            (jnp.ones_like(t), x_dot, out.state_dot),
-        )
-        return (x_dot, out.state_dot), _Sample(out.u, u_dot, out.estimate, r)
+        return (x_dot, out.state_dot), out, r
 
+    def f(t, y):
+        y_dot, out, r = dynamics_and_law(t, y)
+        _, u_dot = jax.jvp(
+            lambda t_, x_, c_: law(t_, x_, c_)[0].u, (t, *y), (jnp.ones_like(t), *y_dot)
+        )
+        return y_dot, _Sample(out.u, u_dot, out.estimate, r)
+
+    f.dynamics = lambda t, y: dynamics_and_law(t, y)[0]
     return f
 
 
@@ -126,7 +130,7 @@ def _scan(
     def body(carry, k):
         y, diverged, diverged_at, acc = carry
         t = k * jnp.asarray(dt, dtype)
-        y_new, sample = step_fn(f, t, y, dt)
+        y_new, sample = step_fn(f, t, y, dt, f.dynamics)
         acc, out = emit(acc, k, t, y[0], sample)
         bad = is_bad(y_new)
         diverged_at = jnp.where(bad & ~diverged, t + dt, diverged_at)

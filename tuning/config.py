@@ -54,7 +54,7 @@ DEFAULTS: dict[str, Any] = {
         "checkpoint_every": 10,
     },
     "cmaes": {"popsize": 8, "sigma0": 0.3},
-    "constraints": {"max_pole_dt": 0.2, "min_margin": 0.05},
+    "constraints": {"max_pole_dt": 0.2, "min_margin": 0.05, "barrier": 0.01},
     "distribution": {
         "params": {
             "M": [1.3, 1.7],
@@ -187,6 +187,7 @@ def validate(cfg: dict) -> dict:
     k = cfg["constraints"]
     _number(k["max_pole_dt"], "constraints.max_pole_dt", positive=True)
     _number(k["min_margin"], "constraints.min_margin", nonneg=True)
+    _number(k["barrier"], "constraints.barrier", nonneg=True)
     distribution(cfg)  # validates the ranges
     return cfg
 

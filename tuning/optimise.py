@@ -10,6 +10,11 @@ gradient on the training batch, then
   new variables satisfy the constraints of :mod:`tuning.parameterisation` (correction gain
   margin, pole speed against the step); if no fraction does, it stays where it is.
 
+The gradient is that of ``cost * (1 + barrier * B(z))`` with ``B`` the log-barrier of the
+constraints (:func:`tuning.parameterisation.barrier`) and the factor ``cost`` held constant:
+near a constraint the update slides along it instead of stalling against it. Costs reported
+and compared are the plain tracking cost.
+
 The result is the best valid point seen (lowest training cost). The state is a pytree of arrays,
 so a checkpoint is the state itself and resuming is bit-for-bit the uninterrupted run.
 """
@@ -89,15 +94,22 @@ def make_step(objective: Objective, optimizer, scenarios, *, dt: float, constrai
     """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch."""
     param = objective.param
 
+    limits = dict(
+        dt=dt, max_pole_dt=constraints["max_pole_dt"], min_margin=constraints["min_margin"]
+    )
+    mu = constraints["barrier"]
+
     def slack(z):
-        return pz.slack(
-            param, z, dt=dt, max_pole_dt=constraints["max_pole_dt"],
-            min_margin=constraints["min_margin"],
-        )  # fmt: skip
+        return pz.slack(param, z, **limits)
+
+    def loss(z, scenarios):
+        cost, info = objective.batch_loss(z, scenarios)
+        total = cost + mu * jax.lax.stop_gradient(cost) * pz.barrier(param, z, **limits)
+        return total, (cost, info)
 
     @jax.jit
     def step(state: TuneState):
-        (cost, info), g = jax.value_and_grad(objective.batch_loss, has_aux=True)(state.z, scenarios)
+        (_, (cost, info)), g = jax.value_and_grad(loss, has_aux=True)(state.z, scenarios)
         valid = jnp.isfinite(cost) & _finite_tree(g) & (info.diverged <= state.good_diverged)
         grad_norm = optax.global_norm(g)
         g = _select(valid, g, jax.tree.map(jnp.zeros_like, g))

@@ -58,8 +58,10 @@ def _spd_to_chol(S) -> Array:
 def _quadratic_fastest(c0: Array, c1: Array) -> Array:
     """Largest |root| of ``s^2 + c1 s + c0`` with ``c0, c1 > 0``."""
     disc = c1 * c1 - 4.0 * c0
-    real = 0.5 * (c1 + jnp.sqrt(jnp.maximum(disc, 0.0)))
-    return jnp.where(disc >= 0.0, real, jnp.sqrt(c0))
+    real = disc > 0.0
+    # Double where: neither branch may see a sqrt at 0, or its gradient is NaN.
+    real_root = 0.5 * (c1 + jnp.sqrt(jnp.where(real, disc, 1.0)))
+    return jnp.where(real, real_root, jnp.sqrt(c0))
 
 
 def _tracking_fastest(k: Array) -> Array:
@@ -227,6 +229,21 @@ def slack(param: Parameterisation, z, *, dt: float, max_pole_dt: float, min_marg
     margin = param.margin(z) - min_margin
     s = jnp.minimum(pole / max_pole_dt, margin)
     return jnp.where(jnp.isfinite(s) | (s == jnp.inf), s, -jnp.inf)
+
+
+def barrier(param: Parameterisation, z, *, dt: float, max_pole_dt: float, min_margin: float):
+    """``-log`` of each constraint's slack (pole speed, and the K_o margin where there is one).
+
+    The tuner adds it, weighted, to the cost so that its gradient slides along a constraint
+    instead of pushing into it; infinite where a constraint is violated.
+    """
+    tiny = jnp.finfo(jnp.result_type(float)).tiny
+    pole = 1.0 - param.fastest_pole(z) * dt / max_pole_dt
+    b = -jnp.log(jnp.maximum(pole, tiny))
+    margin = param.margin(z) - min_margin
+    finite = jnp.isfinite(margin)
+    safe = jnp.where(finite, margin, 1.0)
+    return b + jnp.where(finite, -jnp.log(jnp.maximum(safe, tiny)), 0.0)
 
 
 def paper_gains(name: str):
