@@ -23,18 +23,26 @@ METHODS = ("adam", "cmaes")
 SCHEDULES = ("constant", "cosine")
 
 
+#: Default integration step per controller [s]. The adaptive loop is stiff (closed-loop Jacobian
+#: eigenvalues near 1e3 1/s at the paper's gains): at 2.5e-4 its held-out metrics move by well
+#: under 1% at a quarter of the step, which every tuned gain set is checked for.
+DEFAULT_DT = {"dob": 1e-3, "sliding_mode": 1e-3, "computed_torque": 1e-3, "adaptive": 2.5e-4}
+
+
 class ConfigError(ValueError):
     """An invalid configuration; the message names the key."""
 
 
-#: Reference amplitudes of Section 5 (pi/2 rad, 0.2 m): the error weights 1/amplitude^2 make an
-#: error of one reference amplitude cost 1 on either axis.
-_ERROR_WEIGHTS = [1.0 / (math.pi / 2) ** 2, 1.0 / 0.2**2]
+#: Per-axis error weights [phi, l]: the arm is about 1 m long, so an angle error of 1 rad moves
+#: the tip about 1 m, as does a length error of 1 m. Weights (1 m^2/rad^2, 1) make the tracking
+#: cost the mean squared tip displacement (for small errors) in m^2.
+_ERROR_WEIGHTS = [1.0, 1.0]
 
 DEFAULTS: dict[str, Any] = {
     "controller": "dob",
     "seed": 0,
-    "simulation": {"horizon": 5.0, "dt": 1e-3, "checkpoint": True},
+    # dt None: 1e-3, or 2.5e-4 for the stiff adaptive loop (see dobjax.paper.DT_ADAPTIVE).
+    "simulation": {"horizon": 5.0, "dt": None, "checkpoint": True},
     "objective": {
         "error_weights": _ERROR_WEIGHTS,
         "control_weight": 0.0,
@@ -149,6 +157,8 @@ def validate(cfg: dict) -> dict:
     _number(cfg["seed"], "seed", nonneg=True, integer=True)
     s = cfg["simulation"]
     _number(s["horizon"], "simulation.horizon", positive=True)
+    if s["dt"] is None:
+        s["dt"] = DEFAULT_DT[cfg["controller"]]
     _number(s["dt"], "simulation.dt", positive=True)
     if not isinstance(s["checkpoint"], bool):
         raise ConfigError("config key 'simulation.checkpoint' must be true or false")

@@ -5,12 +5,12 @@ Per scenario, over the horizon T (from :func:`dobjax.simulation.rollout_summary`
     J = (1/T) [ w_phi int e_phi^2 + w_l int e_l^2
                 + control_weight int |u|^2 + smoothness_weight int |u'|^2 ] dt
 
-with per-axis weights ``w`` that make rad and m comparable (by default 1/amplitude^2 of the
-paper's references). Across the batch: the mean, the CVaR at level alpha (the mean of the
+with per-axis weights ``w`` that make rad and m comparable (by default 1 m^2/rad^2 and 1: the arm
+is about 1 m long, so the cost is the mean squared tip displacement for small errors). Across the batch: the mean, the CVaR at level alpha (the mean of the
 worst ``1 - alpha`` fraction) or the worst case. A diverged scenario is never averaged in
-silently: its cost is replaced by the constant ``divergence_penalty`` (no gradient flows from it),
-the loss reports how many diverged, and the tuner rejects any step that makes more of them
-diverge.
+silently: it costs the constant ``divergence_penalty`` on top of its cost as simulated (state
+frozen from the divergence on, so the gradient still says how to delay it), the loss reports
+how many diverged, and the tuner rejects any step that makes more of them diverge.
 """
 
 from __future__ import annotations
@@ -100,8 +100,9 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
             lambda si: scenario_cost(si, obj["error_weights"], obj["control_weight"],
                                      obj["smoothness_weight"])
         )(s)  # fmt: skip
-        penalty = jnp.asarray(obj["divergence_penalty"], J.dtype)
-        J = jnp.where(s.diverged, penalty, J)
+        # A diverged scenario costs the penalty on top of its cost as simulated (state frozen at
+        # its last valid value), so that a batch that diverges still has a useful gradient.
+        J = J + jnp.where(s.diverged, jnp.asarray(obj["divergence_penalty"], J.dtype), 0.0)
         cost = aggregate(J, obj["aggregate"], obj["cvar_alpha"])
         ok = (~s.diverged).astype(J.dtype)[:, None]
         rms = jnp.sum(ok * jnp.sqrt(s.sq_error / s.horizon[:, None]), axis=0) / jnp.maximum(

@@ -219,6 +219,8 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     total = opt_cfg["steps"]
     every = opt_cfg["checkpoint_every"]
     done = int(state.step)
+    t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
+    batch = cfg["training"]["batch"]
     while done < total:
         state, info = step(state)
         done = int(state.step)
@@ -227,6 +229,7 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
             "valid": bool(info.valid), "diverged": int(info.diverged),
             "backtracks": int(info.backtracks), "slack": float(info.slack),
             "rms_error": np.asarray(info.rms_error).tolist(),
+            "rollouts": done * batch, "wall_s": time.perf_counter() - t0,
         }  # fmt: skip
         history.append(row)
         if progress is not None:

@@ -1,0 +1,262 @@
+"""Tests of tuning.config: defaults, merging, and one-line errors that name the offending key."""
+
+import copy
+import json
+import math
+
+import pytest
+
+from dobjax.sampling import Range
+from tuning import config
+from tuning.config import ConfigError
+
+
+def error_of(overrides=None, path=None) -> str:
+    with pytest.raises(ConfigError) as e:
+        config.load(path, overrides)
+    msg = str(e.value)
+    assert "\n" not in msg and msg.strip() == msg and msg, repr(msg)
+    return msg
+
+
+def write(tmp_path, text, name="cfg.json"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# ----------------------------------------------------------------------------- valid configs
+
+
+def _without_dt(cfg):
+    """The config less ``simulation.dt`` (which the defaults may leave to the controller)."""
+    cfg = copy.deepcopy(cfg)
+    del cfg["simulation"]["dt"]
+    return cfg
+
+
+def test_defaults_validate():
+    cfg = config.load()
+    assert cfg is not config.DEFAULTS
+    assert _without_dt(cfg) == _without_dt(config.DEFAULTS)
+    assert cfg["simulation"]["dt"] == 1e-3  # the DOB's step
+    assert _without_dt(config.validate(copy.deepcopy(config.DEFAULTS))) == _without_dt(cfg)
+    d = config.distribution(cfg)
+    assert d.params.M == Range(1.3, 1.7, False)
+    assert d.params.alpha_m == Range(0.25, 0.5, True)
+    assert d.params.g == Range(9.81, 9.81, False)
+    assert d.phase == Range(0.0, 2.0 * math.pi, False)
+    assert d.initial_offset == (Range(0.0, 0.0, False),) * 4
+
+
+def test_load_does_not_modify_the_defaults(tmp_path):
+    before = copy.deepcopy(config.DEFAULTS)
+    config.load(overrides={"simulation": {"horizon": 0.3}, "distribution": {"params": {"M": 2.0}}})
+    config.load(write(tmp_path, json.dumps({"optimizer": {"steps": 3}})))
+    assert config.DEFAULTS == before
+
+
+def test_file_then_overrides_are_merged(tmp_path):
+    p = write(tmp_path, json.dumps({"simulation": {"horizon": 0.5}, "training": {"batch": 3}}))
+    cfg = config.load(p, {"training": {"batch": 2}, "seed": 4})
+    assert cfg["simulation"] == {"horizon": 0.5, "dt": 1e-3, "checkpoint": True}
+    assert config.load(overrides={"simulation": {"dt": 5e-4}})["simulation"]["dt"] == 5e-4
+    assert cfg["training"] == {"batch": 2, "heldout_batch": 64}
+    assert cfg["seed"] == 4
+
+
+def test_range_forms():
+    cfg = config.load(
+        overrides={
+            "distribution": {
+                "params": {"M": 1.4, "alpha_m": [0.3, 0.4], "k_m": {"low": 0.2, "high": 0.6}},
+                "bias": {"low": 0.5, "high": 2.0, "log": True},
+                "initial_offset": {"phi": [-0.1, 0.1]},
+            }
+        }
+    )
+    d = config.distribution(cfg)
+    assert d.params.M == Range(1.4, 1.4, False)
+    assert d.params.alpha_m == Range(0.3, 0.4, False)
+    assert d.params.k_m == Range(0.2, 0.6, False)
+    assert d.bias == Range(0.5, 2.0, True)
+    assert d.initial_offset[0] == Range(-0.1, 0.1, False)
+    assert d.initial_offset[1] == Range(0.0, 0.0, False)
+
+
+def test_horizon_that_is_a_whole_number_of_steps_in_floating_point_is_accepted():
+    config.load(overrides={"simulation": {"horizon": 0.3, "dt": 0.1}})  # 2.9999999999999996
+    config.load(overrides={"simulation": {"horizon": 0.3, "dt": 1e-3}})
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key"),
+    [
+        ({"foo": 1}, "'foo'"),
+        ({"optimizer": {"lr": 0.1}}, "'optimizer.lr'"),
+        ({"distribution": {"params": {"mass": [1, 2]}}}, "'distribution.params.mass'"),
+        ({"distribution": {"initial_offset": {"x": 0.0}}}, "'distribution.initial_offset.x'"),
+        (
+            {"distribution": {"params": {"M": {"low": 1, "high": 2, "lgo": True}}}},
+            "'distribution.params.M.lgo'",
+        ),
+    ],
+)
+def test_unknown_key_is_named(overrides, key):
+    msg = error_of(overrides)
+    assert "unknown" in msg and key in msg, msg
+
+
+def test_unknown_key_in_a_file_is_named(tmp_path):
+    msg = error_of(path=write(tmp_path, '{"optimizer": {"lr": 0.1}}'))
+    assert "unknown" in msg and "'optimizer.lr'" in msg, msg
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key"),
+    [
+        ({"simulation": {"horizon": "0.3"}}, "simulation.horizon"),
+        ({"training": {"batch": True}}, "training.batch"),
+        ({"optimizer": {"learning_rate": False}}, "optimizer.learning_rate"),
+        ({"objective": {"control_weight": None}}, "objective.control_weight"),
+        ({"objective": {"error_weights": [1.0, "a"]}}, "objective.error_weights[1]"),
+        ({"distribution": {"params": {"M": True}}}, "distribution.params.M"),
+        ({"distribution": {"params": {"M": ["1.3", 1.7]}}}, "distribution.params.M"),
+        ({"distribution": {"phase": {"low": 0, "high": 1, "log": "yes"}}}, "distribution.phase"),
+        ({"simulation": 5}, "simulation"),
+        ({"simulation": {"checkpoint": 1}}, "simulation.checkpoint"),
+        ({"training": {"batch": 2.5}}, "training.batch"),
+        ({"optimizer": {"method": "sgd"}}, "optimizer.method"),
+    ],
+)
+def test_wrong_type_is_named(overrides, key):
+    msg = error_of(overrides)
+    assert f"'{key}" in msg, msg  # the key, or a key below it ('distribution.phase.log')
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ('{"objective": {"divergence_penalty": NaN}}', "objective.divergence_penalty"),
+        ('{"simulation": {"horizon": Infinity}}', "simulation.horizon"),
+        ('{"distribution": {"params": {"M": [NaN, 1.7]}}}', "distribution.params.M"),
+        ('{"distribution": {"bias": {"low": -Infinity, "high": 0}}}', "distribution.bias"),
+        ('{"objective": {"error_weights": [NaN, 1.0]}}', "objective.error_weights[0]"),
+        ('{"optimizer": {"learning_rate": 1e400}}', "optimizer.learning_rate"),
+    ],
+)
+def test_nan_and_infinity_are_rejected(tmp_path, text, key):
+    assert not math.isfinite(sum(_numbers(json.loads(text))))  # json.loads accepts them
+    msg = error_of(path=write(tmp_path, text))
+    assert f"'{key}'" in msg and "finite" in msg, msg
+
+
+def _numbers(tree):
+    if isinstance(tree, dict):
+        return [x for v in tree.values() for x in _numbers(v)]
+    if isinstance(tree, list):
+        return [x for v in tree for x in _numbers(v)]
+    return [tree]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "words"),
+    [
+        ({"distribution": {"params": {"M": [-1.0, 2.0]}}}, "distribution.params.M", "positive"),
+        ({"distribution": {"params": {"M": 0.0}}}, "distribution.params.M", "positive"),
+        ({"distribution": {"params": {"k_m": [-0.5, 0.5]}}}, "distribution.params.k_m", "positive"),
+        ({"distribution": {"params": {"alpha_s": -0.1}}}, "distribution.params.alpha_s", "negative"),
+        ({"distribution": {"amplitude_scale": [-1, 1]}}, "distribution.amplitude_scale", "negative"),
+        ({"distribution": {"frequency_scale": 0}}, "distribution.frequency_scale", "positive"),
+        ({"simulation": {"dt": -1e-3}}, "simulation.dt", "positive"),
+        ({"seed": -1}, "seed", "negative"),
+        ({"objective": {"cvar_alpha": 1.0}}, "objective.cvar_alpha", "[0, 1)"),
+        ({"cmaes": {"popsize": 1}}, "cmaes.popsize", "at least 2"),
+        ({"optimizer": {"checkpoint_every": 0}}, "optimizer.checkpoint_every", "positive"),
+    ],
+)
+def test_out_of_range_values_are_named(overrides, key, words):
+    msg = error_of(overrides)
+    assert f"'{key}'" in msg and words in msg, msg
+
+
+@pytest.mark.parametrize(
+    "value",
+    [[2.0, 1.0], {"low": 1.7, "high": 1.3}, {"low": 1.7, "high": 1.3, "log": True}],
+)
+def test_empty_range(value):
+    msg = error_of({"distribution": {"params": {"M": value}}})
+    assert "'distribution.params.M'" in msg and "empty range" in msg, msg
+
+
+@pytest.mark.parametrize(
+    ("where", "value"),
+    [
+        (("params", "alpha_s"), {"low": 0.0, "high": 1.0, "log": True}),
+        (("bias",), {"low": -1.0, "high": 1.0, "log": True}),
+        (("amplitude_scale",), {"low": 0.0, "high": 0.0, "log": True}),
+    ],
+)
+def test_log_range_needs_positive_low(where, value):
+    over = {"distribution": {}}
+    node = over["distribution"]
+    for k in where[:-1]:
+        node = node.setdefault(k, {})
+    node[where[-1]] = value
+    msg = error_of(over)
+    key = "distribution." + ".".join(where)
+    assert f"'{key}'" in msg and "log" in msg and "low > 0" in msg, msg
+
+
+@pytest.mark.parametrize("value", [[1.0], [1.0, 2.0, 3.0], {"high": 2.0}])
+def test_malformed_range(value):
+    msg = error_of({"distribution": {"params": {"M": value}}})
+    assert "'distribution.params.M'" in msg, msg
+
+
+@pytest.mark.parametrize(("horizon", "dt"), [(0.3, 0.07), (1.0, 0.3), (1e-4, 1e-3), (0.3005, 1e-3)])
+def test_horizon_not_a_multiple_of_dt(horizon, dt):
+    msg = error_of({"simulation": {"horizon": horizon, "dt": dt}})
+    assert "'simulation.horizon'" in msg and "whole number" in msg, msg
+
+
+def test_missing_file(tmp_path):
+    p = tmp_path / "nope.json"
+    msg = error_of(path=p)
+    assert str(p) in msg and "does not exist" in msg, msg
+
+
+@pytest.mark.parametrize("text", ["{", '{"seed": 1,}', "", "seed = 1"])
+def test_invalid_json(tmp_path, text):
+    p = write(tmp_path, text)
+    msg = error_of(path=p)
+    assert str(p) in msg and "not valid JSON" in msg and "line" in msg, msg
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", "3", '"dob"', "null", "NaN"])
+def test_non_object_json(tmp_path, text):
+    p = write(tmp_path, text)
+    msg = error_of(path=p)
+    assert str(p) in msg and "JSON object" in msg, msg
+
+
+def test_a_folder_instead_of_a_file(tmp_path):
+    msg = error_of(path=tmp_path)
+    assert str(tmp_path) in msg, msg
+
+
+def test_file_that_is_not_utf8(tmp_path):
+    """A binary or Latin-1 file is a ConfigError naming the file, like every other bad file.
+
+    Fails at the time of writing: tuning/config.py ``load`` catches FileNotFoundError and OSError
+    around ``p.read_text()`` but not UnicodeDecodeError, which escapes as a plain ValueError
+    without the file's name. Catch UnicodeDecodeError there (or read bytes and decode in the
+    JSON ``try``) and raise ``ConfigError(f"config file '{p}' is not UTF-8 text")``.
+    """
+    p = tmp_path / "latin1.json"
+    p.write_bytes('{"controller": "döb"}'.encode("latin-1"))
+    msg = error_of(path=p)
+    assert str(p) in msg, msg

@@ -1,0 +1,184 @@
+"""Tests of tuning.objective: the batch aggregates, the gradient with respect to the
+unconstrained variables (against float64 central differences) and diverged scenarios."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from dobjax.simulation import Summary
+from tuning import config
+from tuning import parameterisation as pz
+from tuning.objective import aggregate, make_objective, scenario_cost
+
+HORIZON = 0.3
+OVERRIDES = {"simulation": {"horizon": HORIZON, "dt": 1e-3}, "training": {"batch": 2}}
+
+
+def objective(**objective_overrides):
+    cfg = config.load(overrides={**OVERRIDES, "objective": objective_overrides})
+    return cfg, make_objective(cfg, config.distribution(cfg))
+
+
+def sample(obj, seed):
+    # sample_scenarios needs implicit rank promotion at the time of writing (tests/test_sampling)
+    with jax.numpy_rank_promotion("allow"):
+        return obj.sample(jax.random.PRNGKey(seed))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg, obj = objective()
+    z0 = obj.param.from_gains(pz.paper_gains("dob"))
+    scenarios = sample(obj, 0)
+    loss = jax.jit(obj.batch_loss)
+    value_and_grad = jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True))
+    return cfg, obj, z0, scenarios, loss, value_and_grad
+
+
+def diverging(scenarios, i=1):
+    """Scenario ``i`` thrown at l' = -500 m/s: l passes through zero within a few steps."""
+    off = jnp.asarray(scenarios.initial_offset).at[i].set(jnp.array([0.0, 0.0, 0.0, -500.0]))
+    return scenarios._replace(initial_offset=off)
+
+
+# ----------------------------------------------------------------------------- aggregates
+
+J4 = np.array([1.0, 4.0, 2.0, 8.0])
+
+
+def test_aggregate_mean_and_max():
+    assert float(aggregate(jnp.asarray(J4), "mean")) == pytest.approx(np.mean(J4), rel=1e-15)
+    assert float(aggregate(jnp.asarray(J4), "max")) == np.max(J4)
+
+
+@pytest.mark.parametrize(
+    ("alpha", "worst"),
+    [(0.5, 2), (0.0, 4), (0.9, 1), (0.75, 1), (0.7, 2), (0.25, 3), (0.1, 4)],
+)
+def test_aggregate_cvar_of_four(alpha, worst):
+    """CVaR_alpha = the mean of the worst ceil((1 - alpha) B) values (alpha = 0.5: top 2)."""
+    expected = np.mean(np.sort(J4)[::-1][:worst])
+    assert float(aggregate(jnp.asarray(J4), "cvar", alpha)) == pytest.approx(expected, rel=1e-15)
+    assert float(aggregate(jnp.asarray(J4), "cvar", 0.5)) == 6.0
+
+
+@pytest.mark.parametrize(("alpha", "n", "worst"), [(0.7, 10, 3), (0.9, 10, 1), (0.8, 10, 2), (0.4, 5, 3)])
+def test_aggregate_cvar_counts_the_worst_fraction_exactly(alpha, n, worst):
+    """The worst 30 % of 10 scenarios are 3 of them.
+
+    Fails at the time of writing for alpha = 0.7, B = 10: tuning/objective.py ``aggregate``
+    computes ``math.ceil((1.0 - alpha) * J.shape[0])`` and (1 - 0.7) * 10 is
+    3.0000000000000004 in floating point, so it averages the worst 4. Rounding before the
+    ceiling, e.g. ``math.ceil(round((1.0 - alpha) * B, 9))``, fixes it.
+    """
+    J = np.arange(1.0, n + 1.0)[::-1] ** 2
+    expected = np.mean(np.sort(J)[::-1][:worst])
+    got = float(aggregate(jnp.asarray(J), "cvar", alpha))
+    assert got == pytest.approx(expected, rel=1e-15), (
+        f"cvar {alpha} of {n}: {got}, expected the mean of the worst {worst} = {expected} "
+        f"(ceil((1 - alpha) * B) = {math.ceil((1.0 - alpha) * n)})"
+    )
+
+
+def test_aggregate_is_jittable_and_rejects_unknown():
+    f = jax.jit(lambda J: aggregate(J, "cvar", 0.5))
+    assert float(f(jnp.asarray(J4))) == 6.0
+    with pytest.raises(ValueError, match="unknown aggregate"):
+        aggregate(jnp.asarray(J4), "median")
+
+
+def test_scenario_cost_formula():
+    z2 = jnp.zeros(2)
+    s = Summary(
+        horizon=jnp.asarray(2.0), settle_span=jnp.asarray(1.0),
+        sq_error=jnp.array([3.0, 5.0]), sq_error_after=z2, error_after=z2, max_abs_error=z2,
+        sq_control=jnp.array([7.0, 11.0]), control_variation=z2,
+        sq_control_rate=jnp.array([13.0, 17.0]), diverged=jnp.asarray(False),
+        diverged_at=jnp.asarray(jnp.inf),
+    )  # fmt: skip
+    w = [0.5, 2.0]
+    assert float(scenario_cost(s, w, 0.0, 0.0)) == pytest.approx((1.5 + 10.0) / 2.0)
+    assert float(scenario_cost(s, w, 0.1, 0.0)) == pytest.approx((11.5 + 0.1 * 18.0) / 2.0)
+    assert float(scenario_cost(s, w, 0.1, 0.01)) == pytest.approx(
+        (11.5 + 0.1 * 18.0 + 0.01 * 30.0) / 2.0
+    )
+
+
+# ----------------------------------------------------------------------------- gradient
+
+
+def test_batch_loss_gradient_against_central_differences(setup):
+    _, _, z0, scenarios, loss, value_and_grad = setup
+    (cost, info), g = value_and_grad(z0, scenarios)
+    assert int(info.diverged) == 0
+    np.testing.assert_allclose(float(cost), float(loss(z0, scenarios)[0]), rtol=1e-13)
+    flat_z, unravel = ravel_pytree(z0)
+    flat_g, _ = ravel_pytree(g)
+    assert np.all(np.isfinite(np.asarray(flat_g)))
+    rng = np.random.default_rng(0)
+    h = 1e-5
+    for i in range(3):
+        d = rng.standard_normal(flat_z.shape)
+        d /= np.linalg.norm(d)
+        plus = float(loss(unravel(flat_z + h * d), scenarios)[0])
+        minus = float(loss(unravel(flat_z - h * d), scenarios)[0])
+        fd = (plus - minus) / (2 * h)
+        ad = float(np.dot(np.asarray(flat_g), d))
+        rel = abs(fd - ad) / max(abs(fd), 1e-300)
+        print(f"direction {i}: fd {fd:.10e} ad {ad:.10e} rel {rel:.2e}")
+        assert rel < 1e-5, (i, fd, ad, rel)
+
+
+def test_batch_loss_is_the_mean_of_the_scenario_costs(setup):
+    _, _, z0, scenarios, loss, _ = setup
+    cost, info = loss(z0, scenarios)
+    assert info.per_scenario.shape == (2,)
+    assert float(cost) == pytest.approx(float(np.mean(info.per_scenario)), rel=1e-14)
+    assert np.all(np.asarray(info.per_scenario) > 0)
+    assert info.rms_error.shape == (2,)
+
+
+# ----------------------------------------------------------------------------- divergence
+
+
+def test_diverged_scenario_gets_the_penalty_and_is_counted(setup):
+    """As documented in tuning/objective.py: a diverged scenario costs divergence_penalty on top
+    of its cost as simulated (frozen state), it is counted, and it is left out of rms_error."""
+    cfg, _, z0, scenarios, loss, value_and_grad = setup
+    penalty = cfg["objective"]["divergence_penalty"]
+    mixed = diverging(scenarios, 1)
+    cost, info = loss(z0, mixed)
+    assert int(info.diverged) == 1
+    ok_cost, ok_info = loss(z0, scenarios)
+    assert int(ok_info.diverged) == 0
+    J, J_ok = np.asarray(info.per_scenario), np.asarray(ok_info.per_scenario)
+    assert J[0] == pytest.approx(J_ok[0], rel=1e-14)  # the other scenario is untouched
+    assert J[1] >= penalty
+    # The simulated part of its cost, from an objective without penalty.
+    _, obj0 = objective(divergence_penalty=0.0)
+    cost0, info0 = jax.jit(obj0.batch_loss)(z0, mixed)
+    assert int(info0.diverged) == 1
+    assert J[1] == pytest.approx(float(info0.per_scenario[1]) + penalty, rel=1e-12)
+    assert float(cost) == pytest.approx(np.mean(J), rel=1e-14)
+    # rms_error is the mean over the scenarios that did not diverge: here scenario 0 alone.
+    both0 = jax.tree.map(lambda v: jnp.stack([v[0], v[0]]), scenarios)
+    _, info00 = loss(z0, both0)
+    np.testing.assert_allclose(info.rms_error, info00.rms_error, rtol=1e-13)
+    # The gradient of a batch with a diverged scenario is finite (the tuner can still step).
+    (_, _), g = value_and_grad(z0, mixed)
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(g))
+
+
+def test_all_diverged_batch(setup):
+    cfg, _, z0, scenarios, loss, _ = setup
+    both = diverging(diverging(scenarios, 0), 1)
+    cost, info = loss(z0, both)
+    assert int(info.diverged) == 2
+    assert np.all(np.asarray(info.per_scenario) >= cfg["objective"]["divergence_penalty"])
+    assert np.all(np.isfinite(np.asarray(info.rms_error)))
+    np.testing.assert_array_equal(info.rms_error, [0.0, 0.0])
+    assert np.isfinite(float(cost))
