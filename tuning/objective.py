@@ -6,7 +6,8 @@ Per scenario, over the horizon T (from :func:`dobjax.simulation.rollout_summary`
                 + control_weight int |u|^2 + smoothness_weight int |u'|^2 ] dt
 
 with per-axis weights ``w`` that make rad and m comparable (by default 1 m^2/rad^2 and 1: the arm
-is about 1 m long, so the cost is the mean squared tip displacement for small errors). Across the batch: the mean, the CVaR at level alpha (the mean of the
+is about 1 m long, so the cost is the mean squared tip displacement for small errors).
+Across the batch: the mean, the CVaR at level alpha (the mean of the
 worst ``1 - alpha`` fraction) or the worst case. A diverged scenario is never averaged in
 silently: it costs the constant ``divergence_penalty`` on top of its cost as simulated (state
 frozen from the divergence on, so the gradient still says how to delay it), the loss reports
