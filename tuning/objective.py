@@ -9,9 +9,9 @@ with per-axis weights ``w`` that make rad and m comparable (by default 1 m^2/rad
 is about 1 m long, so the cost is the mean squared tip displacement for small errors).
 Across the batch: the mean, the CVaR at level alpha (the mean of the
 worst ``1 - alpha`` fraction) or the worst case. A diverged scenario is never averaged in
-silently: it costs the constant ``divergence_penalty`` on top of its cost as simulated (state
-frozen from the divergence on, so the gradient still says how to delay it), the loss reports
-how many diverged, and the tuner rejects any step that makes more of them diverge.
+silently: its cost is replaced by the constant ``divergence_penalty`` (no gradient flows from
+it), the loss reports how many diverged, and the tuner rejects any step that makes more of them
+diverge.
 """
 
 from __future__ import annotations
@@ -101,9 +101,10 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
             lambda si: scenario_cost(si, obj["error_weights"], obj["control_weight"],
                                      obj["smoothness_weight"])
         )(s)  # fmt: skip
-        # A diverged scenario costs the penalty on top of its cost as simulated (state frozen at
-        # its last valid value), so that a batch that diverges still has a useful gradient.
-        J = J + jnp.where(s.diverged, jnp.asarray(obj["divergence_penalty"], J.dtype), 0.0)
+        # A diverged scenario costs the constant penalty and gives no gradient: its cost as
+        # simulated (state frozen at the divergence) can be astronomically large and would
+        # swamp the direction of every other scenario.
+        J = jnp.where(s.diverged, jnp.asarray(obj["divergence_penalty"], J.dtype), J)
         cost = aggregate(J, obj["aggregate"], obj["cvar_alpha"])
         ok = (~s.diverged).astype(J.dtype)[:, None]
         rms = jnp.sum(ok * jnp.sqrt(s.sq_error / s.horizon[:, None]), axis=0) / jnp.maximum(
