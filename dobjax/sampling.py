@@ -69,8 +69,8 @@ def sample_scenarios(dist: ScenarioDistribution, key: Array, n: int) -> Scenario
     shape = (n, *amp0.shape)
     disturbance = Disturbance(
         bias=_draw(keys[1], dist.bias, (n, 2), dtype),
-        amplitude=amp0 * _draw(keys[2], dist.amplitude_scale, shape, dtype),
-        frequency=freq0 * _draw(keys[3], dist.frequency_scale, shape, dtype),
+        amplitude=amp0[None] * _draw(keys[2], dist.amplitude_scale, shape, dtype),
+        frequency=freq0[None] * _draw(keys[3], dist.frequency_scale, shape, dtype),
         phase=_draw(keys[4], dist.phase, shape, dtype),
     )
     okeys = jax.random.split(keys[5], 4)

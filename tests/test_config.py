@@ -42,7 +42,7 @@ def test_defaults_validate():
     assert cfg["simulation"]["dt"] == 1e-3  # the DOB's step
     assert _without_dt(config.validate(copy.deepcopy(config.DEFAULTS))) == _without_dt(cfg)
     d = config.distribution(cfg)
-    assert d.params.M == Range(1.3, 1.7, False)
+    assert Range(1.3, 1.7, False) == d.params.M
     assert d.params.alpha_m == Range(0.25, 0.5, True)
     assert d.params.g == Range(9.81, 9.81, False)
     assert d.phase == Range(0.0, 2.0 * math.pi, False)
@@ -53,7 +53,7 @@ def test_load_does_not_modify_the_defaults(tmp_path):
     before = copy.deepcopy(config.DEFAULTS)
     config.load(overrides={"simulation": {"horizon": 0.3}, "distribution": {"params": {"M": 2.0}}})
     config.load(write(tmp_path, json.dumps({"optimizer": {"steps": 3}})))
-    assert config.DEFAULTS == before
+    assert before == config.DEFAULTS
 
 
 def test_file_then_overrides_are_merged(tmp_path):
@@ -76,7 +76,7 @@ def test_range_forms():
         }
     )
     d = config.distribution(cfg)
-    assert d.params.M == Range(1.4, 1.4, False)
+    assert Range(1.4, 1.4, False) == d.params.M
     assert d.params.alpha_m == Range(0.3, 0.4, False)
     assert d.params.k_m == Range(0.2, 0.6, False)
     assert d.bias == Range(0.5, 2.0, True)
@@ -168,8 +168,16 @@ def _numbers(tree):
         ({"distribution": {"params": {"M": [-1.0, 2.0]}}}, "distribution.params.M", "positive"),
         ({"distribution": {"params": {"M": 0.0}}}, "distribution.params.M", "positive"),
         ({"distribution": {"params": {"k_m": [-0.5, 0.5]}}}, "distribution.params.k_m", "positive"),
-        ({"distribution": {"params": {"alpha_s": -0.1}}}, "distribution.params.alpha_s", "negative"),
-        ({"distribution": {"amplitude_scale": [-1, 1]}}, "distribution.amplitude_scale", "negative"),
+        (
+            {"distribution": {"params": {"alpha_s": -0.1}}},
+            "distribution.params.alpha_s",
+            "negative",
+        ),
+        (
+            {"distribution": {"amplitude_scale": [-1, 1]}},
+            "distribution.amplitude_scale",
+            "negative",
+        ),
         ({"distribution": {"frequency_scale": 0}}, "distribution.frequency_scale", "positive"),
         ({"simulation": {"dt": -1e-3}}, "simulation.dt", "positive"),
         ({"seed": -1}, "seed", "negative"),

@@ -18,8 +18,8 @@ HORIZON = 0.3
 OVERRIDES = {"simulation": {"horizon": HORIZON, "dt": 1e-3}, "training": {"batch": 2}}
 
 
-def objective(**objective_overrides):
-    cfg = config.load(overrides={**OVERRIDES, "objective": objective_overrides})
+def objective():
+    cfg = config.load(overrides=OVERRIDES)
     return cfg, make_objective(cfg, config.distribution(cfg))
 
 
@@ -66,7 +66,9 @@ def test_aggregate_cvar_of_four(alpha, worst):
     assert float(aggregate(jnp.asarray(J4), "cvar", 0.5)) == 6.0
 
 
-@pytest.mark.parametrize(("alpha", "n", "worst"), [(0.7, 10, 3), (0.9, 10, 1), (0.8, 10, 2), (0.4, 5, 3)])
+@pytest.mark.parametrize(
+    ("alpha", "n", "worst"), [(0.7, 10, 3), (0.9, 10, 1), (0.8, 10, 2), (0.4, 5, 3)]
+)
 def test_aggregate_cvar_counts_the_worst_fraction_exactly(alpha, n, worst):
     """The worst 30 % of 10 scenarios are 3 of them.
 
@@ -146,31 +148,28 @@ def test_batch_loss_is_the_mean_of_the_scenario_costs(setup):
 
 
 def test_diverged_scenario_gets_the_penalty_and_is_counted(setup):
-    """As documented in tuning/objective.py: a diverged scenario costs divergence_penalty on top
-    of its cost as simulated (frozen state), it is counted, and it is left out of rms_error."""
+    """A diverged scenario's cost is replaced by divergence_penalty, with no gradient from it;
+    it is counted in LossInfo.diverged and left out of rms_error."""
     cfg, _, z0, scenarios, loss, value_and_grad = setup
     penalty = cfg["objective"]["divergence_penalty"]
     mixed = diverging(scenarios, 1)
-    cost, info = loss(z0, mixed)
+    (cost, info), g = value_and_grad(z0, mixed)
     assert int(info.diverged) == 1
-    ok_cost, ok_info = loss(z0, scenarios)
+    _, ok_info = loss(z0, scenarios)
     assert int(ok_info.diverged) == 0
     J, J_ok = np.asarray(info.per_scenario), np.asarray(ok_info.per_scenario)
+    assert J[1] == penalty
     assert J[0] == pytest.approx(J_ok[0], rel=1e-14)  # the other scenario is untouched
-    assert J[1] >= penalty
-    # The simulated part of its cost, from an objective without penalty.
-    _, obj0 = objective(divergence_penalty=0.0)
-    cost0, info0 = jax.jit(obj0.batch_loss)(z0, mixed)
-    assert int(info0.diverged) == 1
-    assert J[1] == pytest.approx(float(info0.per_scenario[1]) + penalty, rel=1e-12)
-    assert float(cost) == pytest.approx(np.mean(J), rel=1e-14)
-    # rms_error is the mean over the scenarios that did not diverge: here scenario 0 alone.
+    assert float(cost) == pytest.approx(0.5 * (J_ok[0] + penalty), rel=1e-14)
+    # Scenario 0 twice: the same cost for it, and twice the gradient of the mixed batch (the
+    # diverged scenario contributes nothing, not even NaN).
     both0 = jax.tree.map(lambda v: jnp.stack([v[0], v[0]]), scenarios)
-    _, info00 = loss(z0, both0)
-    np.testing.assert_allclose(info.rms_error, info00.rms_error, rtol=1e-13)
-    # The gradient of a batch with a diverged scenario is finite (the tuner can still step).
-    (_, _), g = value_and_grad(z0, mixed)
+    (_, info00), g00 = value_and_grad(z0, both0)
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(g))
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g00), strict=True):
+        np.testing.assert_allclose(2.0 * np.asarray(a), b, rtol=1e-12, atol=1e-15)
+    # rms_error is the mean over the scenarios that did not diverge: here scenario 0 alone.
+    np.testing.assert_allclose(info.rms_error, info00.rms_error, rtol=1e-13)
 
 
 def test_all_diverged_batch(setup):
@@ -178,7 +177,7 @@ def test_all_diverged_batch(setup):
     both = diverging(diverging(scenarios, 0), 1)
     cost, info = loss(z0, both)
     assert int(info.diverged) == 2
-    assert np.all(np.asarray(info.per_scenario) >= cfg["objective"]["divergence_penalty"])
+    np.testing.assert_array_equal(info.per_scenario, [cfg["objective"]["divergence_penalty"]] * 2)
     assert np.all(np.isfinite(np.asarray(info.rms_error)))
     np.testing.assert_array_equal(info.rms_error, [0.0, 0.0])
     assert np.isfinite(float(cost))

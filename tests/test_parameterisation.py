@@ -197,7 +197,10 @@ def test_slack_is_negative_for_a_fast_observer():
     [
         ("sliding_mode", lambda z: z._replace(log_kappa=z.log_kappa + np.log(2.0))),
         ("computed_torque", lambda z: z._replace(log_k=jnp.log(jnp.array([600.0, 9e4, 28, 400])))),
-        ("adaptive", lambda z: z._replace(log_observer=z.log_observer + np.log([[1e4, 100.0]] * 2))),
+        (
+            "adaptive",
+            lambda z: z._replace(log_observer=z.log_observer + np.log([[1e4, 100.0]] * 2)),
+        ),
     ],
 )
 def test_slack_is_negative_for_fast_poles_of_other_controllers(name, replace):
@@ -255,7 +258,11 @@ def test_fastest_pole_and_margin_agree_with_numpy(name):
             lam, kappa, b = (np.exp(np.asarray(v)) for v in z)
             # e' = -lam e + S and, in the boundary layer, S' = -kappa / (lam b) S.
             poles = [
-                np.abs(np.linalg.eigvals(np.array([[-lam[i], 1.0], [0.0, -kappa[i] / (lam[i] * b[i])]])))
+                np.abs(
+                    np.linalg.eigvals(
+                        np.array([[-lam[i], 1.0], [0.0, -kappa[i] / (lam[i] * b[i])]])
+                    )
+                )
                 for i in range(2)
             ]
             expected = float(np.max(poles))

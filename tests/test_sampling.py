@@ -125,7 +125,9 @@ def test_every_leaf_has_leading_axis_n(dist, n):
         assert leaf.shape == (n, *jnp.shape(ref)), (leaf.shape, jnp.shape(ref))
         assert leaf.dtype == jnp.float64
     # The reference is the centre's, repeated.
-    for leaf, ref in zip(jax.tree.leaves(s.reference), jax.tree.leaves(centre.reference), strict=True):
+    for leaf, ref in zip(
+        jax.tree.leaves(s.reference), jax.tree.leaves(centre.reference), strict=True
+    ):
         np.testing.assert_array_equal(leaf, np.broadcast_to(ref, leaf.shape))
 
 
@@ -169,7 +171,9 @@ def test_uniform_and_log_uniform_medians():
         assert np.median(v) == pytest.approx(geo, rel=rtol), f
         assert abs(np.median(v) - 0.5 * (r.low + r.high)) > 3 * rtol * geo, f
         # log(v) is uniform: its mean is the midpoint of the log range.
-        assert np.mean(np.log(v)) == pytest.approx(math.log(geo), abs=0.03 * math.log(r.high / r.low))
+        assert np.mean(np.log(v)) == pytest.approx(
+            math.log(geo), abs=0.03 * math.log(r.high / r.low)
+        )
     m = np.asarray(s.params.M)
     assert np.median(m) == pytest.approx(1.5, abs=0.03)
     assert np.mean(m) == pytest.approx(1.5, abs=0.02)
@@ -191,7 +195,9 @@ def test_fixed_ranges_give_the_fixed_value():
     c = d2.centre.disturbance
     np.testing.assert_array_equal(s2.disturbance.amplitude, np.broadcast_to(c.amplitude, (3, 2, 2)))
     np.testing.assert_allclose(
-        s2.disturbance.frequency, np.broadcast_to(2.0 * np.asarray(c.frequency), (3, 2, 2)), rtol=1e-15
+        s2.disturbance.frequency,
+        np.broadcast_to(2.0 * np.asarray(c.frequency), (3, 2, 2)),
+        rtol=1e-15,
     )
 
 

@@ -1,6 +1,8 @@
 """Tests of dobjax.simulation: the scan rollout, batching, an independent ODE solver, divergence,
 step convergence of the defaults and input validation."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,8 +13,9 @@ from scipy.integrate import solve_ivp
 
 from dobjax import compute_metrics, paper, rollout
 from dobjax.integrate import rk4
+from dobjax.metrics import from_summary, summarize
 from dobjax.scenario import initial_state, reference_at
-from dobjax.simulation import closed_loop, num_steps
+from dobjax.simulation import Summary, closed_loop, num_steps, rollout_summary
 
 
 def batch(scenarios):
@@ -268,3 +271,91 @@ def test_invalid_initial_state_has_diverged_at_zero(l_offset):
     assert float(traj.diverged_at) == 0.0
     x = np.asarray(traj.x)
     assert np.all(x == x[0])
+
+
+# ----------------------------------------------------------------------------- online summary
+
+
+def _summary_fn(name, horizon, dt, **kw):
+    """``jit(rollout_summary)`` of the setup ``name`` as a function of ``(gains, scenario)``."""
+    return _summary_jit(name, horizon, dt, tuple(sorted(kw.items())))
+
+
+@functools.cache
+def _summary_jit(name, horizon, dt, kw):
+    controller = SETUPS[name].controller
+    return jax.jit(
+        lambda g, sc: rollout_summary(controller, g, sc, horizon=horizon, dt=dt, **dict(kw))
+    )
+
+
+SETTLE = 0.5  # inside the 1 s horizon, so that the "after transients" integrals are exercised
+
+
+def _assert_summaries_close(online, offline, rtol=1e-12):
+    for field in Summary._fields:
+        a, b = np.asarray(getattr(online, field)), np.asarray(getattr(offline, field))
+        if field in ("diverged", "diverged_at"):
+            np.testing.assert_array_equal(a, b, err_msg=field)
+            continue
+        scale = max(float(np.max(np.abs(b))), 1e-300)
+        assert float(np.max(np.abs(a - b))) <= rtol * scale, (field, a, b)
+
+
+@pytest.mark.parametrize("name", ["dob", "sliding_mode"])
+def test_summary_metrics_equal_trajectory_metrics(name):
+    """from_summary(rollout_summary(...)) == compute_metrics(rollout(...)), to 1e-12 relative."""
+    sc = paper.scenario()
+    horizon, dt = 1.0, 1e-3
+    traj = run(name, sc, horizon, dt)
+    online = _summary_fn(name, horizon, dt, settle_time=SETTLE)(SETUPS[name].gains, sc)
+    assert not bool(traj.diverged) and not bool(online.diverged)
+    _assert_summaries_close(online, summarize(traj, settle_time=SETTLE))
+    m_online = from_summary(online)
+    m_traj = compute_metrics(traj, settle_time=SETTLE)
+    for field in m_traj._fields:
+        a, b = np.asarray(getattr(m_online, field)), np.asarray(getattr(m_traj, field))
+        if field == "diverged":
+            np.testing.assert_array_equal(a, b)
+            continue
+        assert np.all(np.isfinite(b)), field
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=field)
+    assert float(online.horizon) == pytest.approx(horizon, rel=1e-15)
+    assert float(online.settle_span) == pytest.approx(horizon - SETTLE, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("offset", "at_zero"),
+    [((0.0, 0.0, 0.0, -500.0), False), ((0.0, 0.0, -2.0, 0.0), True)],
+)
+def test_summary_and_trajectory_agree_on_divergence(offset, at_zero):
+    """The divergence flag and time are the same from both entry points, and so is everything
+    accumulated over the frozen state."""
+    sc = paper.scenario()._replace(initial_offset=jnp.asarray(offset))
+    horizon, dt = 1.0, 1e-3
+    traj = run("dob", sc, horizon, dt)
+    online = _summary_fn("dob", horizon, dt, settle_time=SETTLE)(SETUPS["dob"].gains, sc)
+    assert bool(traj.diverged) and bool(online.diverged)
+    assert float(online.diverged_at) == float(traj.diverged_at)
+    assert (float(online.diverged_at) == 0.0) == at_zero
+    _assert_summaries_close(online, summarize(traj, settle_time=SETTLE))
+    assert bool(from_summary(online).diverged) and bool(compute_metrics(traj).diverged)
+
+
+def test_summary_checkpoint_gives_the_same_value_and_gradient():
+    setup = SETUPS["dob"]
+    sc = paper.scenario()
+    k0 = jnp.asarray(setup.gains.k)
+
+    def cost(k, checkpoint):
+        s = rollout_summary(
+            setup.controller, setup.gains._replace(k=k), sc, horizon=0.3, dt=1e-3,
+            checkpoint=checkpoint,
+        )  # fmt: skip
+        return jnp.sum(from_summary(s).rms_error ** 2)
+
+    results = {c: jax.jit(jax.value_and_grad(lambda k, c=c: cost(k, c)))(k0) for c in (False, True)}
+    (v0, g0), (v1, g1) = results[False], results[True]
+    assert float(v1) == pytest.approx(float(v0), rel=1e-14)
+    assert np.all(np.asarray(g0) != 0)
+    np.testing.assert_allclose(g1, g0, rtol=1e-12, atol=0)

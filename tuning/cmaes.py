@@ -66,12 +66,13 @@ def run_cmaes(
     )
     history, rollouts, best = [], 0, (np.inf, np.asarray(x0))
     t0 = time.perf_counter()
-    while rollouts + batch <= budget:
+    while rollouts + popsize * batch <= budget:
         X = np.asarray(es.ask())
         cost, slack, diverged = (np.asarray(v) for v in evaluate(jnp.asarray(X)))
         feasible = slack > 0
-        n_eval = int(min(feasible.sum(), (budget - rollouts) // batch))
-        rollouts += n_eval * batch
+        # Every feasible candidate was rolled out: count them all (the loop condition keeps a
+        # generation from starting past the budget; the last one may overshoot by < popsize).
+        rollouts += int(feasible.sum()) * batch
         f = np.where(feasible & np.isfinite(cost), cost, 1e6 + np.maximum(-slack, 0.0))
         es.tell(list(X), list(f))
         i = int(np.argmin(f))

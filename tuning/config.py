@@ -244,6 +244,8 @@ def load(path: str | Path | None = None, overrides: dict | None = None) -> dict:
             text = p.read_text()
         except FileNotFoundError:
             raise ConfigError(f"config file '{p}' does not exist") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"config file '{p}' is not UTF-8 text") from None
         except OSError as e:
             raise ConfigError(f"cannot read config file '{p}': {e.strerror}") from None
         try:

@@ -71,6 +71,8 @@ def read(path, *, expect_controller: str | None = None):
         doc = json.loads(p.read_text())
     except FileNotFoundError:
         raise GainSetError(f"gain file '{p}' does not exist") from None
+    except UnicodeDecodeError:
+        raise GainSetError(f"gain file '{p}' is not UTF-8 text") from None
     except json.JSONDecodeError as e:
         raise GainSetError(
             f"gain file '{p}' is not valid JSON: {e.msg} at line {e.lineno}"

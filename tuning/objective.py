@@ -53,7 +53,8 @@ def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
     if how == "max":
         return jnp.max(J)
     if how == "cvar":
-        k = max(1, math.ceil((1.0 - alpha) * J.shape[0]))
+        # round first: (1 - 0.7) * 10 is 3.0000000000000004 in floating point
+        k = max(1, math.ceil(round((1.0 - alpha) * J.shape[0], 9)))
         return jnp.mean(jax.lax.top_k(J, k)[0])
     raise ValueError(f"unknown aggregate {how!r}")
 

@@ -86,7 +86,8 @@ def init_state(z0, optimizer: optax.GradientTransformation) -> TuneState:
     return TuneState(
         step=jnp.zeros((), jnp.int32), z=z0, opt_state=opt_state, good_z=z0,
         good_opt_state=opt_state, scale=jnp.ones((), dtype), best_z=z0,
-        best_cost=jnp.asarray(jnp.inf, dtype), good_diverged=jnp.asarray(jnp.iinfo(jnp.int32).max),
+        best_cost=jnp.asarray(jnp.inf, dtype),
+        good_diverged=jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32),
     )  # fmt: skip
 
 
@@ -111,7 +112,7 @@ def make_step(objective: Objective, optimizer, scenarios, *, dt: float, constrai
     def step(state: TuneState):
         (_, (cost, info)), g = jax.value_and_grad(loss, has_aux=True)(state.z, scenarios)
         valid = jnp.isfinite(cost) & _finite_tree(g) & (info.diverged <= state.good_diverged)
-        grad_norm = optax.global_norm(g)
+        grad_norm = optax.tree.norm(g)
         g = _select(valid, g, jax.tree.map(jnp.zeros_like, g))
         updates, new_opt = optimizer.update(g, state.opt_state, state.z)
         fractions = state.scale * 0.5 ** jnp.arange(BACKTRACK + 1, dtype=state.scale.dtype)

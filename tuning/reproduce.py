@@ -29,6 +29,9 @@ METRIC_FIELDS = (
 )
 
 
+_NOT_IN_TABLE = ("mean_error_after_1s", "max_abs_error")
+
+
 class Result(NamedTuple):
     name: str
     description: str
@@ -124,6 +127,8 @@ def assess_claims(results: dict[str, Result]) -> list[Claim]:
     )
     after = "rms_error_after_1s"
     claims = []
+    if any(x[after] is None and not x["diverged"] for x in (ct, ad, smc, dob, unc)):
+        return claims  # a horizon of 1 s or less has no "after 1 s" part to judge
 
     th = np.asarray(results["adaptive"].trajectory.estimate)[-1]
     true = np.array(
@@ -243,6 +248,10 @@ def claims_markdown(claims: list[Claim]) -> str:
     lines = ["# Section 5's claims, tested", ""]
     lines.append("Produced by `dobjax reproduce`; numbers from the paper's scenario and gains.")
     lines.append("")
+    if not claims:
+        lines.append("Not assessed: the claims are judged after the first second, and this")
+        lines.append("horizon is not longer than 1 s.")
+        lines.append("")
     for i, c in enumerate(claims, 1):
         lines += [
             f"## {i}. {c.claim}",
@@ -292,13 +301,12 @@ def metrics_table(results: dict[str, Result]) -> str:
             at = float(r.trajectory.diverged_at)
             rows.append(f"| {name} | diverged at t = {at:.3f} s |" + " |" * 8 + " yes |")
             continue
-        rows.append(
-            f"| {name} | {m['rms_error'][0]:.4g} | {m['rms_error'][1]:.4g} "
-            f"| {m['rms_error_after_1s'][0]:.4g} | {m['rms_error_after_1s'][1]:.4g} "
-            f"| {m['rms_control'][0]:.4g} | {m['rms_control'][1]:.4g} "
-            f"| {m['control_variation_per_s'][0]:.4g} | {m['control_variation_per_s'][1]:.4g} "
-            f"| {'yes' if m['diverged'] else 'no'} |"
-        )
+
+        def cell(key, i, m=m):
+            return "n/a" if m[key] is None else f"{m[key][i]:.4g}"
+
+        cells = [cell(k, i) for k in METRIC_FIELDS if k not in _NOT_IN_TABLE for i in (0, 1)]
+        rows.append(f"| {name} | " + " | ".join(cells) + " | no |")
     return "\n".join(rows)
 
 

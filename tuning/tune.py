@@ -9,6 +9,7 @@ quarter of the step. It returns the gain-set document; the caller writes it.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
@@ -62,8 +63,9 @@ def check_start(param, z, cfg) -> None:
         raise InfeasibleStart(f"starting gains are infeasible: {e}") from None
 
 
-def heldout_metrics(controller_name: str, gains, scenarios, *, horizon: float, dt: float):
-    """Per-axis mean RMS error, RMS control, control variation and divergence count."""
+@functools.lru_cache(maxsize=16)
+def _batch_metrics(controller_name: str, horizon: float, dt: float):
+    """One compiled evaluation per (controller, horizon, step), shared by all gain sets."""
     controller = controller_for(controller_name)
 
     @jax.jit
@@ -73,6 +75,12 @@ def heldout_metrics(controller_name: str, gains, scenarios, *, horizon: float, d
         )
         return jax.vmap(from_summary)(s)
 
+    return run
+
+
+def heldout_metrics(controller_name: str, gains, scenarios, *, horizon: float, dt: float):
+    """Per-axis mean RMS error, RMS control, control variation and divergence count."""
+    run = _batch_metrics(controller_name, horizon, dt)
     m = jax.tree.map(np.asarray, run(gains, scenarios))
     ok = ~m.diverged
     n_ok = int(ok.sum())

@@ -1,0 +1,453 @@
+"""``dobjax tune`` end to end: the gain-set file, reproduce/--init accepting it, bit-for-bit
+resume, and one-line errors with exit code 2.
+
+The runs are subprocesses ``python -m tuning.cli`` (the resume test drives ``tuning.tune.tune``
+from a small script). They share a persistent JAX compilation cache in a temporary folder (the
+tuning step compiles in tens of seconds, and the same programs compile again in every process),
+and independent runs go concurrently, in two waves: the tuning run with the error cases and the
+CMA-ES run, then what needs the tuned file. Error cases that fail before any scenario is
+sampled also run in-process through ``cli.main`` (same exit code and stderr, much cheaper).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from dobjax import paper
+from tuning import cli, config, gainset
+from tuning import parameterisation as pz
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = {
+    "simulation": {"horizon": 0.3},
+    "training": {"batch": 2, "heldout_batch": 3},
+    "optimizer": {"steps": 4, "checkpoint_every": 2},
+}
+try:
+    import cma  # noqa: F401
+
+    HAVE_CMA = True
+except ImportError:
+    HAVE_CMA = False
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tune")
+    cache = tmp_path_factory.mktemp("jax_cache")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    cfg = d / "config.json"
+    cfg.write_text(json.dumps(CONFIG))
+    return d, env, cfg
+
+
+def start(env, *args, python=None):
+    argv = [sys.executable, *(["-c", python] if python else ["-m", "tuning.cli"]), *args]
+    return subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env
+    )
+
+
+def finish(proc, timeout=600):
+    out, err = proc.communicate(timeout=timeout)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+
+def run_all(env, jobs):
+    """Runs ``{name: args}`` (or ``{name: ("python", code, *args)}``) concurrently."""
+    procs = {
+        k: start(env, *a[2:], python=a[1]) if a and a[0] == "python" else start(env, *a)
+        for k, a in jobs.items()
+    }
+    return {k: finish(p) for k, p in procs.items()}
+
+
+def assert_one_line_error(proc, *words):
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-3000:])
+    assert "Traceback" not in proc.stderr, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("dobjax "), lines[0]
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    return lines[0]
+
+
+def write_gain_file(path, controller, z):
+    """A minimal gain-set file (what ``--init`` reads: controller and variables)."""
+    gainset.write(path, {"controller": controller, "variables": gainset.variables_to_json(z)})
+    return path
+
+
+# ----------------------------------------------------------------------------- the runs
+
+RESUME = textwrap.dedent(
+    """
+    import json, sys
+    from pathlib import Path
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+    from tuning import config, optimise, tune
+
+    calls = []
+    make_step = optimise.make_step
+
+    def counting_make_step(*args, **kw):
+        step = make_step(*args, **kw)
+
+        def counted(state):
+            calls.append(int(state.step))
+            return step(state)
+
+        return counted
+
+    optimise.make_step = counting_make_step
+    cfg_path, out, report = sys.argv[1:]
+    cfg = config.load(cfg_path)
+    out = Path(out)
+    ckpt = tune.checkpoint_path(out)
+    interrupted = tune.tune(cfg, out=out, stop_after=2)
+    with np.load(ckpt) as data:
+        meta = json.loads(str(data["meta"]))
+    steps_before = list(calls)
+    calls.clear()
+    doc = tune.tune(cfg, out=out, resume=True)
+    Path(report).write_text(json.dumps({
+        "interrupted": interrupted, "checkpoint_history": meta["history"],
+        "steps_before": steps_before, "steps_after": calls, "doc_variables": doc["variables"],
+        "per_step": doc["history"]["per_step"],
+    }))
+    """
+)
+
+#: Bad configs: the file's text and words its error line must hold.
+BAD_CONFIGS = {
+    "unknown key": ('{"optimizer": {"lr": 0.1}}', ["optimizer.lr"]),
+    "wrong type": ('{"simulation": {"horizon": "0.3"}}', ["simulation.horizon", "number"]),
+    "NaN": ('{"objective": {"divergence_penalty": NaN}}', ["objective.divergence_penalty"]),
+    "negative mass": (
+        '{"distribution": {"params": {"M": [-1.0, 2.0]}}}',
+        ["distribution.params.M", "positive"],
+    ),
+    "empty range": (
+        '{"distribution": {"params": {"M": [2.0, 1.0]}}}',
+        ["distribution.params.M", "empty"],
+    ),
+}
+
+
+def _paper(name):
+    param = pz.for_controller(name)
+    z = param.from_gains(pz.paper_gains(name))
+    return param, jax.tree.map(np.asarray, z)
+
+
+@pytest.fixture(scope="module")
+def gain_files(work):
+    """Hand-made gain files: valid ones for two controllers, infeasible and malformed ones."""
+    d, _, _ = work
+    e = d / "files"
+    e.mkdir()
+    _, z_dob = _paper("dob")
+    _, z_smc = _paper("sliding_mode")
+    files = {
+        "dob": write_gain_file(e / "dob.gains.json", "dob", z_dob),
+        "smc": write_gain_file(e / "smc.gains.json", "sliding_mode", z_smc),
+    }
+    # Q = 100 I with poles (-6, -8): Eq. (5) has no real stable solution (q >= 28.6).
+    h = 0.5 * np.log(100.0)
+    q100 = z_dob._replace(chol_Q=np.array([[h, 0.0, h], [h, 0.0, h]]))
+    files["q100"] = write_gain_file(e / "q100.gains.json", "dob", q100)
+    files["missing"] = e / "nope.json"
+    files["broken"] = e / "broken.gains.json"
+    files["broken"].write_text('{"format": "dobjax-gainset/1", "controller": ')
+    files["other"] = e / "other.json"
+    files["other"].write_text(json.dumps({"controller": "dob"}))
+    doc = json.loads(files["dob"].read_text())
+    doc["variables"]["log_k"] = doc["variables"]["log_k"][:3]
+    files["shape"] = e / "shape.gains.json"
+    files["shape"].write_text(json.dumps(doc))
+    doc = json.loads(files["dob"].read_text())
+    doc["variables"]["log_k"][0] = float("nan")
+    files["nan"] = e / "nan.gains.json"
+    files["nan"].write_text(json.dumps(doc))  # json writes NaN
+    return files
+
+
+@pytest.fixture(scope="module")
+def wave1(work, gain_files):
+    """The tuning run, the subprocess error cases and the CMA-ES run (or its error), at once.
+
+    Returns ``{name: (CompletedProcess, output path)}``; "tune" writes ``tuned.json``.
+    """
+    d, env, cfg = work
+    e = d / "errors"
+    e.mkdir()
+    jobs, outs = {}, {}
+
+    def job(name, *args, out=None):
+        outs[name] = out if out is not None else e / f"{name.replace(' ', '_')}.json"
+        jobs[name] = (*args, "--out", str(outs[name]))
+
+    job("tune", "tune", "--config", str(cfg), out=d / "tuned.json")
+    for name, (text, _) in BAD_CONFIGS.items():
+        p = e / f"{name.replace(' ', '_')}.cfg.json"
+        p.write_text(text)
+        job(name, "tune", "--config", str(p))
+    job("Q = 100 I", "tune", "--config", str(cfg), "--init", str(gain_files["q100"]))
+    job("invalid JSON gain file", "tune", "--config", str(cfg), "--init", str(gain_files["broken"]))
+    if HAVE_CMA:
+        c = d / "cmaes.cfg.json"
+        c.write_text(json.dumps({**CONFIG, "optimizer": {"steps": 2}, "cmaes": {"popsize": 3}}))
+        job("cmaes", "tune", "--config", str(c), "--method", "cmaes", out=d / "cmaes.json")
+    else:
+        job("cmaes", "tune", "--config", str(cfg), "--method", "cmaes")
+    results = run_all(env, jobs)
+    return {k: (results[k], outs[k]) for k in jobs}
+
+
+@pytest.fixture(scope="module")
+def tuned(wave1):
+    proc, out = wave1["tune"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc, out
+
+
+@pytest.fixture(scope="module")
+def after_tune(work, tuned):
+    """reproduce --gains, tune --init and the interrupted + resumed run, concurrently."""
+    d, env, cfg = work
+    _, gains = tuned
+    return run_all(
+        env,
+        {
+            "reproduce": (
+                "reproduce", "--gains", str(gains), "--horizon", "0.5", "--no-step-check",
+                "--out", str(d / "rep"),
+            ),
+            "init": (
+                "tune", "--config", str(cfg), "--init", str(gains), "--steps", "0",
+                "--out", str(d / "from_init.json"),
+            ),
+            "resume": ("python", RESUME, str(cfg), str(d / "resumed.json"), str(d / "resume.json")),
+        },
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the gain-set file
+
+
+def test_tune_writes_a_gain_set(work, tuned):
+    d, _, cfg = work
+    proc, path = tuned
+    assert f"wrote {path}" in proc.stdout
+    doc = json.loads(path.read_text())
+    for key in ("controller", "gains", "derived", "variables", "config", "seed", "versions",
+                "history", "heldout"):  # fmt: skip
+        assert key in doc, key
+    assert doc["format"] == gainset.FORMAT
+    assert doc["controller"] == "dob"
+    assert doc["seed"] == 0
+    assert doc["config"] == config.load(cfg)
+    assert {"python", "jax", "numpy", "optax"} <= set(doc["versions"])
+    assert np.asarray(doc["derived"]["P"]).shape == (2, 2, 2)
+    assert np.asarray(doc["derived"]["K_o"]).shape == (2, 2)
+    assert set(doc["variables"]) == {"log_k", "log_observer", "chol_Q"}
+    k = np.exp(doc["variables"]["log_k"])
+    np.testing.assert_allclose([doc["gains"][f"k{i + 1}"] for i in range(4)], k, rtol=1e-12)
+    rows = doc["history"]["per_step"]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert all(np.isfinite(r["cost"]) for r in rows if r["valid"])
+    for which in ("start", "tuned"):
+        h = doc["heldout"][which]
+        assert h["n"] == 3
+        assert isinstance(h["diverged"], int) and 0 <= h["diverged"] <= 3
+        assert len(h["rms_error"]) == 2 and all(v > 0 for v in h["rms_error"])
+        assert len(h["rms_control"]) == 2 and all(v > 0 for v in h["rms_control"])
+    # The derived P and K_o are those of the stored variables.
+    controller, z, gains, _ = gainset.read(path, expect_controller="dob")
+    assert controller == "dob"
+    np.testing.assert_array_equal(z.log_k, doc["variables"]["log_k"])
+    np.testing.assert_allclose(gains.P, doc["derived"]["P"], rtol=1e-12)
+    np.testing.assert_allclose(gains.K_o, doc["derived"]["K_o"], rtol=1e-12)
+    # Whole files only: no checkpoint or temporary file left behind.
+    assert not (d / "tuned.json.ckpt.npz").exists()
+    assert not [p.name for p in d.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_reproduce_accepts_the_gain_set(work, after_tune):
+    """``dobjax reproduce --gains FILE --horizon 0.5`` runs the tuned gains beside the paper's.
+
+    Fails at the time of writing, after simulating every controller: with a horizon of at most
+    1 s the "after 1 s" metrics are None, and tuning/reproduce.py ``assess_claims`` (line ~135,
+    ``zip(ad[after], ct[after])``) iterates over None: TypeError, a traceback and exit code 1
+    (``cli.main`` catches only ValueError/OSError/DesignError/UsageError). ``metrics_table``
+    formats the same None values. Fix: report those claims as not assessable (and print n/a)
+    when the horizon does not reach past 1 s, or reject ``--horizon <= 1`` with a UsageError.
+    """
+    d, _, _ = work
+    proc = after_tune["reproduce"]
+    assert "simulating dob_tuned" in proc.stderr, proc.stderr[-3000:]  # the file was accepted
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    doc = json.loads((d / "rep" / "metrics.json").read_text())
+    assert "dob_tuned" in doc["controllers"]
+
+
+def test_init_accepts_the_gain_set(work, tuned, after_tune):
+    """``tune --init FILE`` starts from the file's variables (0 steps: the result is the start)."""
+    d, _, _ = work
+    proc = after_tune["init"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first = json.loads(tuned[1].read_text())
+    doc = json.loads((d / "from_init.json").read_text())
+    assert doc["variables"] == first["variables"]
+    # Same gains on the same held-out batch (same seed) as the first run's tuned ones.
+    for key in ("rms_error", "rms_control"):
+        np.testing.assert_allclose(
+            doc["heldout"]["start"][key], first["heldout"]["tuned"][key], rtol=1e-12
+        )
+
+
+def test_resume_is_bit_for_bit_the_uninterrupted_run(tuned, after_tune, work):
+    d, _, _ = work
+    proc = after_tune["resume"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads((d / "resume.json").read_text())
+    assert r["interrupted"] == {}
+    assert r["steps_before"] == [0, 1]  # stopped after two steps ...
+    assert len(r["checkpoint_history"]) == 2  # ... with a checkpoint at step 2
+    assert r["steps_after"] == [2, 3]  # the resumed run took only the last two steps
+    first = json.loads(tuned[1].read_text())
+    assert r["doc_variables"] == first["variables"]  # exactly: JSON floats round-trip
+
+    def semantic(row):
+        return {k: v for k, v in row.items() if k != "wall_s"}
+
+    assert [semantic(x) for x in r["per_step"]] == [
+        semantic(x) for x in first["history"]["per_step"]
+    ]
+    # The first two rows are those stored in the checkpoint (they were not recomputed).
+    assert r["per_step"][:2] == r["checkpoint_history"]
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize("name", list(BAD_CONFIGS))
+def test_bad_config_is_one_line_exit_2(wave1, name):
+    proc, out = wave1[name]
+    assert_one_line_error(proc, "config", *BAD_CONFIGS[name][1])
+    assert not out.exists()
+    assert not out.parent.joinpath(out.name + ".ckpt.npz").exists()
+
+
+def test_infeasible_gain_file_is_one_line_exit_2(wave1):
+    proc, out = wave1["Q = 100 I"]
+    assert_one_line_error(proc, "Eq. (5)")
+    assert not out.exists()
+
+
+def test_malformed_gain_file_is_one_line_exit_2(wave1):
+    proc, out = wave1["invalid JSON gain file"]
+    assert_one_line_error(proc, "broken.gains.json", "not valid JSON")
+    assert not out.exists()
+
+
+def cli_error(capsys, tmp_path, *args, out=True):
+    """``cli.main`` in-process for errors raised before any scenario is sampled."""
+    target = tmp_path / "out.json"
+    argv = [*args, "--out", str(target)] if out else list(args)
+    capsys.readouterr()
+    code = cli.main(argv)
+    captured = capsys.readouterr()
+    proc = subprocess.CompletedProcess(argv, code, captured.out, captured.err)
+    assert not target.exists()
+    return proc
+
+
+@pytest.mark.parametrize(
+    ("case", "words"),
+    [
+        ({"constraints": {"max_pole_dt": 1e-4}}, ["pole", "constraints.max_pole_dt"]),
+        ({"constraints": {"min_margin": 100.0}}, ["K_o", "constraints.min_margin"]),
+    ],
+)
+def test_infeasible_start_is_one_line_exit_2(capsys, tmp_path, case, words):
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps({**CONFIG, **case}))
+    assert_one_line_error(cli_error(capsys, tmp_path, "tune", "--config", str(cfg)), *words)
+
+
+@pytest.mark.parametrize(
+    ("args", "file", "words"),
+    [
+        ((), "q100", ["Eq. (5)"]),
+        ((), "smc", ["smc.gains.json", "'sliding_mode'", "'dob'"]),
+        (("--controller", "sliding_mode"), "dob", ["dob.gains.json", "'dob'", "'sliding_mode'"]),
+        ((), "missing", ["nope.json", "does not exist"]),
+        ((), "broken", ["broken.gains.json", "not valid JSON"]),
+        ((), "other", ["other.json", "not a dobjax gain set"]),
+        ((), "shape", ["shape.gains.json", "log_k", "shape"]),
+        ((), "nan", ["nan.gains.json", "log_k", "not finite"]),
+    ],
+)
+def test_bad_gain_file_is_one_line_exit_2(capsys, tmp_path, work, gain_files, args, file, words):
+    _, _, cfg = work
+    proc = cli_error(
+        capsys, tmp_path, "tune", "--config", str(cfg), *args, "--init", str(gain_files[file])
+    )
+    assert_one_line_error(proc, *words)
+
+
+def test_reproduce_with_a_missing_gain_file(capsys, tmp_path, gain_files):
+    proc = cli_error(
+        capsys, tmp_path, "reproduce", "--gains", str(gain_files["missing"]), "--horizon", "0.5",
+        "--no-step-check", "--out", str(tmp_path / "rep"), out=False,
+    )  # fmt: skip
+    assert_one_line_error(proc, "nope.json", "does not exist")
+
+
+@pytest.mark.skipif(HAVE_CMA, reason="the cma package is installed (the cmaes run is tested)")
+def test_cmaes_without_cma_names_the_package(wave1):
+    proc, out = wave1["cmaes"]
+    assert_one_line_error(proc, "'cma'")
+    assert not out.exists()
+
+
+@pytest.mark.skipif(not HAVE_CMA, reason="the cma package is not installed")
+def test_tiny_cmaes_run(wave1):
+    proc, out = wave1["cmaes"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    assert doc["config"]["optimizer"]["method"] == "cmaes"
+    assert doc["history"]["method"] == "cmaes"
+    assert doc["history"]["generations"] >= 1
+    assert 0 < doc["history"]["rollouts"] <= 2 * 2  # steps x batch
+    _, _, gains, _ = gainset.read(out, expect_controller="dob")
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(gains))
+    assert doc["heldout"]["tuned"]["n"] == 3
+
+
+def test_hand_made_gain_files_are_readable(gain_files):
+    """The valid files the error cases start from are themselves usable."""
+    for key, name in (("dob", "dob"), ("smc", "sliding_mode")):
+        controller, z, _, _ = gainset.read(gain_files[key], expect_controller=name)
+        assert controller == name
+        _, z0 = _paper(name)
+        for a, b in zip(jax.tree.leaves(z), jax.tree.leaves(z0), strict=True):
+            np.testing.assert_array_equal(a, b)
+    g = gainset.read(gain_files["dob"])[2]
+    np.testing.assert_allclose(g.K_o, paper.dob_gains().K_o, rtol=1e-12)
