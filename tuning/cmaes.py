@@ -40,43 +40,50 @@ def run_cmaes(
     x0, unravel = ravel_pytree(z0)
     batch = jax.tree.leaves(scenarios)[0].shape[0]
 
+    def slack_of(x):
+        return pz.slack(
+            objective.param, unravel(x), dt=dt, max_pole_dt=constraints["max_pole_dt"],
+            min_margin=constraints["min_margin"],
+        )  # fmt: skip
+
+    slacks = jax.jit(jax.vmap(slack_of))
+
     @jax.jit
-    def evaluate(X):
-        def one(x):
-            z = unravel(x)
-            s = pz.slack(
-                objective.param, z, dt=dt, max_pole_dt=constraints["max_pole_dt"],
-                min_margin=constraints["min_margin"],
-            )  # fmt: skip
+    def evaluate(X, run):
+        """Rolls out the candidates where ``run`` holds (one after the other); NaN elsewhere."""
+
+        def one(args):
+            x, r = args
 
             def rollout():
-                cost, info = objective.batch_loss(z, scenarios)
+                cost, info = objective.batch_loss(unravel(x), scenarios)
                 return cost, info.diverged.astype(jnp.int32)
 
             def skip():
                 return jnp.asarray(jnp.nan, x.dtype), jnp.zeros((), jnp.int32)
 
-            cost, diverged = jax.lax.cond(s > 0, rollout, skip)
-            return cost, s, diverged
+            return jax.lax.cond(r, rollout, skip)
 
-        return jax.lax.map(one, X)
+        return jax.lax.map(one, (X, run))
 
     es = cma.CMAEvolutionStrategy(
         np.asarray(x0), sigma0, {"popsize": popsize, "seed": seed + 1, "verbose": -9}
     )
     history, rollouts, best = [], 0, (np.inf, np.asarray(x0))
     t0 = time.perf_counter()
-    while rollouts + popsize * batch <= budget:
+    while rollouts + batch <= budget:
         X = np.asarray(es.ask())
-        cost, slack, diverged = (np.asarray(v) for v in evaluate(jnp.asarray(X)))
+        slack = np.asarray(slacks(jnp.asarray(X)))
         feasible = slack > 0
-        # Every feasible candidate was rolled out: count them all (the loop condition keeps a
-        # generation from starting past the budget; the last one may overshoot by < popsize).
-        rollouts += int(feasible.sum()) * batch
-        f = np.where(feasible & np.isfinite(cost), cost, 1e6 + np.maximum(-slack, 0.0))
+        # Roll out feasible candidates while the budget lasts; the rest rank last, unevaluated.
+        allowed = (budget - rollouts) // batch
+        run = feasible & (np.cumsum(feasible) <= allowed)
+        cost, diverged = (np.asarray(v) for v in evaluate(jnp.asarray(X), jnp.asarray(run)))
+        rollouts += int(run.sum()) * batch
+        f = np.where(run & np.isfinite(cost), cost, 1e6 + np.maximum(-slack, 0.0))
         es.tell(list(X), list(f))
         i = int(np.argmin(f))
-        if f[i] < best[0] and feasible[i]:
+        if f[i] < best[0] and run[i]:
             best = (float(f[i]), X[i])
         history.append({
             "generation": len(history), "best_cost": best[0], "rollouts": rollouts,
@@ -84,4 +91,6 @@ def run_cmaes(
         })  # fmt: skip
         if progress is not None:
             progress(rollouts, budget, best[0])
+        if not feasible.any() and len(history) > 1000:
+            break  # no feasible candidate for a long time: give up rather than loop forever
     return unravel(jnp.asarray(best[1])), history
