@@ -299,7 +299,7 @@ def metrics_table(results: dict[str, Result]) -> str:
         m = r.metrics
         if m["diverged"]:
             at = float(r.trajectory.diverged_at)
-            rows.append(f"| {name} | diverged at t = {at:.3f} s |" + " |" * 8 + " yes |")
+            rows.append(f"| {name} | diverged at t = {at:.3f} s |" + " |" * 7 + " yes |")
             continue
 
         def cell(key, i, m=m):
