@@ -39,6 +39,12 @@ class Controller(NamedTuple):
     step: Callable[..., ControlOutput]
 
 
+def stateless_init(gains, t0, x0, r0) -> tuple:
+    """``init`` of a static control law: it has no state."""
+    del gains, t0, x0, r0
+    return ()
+
+
 def split_axes(x: Array) -> tuple[Array, Array]:
     """``[phi, phi', l, l']`` -> positions ``q = [phi, l]`` and velocities ``dq = [phi', l']``."""
     return jnp.stack([x[0], x[2]]), jnp.stack([x[1], x[3]])

@@ -10,7 +10,13 @@ from typing import NamedTuple
 
 from jax.typing import ArrayLike
 
-from dobjax.controllers.base import Controller, ControlOutput, pd_acceleration, split_axes
+from dobjax.controllers.base import (
+    Controller,
+    ControlOutput,
+    pd_acceleration,
+    split_axes,
+    stateless_init,
+)
 from dobjax.plant import ArmParams, nominal_inverse
 
 
@@ -21,14 +27,10 @@ class ComputedTorqueGains(NamedTuple):
 def computed_torque(model: ArmParams) -> Controller:
     """Builds the computed-torque controller for the nominal ``model``."""
 
-    def init(gains, t0, x0, r0):
-        del gains, t0, x0, r0
-        return ()
-
     def step(gains, state, t, x, r):
         del t
         q, dq = split_axes(x)
         v = pd_acceleration(gains.k, q, dq, r)
         return ControlOutput(u=nominal_inverse(model, x, v), state_dot=state, estimate=())
 
-    return Controller(init, step)
+    return Controller(stateless_init, step)

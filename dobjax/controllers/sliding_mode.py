@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
-from dobjax.controllers.base import Controller, ControlOutput, split_axes
+from dobjax.controllers.base import Controller, ControlOutput, split_axes, stateless_init
 from dobjax.plant import ArmParams, nominal_inverse
 
 
@@ -37,10 +37,6 @@ def sliding_surface(gains: SlidingModeGains, x, r):
 def sliding_mode(model: ArmParams) -> Controller:
     """Builds the boundary-layer sliding-mode controller for the nominal ``model``."""
 
-    def init(gains, t0, x0, r0):
-        del gains, t0, x0, r0
-        return ()
-
     def step(gains, state, t, x, r):
         del t
         _q, dq = split_axes(x)
@@ -49,4 +45,4 @@ def sliding_mode(model: ArmParams) -> Controller:
         v = r.ddq - gains.lam * (dq - r.dq) - gains.kappa * sat
         return ControlOutput(u=nominal_inverse(model, x, v), state_dot=state, estimate=())
 
-    return Controller(init, step)
+    return Controller(stateless_init, step)
