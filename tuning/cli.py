@@ -24,7 +24,6 @@ def _enable_x64():
 def cmd_reproduce(args) -> int:
     from tuning import io, reproduce
 
-    out = io.prepare_out_dir(args.out)
     t0 = time.perf_counter()
     if not args.horizon > 0:
         raise UsageError(f"--horizon must be positive, got {args.horizon}")
@@ -40,6 +39,7 @@ def cmd_reproduce(args) -> int:
         setups[f"{name}_tuned"] = paper.Setup(
             controller_for(name), gains, f"{name} with the gains of {args.gains}", dt
         )
+    out = io.prepare_out_dir(args.out)  # after every input has been checked
     results = reproduce.reproduce(
         setups,
         horizon=args.horizon,
@@ -73,13 +73,13 @@ def cmd_tune(args) -> int:
     if args.seed is not None:
         overrides["seed"] = args.seed
     cfg = config.load(args.config, overrides)
-    out = Path(args.out)
-    io.prepare_out_dir(out.parent)
-    if out.exists() and out.is_dir():
-        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
     init_z = None
     if args.init is not None:
         _, init_z, _, _ = gainset.read(args.init, expect_controller=cfg["controller"])
+    out = Path(args.out)
+    if out.exists() and out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
+    io.prepare_out_dir(out.parent)
     bar = Progress(
         cfg["optimizer"]["steps"], f"tune {cfg['controller']} ({cfg['optimizer']['method']})"
     )
