@@ -18,8 +18,8 @@ from jax import Array
 
 # 4-point Gauss-Legendre rule on [0, 1]: exact for polynomials of degree 7 (a squared cubic is 6).
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(4)
-GL_NODES = tuple(0.5 * (_GL_X + 1.0))
-GL_WEIGHTS = tuple(0.5 * _GL_W)
+GL_NODES = tuple(float(s) for s in 0.5 * (_GL_X + 1.0))  # Python floats: weakly typed
+GL_WEIGHTS = tuple(float(w) for w in 0.5 * _GL_W)
 
 
 def cubic(h, p0, m0, p1, m1) -> tuple[Array, Array, Array, Array]:
