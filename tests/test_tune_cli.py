@@ -420,11 +420,18 @@ def test_reproduce_with_a_missing_gain_file(capsys, tmp_path, gain_files):
     assert_one_line_error(proc, "nope.json", "does not exist")
 
 
-@pytest.mark.skipif(HAVE_CMA, reason="the cma package is installed (the cmaes run is tested)")
-def test_cmaes_without_cma_names_the_package(wave1):
-    proc, out = wave1["cmaes"]
-    assert_one_line_error(proc, "'cma'")
-    assert not out.exists()
+def test_cmaes_without_cma_names_the_package(work, tmp_path, capsys, monkeypatch):
+    """With ``cma`` hidden (an import of it fails), --method cmaes is a one-line error."""
+    _, _, cfg = work
+    monkeypatch.setitem(sys.modules, "cma", None)
+    target = tmp_path / "out.json"
+    capsys.readouterr()
+    code = cli.main(["tune", "--config", str(cfg), "--method", "cmaes", "--out", str(target)])
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "'cma'" in lines[0], err
+    assert not target.exists()
 
 
 @pytest.mark.skipif(not HAVE_CMA, reason="the cma package is not installed")
