@@ -52,7 +52,7 @@ def describe_gains(controller: str, gains) -> dict[str, Any]:
     named = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in param.names(gains).items()}
     out: dict[str, Any] = {"gains": named}
     if controller == "dob":
-        Q = pz._q_of(gains)
+        Q = pz.dob_weight(gains)
         out["gains"]["Q_phi"] = np.asarray(Q[0]).tolist()
         out["gains"]["Q_l"] = np.asarray(Q[1]).tolist()
         out["derived"] = {"P": _plain(gains.P), "K_o": _plain(gains.K_o)}

@@ -186,7 +186,7 @@ def for_controller(name: str) -> Parameterisation:
         return Parameterisation(
             name,
             _dob_to_gains,
-            lambda g: _dob_from_design(g.k, g.observer, _q_of(g)),
+            lambda g: _dob_from_design(g.k, g.observer, dob_weight(g)),
             _dob_fastest,
             _dob_margin,
             _dob_names,
@@ -216,7 +216,7 @@ def for_controller(name: str) -> Parameterisation:
     raise ValueError(f"unknown controller {name!r}")
 
 
-def _q_of(g):
+def dob_weight(g):
     """Recovers Q = -(A_k^T P + P A_k) from DOB gains (they keep P, not Q)."""
     A_k = design.observer_error_matrix(jnp.asarray(g.observer))
     P = jnp.asarray(g.P)
