@@ -55,7 +55,7 @@ DEFAULTS: dict[str, Any] = {
     "optimizer": {
         "method": "adam",
         "steps": 150,
-        "learning_rate": 0.1,
+        "learning_rate": 0.3,
         "schedule": "cosine",
         "warmup_steps": 10,
         "clip_norm": 1.0,
