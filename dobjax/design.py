@@ -191,7 +191,7 @@ def _lyapunov_feasible_impl(A: jax.Array, Q: jax.Array) -> jax.Array:
 # ----------------------------------------------------------------------------- Eq. (5)
 
 
-def _hamiltonian(A_k: jax.Array, B: jax.Array, P: jax.Array) -> jax.Array:
+def estimator_error_system(A_k: jax.Array, B: jax.Array, P: jax.Array) -> jax.Array:
     """Estimator error system matrix H = [[A_k, B], [-B^T P, 0]], (n+m, n+m)."""
     m = B.shape[1]
     top = jnp.concatenate([A_k, B], axis=1)
@@ -226,7 +226,7 @@ def _margin_from_eigvals(w: jax.Array, n: int) -> jax.Array:
 def _solve_eq5(A_k: jax.Array, B: jax.Array, P: jax.Array) -> jax.Array:
     """Forward solve: invariant subspace of the n slowest eigenvalues, then Newton polishing."""
     n = A_k.shape[0]
-    _, V = _sorted_eig(_hamiltonian(A_k, B, P))
+    _, V = _sorted_eig(estimator_error_system(A_k, B, P))
     V1, V2 = V[:n, :n], V[n:, :n]
     # K = V2 V1^{-1}  <=>  V1^T K^T = V2^T
     K = jnp.linalg.solve(V1.T, V2.T).T.real.astype(A_k.dtype)
@@ -309,7 +309,7 @@ def _check_eq5(A_k: jax.Array, B: jax.Array, P: jax.Array) -> None:
     _check_finite(A_k=A_k, B=B, P=P)
     _check_hurwitz("A_k", A_k)
     n = A_k.shape[0]
-    H = np.asarray(_hamiltonian(A_k, B, P))
+    H = np.asarray(estimator_error_system(A_k, B, P))
     w, V = np.linalg.eig(H)
     order = np.argsort(-w.real, kind="stable")
     w, V = w[order], V[:, order]
@@ -358,7 +358,7 @@ def correction_gain_margin(A_k: jax.Array, B: jax.Array, P: jax.Array) -> jax.Ar
 def _margin_impl(A_k: jax.Array, B: jax.Array, P: jax.Array) -> jax.Array:
     n = A_k.shape[0]
     finite = jnp.all(jnp.isfinite(A_k)) & jnp.all(jnp.isfinite(B)) & jnp.all(jnp.isfinite(P))
-    H = _hamiltonian(_sanitize(A_k), _sanitize(B), _sanitize(P))
+    H = estimator_error_system(_sanitize(A_k), _sanitize(B), _sanitize(P))
     margin = _margin_from_eigvals(jnp.linalg.eigvals(H), n)
     return jnp.where(finite, margin, -jnp.inf)
 

@@ -88,6 +88,12 @@ class _Sample(NamedTuple):
     reference: ReferenceSample
 
 
+def _options(horizon, dt, integrator, min_length, max_length) -> dict:
+    """The static options both entry points pass to :func:`_scan`, checked."""
+    n = _check_options(horizon, dt, integrator)
+    return dict(n=n, dt=dt, integrator=integrator, min_length=min_length, max_length=max_length)
+
+
 def _check_options(horizon: float, dt: float, integrator: str) -> int:
     n = num_steps(horizon, dt)
     if integrator not in integrate.INTEGRATORS:
@@ -179,23 +185,16 @@ def rollout(
     Returns:
       The :class:`Trajectory` with its divergence flag.
     """
-    n = _check_options(horizon, dt, integrator)
+    opts = _options(horizon, dt, integrator, min_length, max_length)
+    n = opts["n"]
 
     def emit(acc, k, t, x, sample):
         return acc, (x, sample)
 
     _, (xs, samples), (x_final, sample_final), diverged, diverged_at = _scan(
-        controller,
-        gains,
-        scenario,
-        n=n,
-        dt=dt,
-        integrator=integrator,
-        min_length=min_length,
-        max_length=max_length,
-        emit=emit,
-        emit_init=lambda dtype: (),
-    )
+        controller, gains, scenario, emit=emit, emit_init=lambda dtype: (),
+        **opts,
+    )  # fmt: skip
 
     def append(seq, last):
         return jax.tree.map(lambda s, v: jnp.concatenate([s, v[None]], axis=0), seq, last)
@@ -270,7 +269,8 @@ def rollout_summary(
     ``checkpoint`` rematerialises each step in reverse mode (memory O(carry) per step).
     ``sq_control_rate`` uses the trapezoidal rule (it needs ``u''``, which is not recorded).
     """
-    n = _check_options(horizon, dt, integrator)
+    opts = _options(horizon, dt, integrator, min_length, max_length)
+    n = opts["n"]
     h = dt
 
     def emit(acc, k, t, x, sample):
@@ -303,18 +303,9 @@ def rollout_summary(
         return (z2, z2, z2, z2), sums
 
     (_, sums), _, _, diverged, diverged_at = _scan(
-        controller,
-        gains,
-        scenario,
-        n=n,
-        dt=dt,
-        integrator=integrator,
-        min_length=min_length,
-        max_length=max_length,
-        emit=emit,
-        emit_init=emit_init,
-        checkpoint=checkpoint,
-    )
+        controller, gains, scenario, emit=emit, emit_init=emit_init, checkpoint=checkpoint,
+        **opts,
+    )  # fmt: skip
     return Summary(
         horizon=jnp.asarray(n * dt, diverged_at.dtype),
         diverged=diverged,

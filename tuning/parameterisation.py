@@ -89,31 +89,27 @@ def _dob_from_design(k, observer, Q) -> DOBVariables:
 _B = np.array([[0.0], [1.0]])
 
 
-def _estimator_system(A_k, P):
-    B = jnp.asarray(_B, A_k.dtype)
-    top = jnp.concatenate([A_k, B], axis=1)
-    bottom = jnp.concatenate([-(B.T @ P), jnp.zeros((1, 1), A_k.dtype)], axis=1)
-    return jnp.concatenate([top, bottom], axis=0)
-
-
-def _dob_fastest(z: DOBVariables) -> Array:
+def _dob_matrices(z: DOBVariables):
+    """``(k, c, A_k, P)`` per axis, shared by the pole and the margin constraints."""
     k, c, Q = _dob_design(z)
     A_k = design.observer_error_matrix(c)
     P = jnp.stack([design.lyapunov(A_k[i], Q[i]) for i in range(2)])
-    H = jnp.stack([_estimator_system(A_k[i], P[i]) for i in range(2)])
+    return k, c, A_k, P
+
+
+def _dob_fastest(z: DOBVariables) -> Array:
+    k, c, A_k, P = _dob_matrices(z)
+    B = jnp.asarray(_B, A_k.dtype)
+    H = jnp.stack([design.estimator_error_system(A_k[i], B, P[i]) for i in range(2)])
     est = jnp.max(jnp.abs(jnp.linalg.eigvals(H)))
     obs = jnp.max(_quadratic_fastest(c[:, 0], c[:, 1]))
     return jnp.maximum(jnp.maximum(est, obs), _tracking_fastest(k))
 
 
 def _dob_margin(z: DOBVariables) -> Array:
-    _, c, Q = _dob_design(z)
-    A_k = design.observer_error_matrix(c)
+    _, _, A_k, P = _dob_matrices(z)
     B = jnp.asarray(_B, A_k.dtype)
-    margins = []
-    for i in range(2):
-        P = design.lyapunov(A_k[i], Q[i])
-        margins.append(design.correction_gain_margin(A_k[i], B, P))
+    margins = [design.correction_gain_margin(A_k[i], B, P[i]) for i in range(2)]
     return jnp.min(jnp.stack(margins))
 
 
