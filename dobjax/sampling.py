@@ -13,6 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array
+from jax.typing import ArrayLike
 
 from dobjax.plant import ArmParams
 from dobjax.scenario import Disturbance, Scenario
@@ -80,3 +81,50 @@ def sample_scenarios(dist: ScenarioDistribution, key: Array, n: int) -> Scenario
     )
     reference = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), c.reference)
     return Scenario(params, reference, disturbance, offset)
+
+
+# ------------------------------------------------------------------ per-index draws, for evaluation
+
+
+class NoiseDistribution(NamedTuple):
+    """Measurement noise: the standard deviation of each state component ``[phi, phi', l, l']``
+    seen by the controller, one :class:`Range` each (drawn once per scenario)."""
+
+    std: tuple[Range, Range, Range, Range]
+
+
+def scenario_key(key: Array, index: ArrayLike) -> Array:
+    """The key of scenario ``index``: ``fold_in(key, index)``."""
+    return jax.random.fold_in(key, index)
+
+
+def sample_scenarios_at(dist: ScenarioDistribution, key: Array, indices: ArrayLike) -> Scenario:
+    """Scenarios ``indices`` (any integers, shape (n,)), scenario ``i`` drawn from
+    :func:`scenario_key` ``(key, i)`` alone.
+
+    Unlike :func:`sample_scenarios`, a scenario does not depend on how many are drawn, nor on
+    how they are split into chunks or devices: scenario 7 of a million is scenario 7 of ten.
+    """
+
+    def one(i):
+        s = sample_scenarios(dist, scenario_key(key, i), 1)
+        return jax.tree.map(lambda a: a[0], s)
+
+    return jax.vmap(one)(jnp.asarray(indices))
+
+
+def sample_noise_at(
+    noise: NoiseDistribution, key: Array, indices: ArrayLike
+) -> tuple[Array, Array]:
+    """Measurement noise of scenarios ``indices``: its standard deviation ``(n, 4)`` and the raw
+    PRNG key ``(n, 2)`` of its samples, both from :func:`scenario_key` ``(key, i)`` (independent
+    of the scenario's own draws)."""
+    dtype = jnp.zeros(()).dtype  # float64 under jax_enable_x64
+
+    def one(i):
+        k = scenario_key(key, i)
+        skeys = jax.random.split(jax.random.fold_in(k, 1), 4)
+        std = jnp.stack([_draw(sk, r, (), dtype) for sk, r in zip(skeys, noise.std, strict=True)])
+        return std, jax.random.fold_in(k, 2)
+
+    return jax.vmap(one)(jnp.asarray(indices))

@@ -15,7 +15,7 @@ from typing import Any
 
 from dobjax import paper
 from dobjax.plant import ArmParams
-from dobjax.sampling import Range, ScenarioDistribution
+from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
 
 CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
 AGGREGATES = ("mean", "cvar", "max")
@@ -80,7 +80,20 @@ DEFAULTS: dict[str, Any] = {
         "bias": 0.0,
         "initial_offset": {"phi": 0.0, "dphi": 0.0, "l": 0.0, "dl": 0.0},
     },
+    # dobjax evaluate: the scenarios are drawn from "distribution" above (per scenario index, so
+    # every gain set sees the same draws); measurement noise is evaluation only (tune ignores it).
+    "evaluation": {
+        "scenarios": 1024,
+        "seed": 0,
+        "chunk": None,  # scenarios per compiled batch; None: derived from memory_budget_mib
+        "memory_budget_mib": 1024,
+        "include_paper": True,
+        # standard deviation [rad, rad/s, m, m/s] of the noise on each measured state component
+        "measurement_noise": {"phi": 0.0, "dphi": 0.0, "l": 0.0, "dl": 0.0},
+    },
 }
+
+NOISE_COMPONENTS = ("phi", "dphi", "l", "dl")
 
 _POSITIVE_PARAMS = {"M", "alpha_m", "k_m"}
 
@@ -199,7 +212,29 @@ def validate(cfg: dict) -> dict:
     _number(k["min_margin"], "constraints.min_margin", nonneg=True)
     _number(k["barrier"], "constraints.barrier", nonneg=True)
     distribution(cfg)  # validates the ranges
+    e = cfg["evaluation"]
+    _number(e["scenarios"], "evaluation.scenarios", positive=True, integer=True)
+    _number(e["seed"], "evaluation.seed", nonneg=True, integer=True)
+    if e["chunk"] is not None:
+        _number(e["chunk"], "evaluation.chunk", positive=True, integer=True)
+    _number(e["memory_budget_mib"], "evaluation.memory_budget_mib", positive=True)
+    if not isinstance(e["include_paper"], bool):
+        raise ConfigError("config key 'evaluation.include_paper' must be true or false")
+    noise_distribution(cfg)  # validates the noise ranges
     return cfg
+
+
+def noise_distribution(cfg: dict) -> NoiseDistribution | None:
+    """The evaluation's measurement-noise distribution; None when every deviation is fixed at 0
+    (then the rollout runs without noise, exactly as before)."""
+    n = cfg["evaluation"]["measurement_noise"]
+    std = tuple(
+        parse_range(n[k], f"evaluation.measurement_noise.{k}", nonneg=True)
+        for k in NOISE_COMPONENTS
+    )
+    if all(r.low == 0.0 and r.high == 0.0 for r in std):
+        return None
+    return NoiseDistribution(std)
 
 
 def distribution(cfg: dict) -> ScenarioDistribution:

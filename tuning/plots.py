@@ -131,3 +131,90 @@ def reproduction_figures(out_dir: Path, results) -> list[Path]:
             "DOB with and without the estimation correction (cf. Fig. 6)",
         ),
     ]
+
+
+# ----------------------------------------------------------------------------- dobjax evaluate
+
+_EVAL_COLORS = ("0.35", "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple")
+
+
+def _color(i: int) -> str:
+    return _EVAL_COLORS[i % len(_EVAL_COLORS)]
+
+
+def rms_distribution_figure(path: Path, sets) -> Path:
+    """Histograms (log-spaced bins) of the per-axis RMS error of each gain set.
+
+    ``sets``: ``(label, rms_error (m, 2) of the non-diverged scenarios, number diverged)``.
+    """
+    fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
+    for a in range(2):
+        vals = [v[:, a] for _, v, _ in sets if len(v)]
+        vals = [v[v > 0] for v in vals]
+        allv = np.concatenate(vals) if vals else np.array([1.0])
+        if allv.size == 0:
+            allv = np.array([1.0])
+        lo, hi = np.log10(allv.min()), np.log10(allv.max())
+        if hi - lo < 1e-6:
+            lo, hi = lo - 0.5, hi + 0.5
+        bins = np.logspace(lo, hi, 60)
+        for i, (label, v, nd) in enumerate(sets):
+            n = len(v) + nd
+            lab = f"{label} ({nd}/{n} diverged)" if nd else label
+            if len(v):
+                axs[a].hist(v[:, a], bins=bins, histtype="step", lw=1.4, color=_color(i), label=lab)
+                axs[a].axvline(np.median(v[:, a]), color=_color(i), lw=0.8, ls="--")
+        axs[a].set_xscale("log")
+        axs[a].set_xlabel(f"RMS error {AXES[a]}")
+        axs[a].set_ylabel("scenarios")
+        axs[a].grid(alpha=0.3)
+    axs[0].legend(fontsize=7)
+    fig.suptitle(
+        "Distribution of the RMS tracking error per gain set (dashed: median)", fontsize=10
+    )
+    return _save(fig, path)
+
+
+def influence_figure(path: Path, sets, max_points: int = 4000) -> Path:
+    """Weighted RMS error against each gain set's most influential parameter.
+
+    ``sets``: ``(label, parameter name, x, weighted RMS error, Spearman rho)``.
+    """
+    fig, axs = plt.subplots(1, len(sets), figsize=(4.2 * len(sets), 3.6), squeeze=False)
+    for i, (label, name, x, y, rho) in enumerate(sets):
+        ax = axs[0, i]
+        step = max(1, len(x) // max_points)
+        ax.scatter(x[::step], y[::step], s=3, alpha=0.5, color=_color(i))
+        ax.set_yscale("log")
+        ax.set_xlabel(name)
+        ax.set_title(f"{label}: Spearman {rho:+.2f}", fontsize=9)
+        ax.grid(alpha=0.3)
+    axs[0, 0].set_ylabel("weighted RMS error")
+    fig.suptitle("Error against the most influential parameter", fontsize=10)
+    return _save(fig, path)
+
+
+def worst_figure(path: Path, worst) -> Path:
+    """Tracking errors and controls of each gain set's worst scenario (up to a divergence).
+
+    ``worst``: ``(label, scenario index, Trajectory)`` with host arrays.
+    """
+    fig, axs = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
+    for i, (label, index, tr) in enumerate(worst):
+        keep = tr.t <= float(tr.diverged_at)
+        lab = f"{label}: scenario {index}"
+        if bool(tr.diverged):
+            lab += f" (diverged at {float(tr.diverged_at):.3g} s)"
+        for a, col in enumerate((0, 2)):
+            e = tr.x[keep, col] - tr.reference.q[keep, a]
+            axs[0, a].plot(tr.t[keep], e, color=_color(i), lw=1.0, label=lab)
+            axs[1, a].plot(tr.t[keep], tr.u[keep, a], color=_color(i), lw=0.8)
+    for a in range(2):
+        axs[0, a].set_ylabel(f"error {AXES[a]}")
+        axs[1, a].set_ylabel(("u1", "u2")[a])
+        axs[1, a].set_xlabel("t [s]")
+        for r in range(2):
+            axs[r, a].grid(alpha=0.3)
+    axs[0, 0].legend(fontsize=7)
+    fig.suptitle("Worst scenario of each gain set", fontsize=10)
+    return _save(fig, path)
