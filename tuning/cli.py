@@ -95,6 +95,52 @@ def cmd_tune(args) -> int:
     return 0
 
 
+def cmd_evaluate(args) -> int:
+    from tuning import config, evaluate, io
+    from tuning.progress import Progress
+
+    t0 = time.perf_counter()
+    for flag, value in (("--scenarios", args.scenarios), ("--chunk", args.chunk)):
+        if value is not None and value < 1:
+            raise UsageError(f"{flag} must be at least 1, got {value}")
+    if args.memory_budget is not None and not args.memory_budget > 0:
+        raise UsageError(f"--memory-budget must be positive, got {args.memory_budget}")
+    overrides: dict = {}
+    if args.controller is not None:
+        overrides["controller"] = args.controller
+    elif args.config is None:  # no config to say which: the gain files' controller
+        overrides["controller"] = evaluate.infer_controller(args.gains)
+    ev = {
+        "scenarios": args.scenarios, "seed": args.seed, "chunk": args.chunk,
+        "memory_budget_mib": args.memory_budget, "include_paper": False if args.no_paper else None,
+    }  # fmt: skip
+    ev = {k: v for k, v in ev.items() if v is not None}
+    if ev:
+        overrides["evaluation"] = ev
+    cfg = config.load(args.config, overrides)
+    sets = evaluate.load_gain_sets(
+        args.gains, cfg["controller"], include_paper=cfg["evaluation"]["include_paper"]
+    )
+    out = io.prepare_out_dir(args.out)  # after every input has been checked
+    bar = Progress(1, f"evaluate {cfg['controller']}")
+
+    def progress(done, total, text):
+        bar.total = total
+        bar.every = max(1, total // 20)
+        bar.update(done, text)
+
+    doc = evaluate.evaluate(cfg, sets, out, progress=progress)
+    bar.close()
+    print(evaluate.comparison_table(doc))
+    n, ex = cfg["evaluation"]["scenarios"], doc["execution"]
+    print(
+        f"\n{n} scenarios x {len(sets)} gain sets on {len(ex['devices'])} device(s), chunk "
+        f"{ex['chunk']}; wrote {len(doc.get('written', []))} files to {out} in "
+        f"{time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dobjax", description="Disturbance-observer-based tracking control in JAX."
@@ -123,6 +169,25 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--init", default=None, help="start from this gain-set file")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint of --out")
     t.set_defaults(func=cmd_tune)
+
+    e = sub.add_parser("evaluate", help="evaluate gain sets on many sampled scenarios")
+    e.add_argument("--gains", nargs="+", required=True, metavar="FILE", help="gain-set files")
+    e.add_argument("--config", default=None, help="JSON config merged over the defaults")
+    e.add_argument(
+        "--controller", choices=["dob", "sliding_mode", "adaptive", "computed_torque"],
+        help="the controller the gain files must be for (default: the config's, or without "
+        "--config the first gain file's)",
+    )  # fmt: skip
+    e.add_argument("--scenarios", type=int, default=None, help="N (default 1024)")
+    e.add_argument("--seed", type=int, default=None, help="scenario seed (default 0)")
+    e.add_argument("--out", default="out/evaluate", help="output folder (default out/evaluate)")
+    e.add_argument("--chunk", type=int, default=None, help="scenarios per compiled batch")
+    e.add_argument(
+        "--memory-budget", type=float, default=None, metavar="MIB",
+        help="memory per device for one chunk (default 1024 MiB)",
+    )  # fmt: skip
+    e.add_argument("--no-paper", action="store_true", help="leave out the paper's gains")
+    e.set_defaults(func=cmd_evaluate)
     return p
 
 
