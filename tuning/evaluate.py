@@ -169,7 +169,7 @@ class Engine:
         self.replicated = NamedSharding(self.mesh, PartitionSpec())
         self.traces = 0
         self.chunk = None
-        self._sample = self._run = None
+        self._sample = self._run = self._memory = None
         self._rollout = None
 
     # -- the programs
@@ -212,6 +212,8 @@ class Engine:
         device count); returns the rollout's per-device memory analysis (bytes) if known."""
         if chunk % len(self.devices):
             raise ValueError(f"chunk {chunk} is not a multiple of {len(self.devices)} devices")
+        if chunk == self.chunk and self._run is not None:
+            return self._memory  # compiled already (the gains are arguments)
         self.chunk = chunk
         key = jax.device_put(self.key, self.replicated)
         self._key = key
@@ -229,12 +231,13 @@ class Engine:
             ma = self._run.memory_analysis()
         except (NotImplementedError, AttributeError):  # not every backend reports it
             ma = None
-        if ma is None:
-            return None
-        return {
-            k: int(getattr(ma, f"{k}_size_in_bytes", 0))
-            for k in ("temp", "argument", "output", "alias", "generated_code")
-        }
+        self._memory = None
+        if ma is not None:
+            self._memory = {
+                k: int(getattr(ma, f"{k}_size_in_bytes", 0))
+                for k in ("temp", "argument", "output", "alias", "generated_code")
+            }
+        return self._memory
 
     def place(self, gains):
         return jax.device_put(gains, self.replicated)
@@ -609,6 +612,16 @@ def comparison_table(summary: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
+def make_engine(cfg: dict, *, devices=None) -> Engine:
+    """The :class:`Engine` of a validated config."""
+    sim = cfg["simulation"]
+    return Engine(
+        cfg["controller"], cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
+        horizon=sim["horizon"], dt=sim["dt"], error_weights=cfg["objective"]["error_weights"],
+        seed=cfg["evaluation"]["seed"], devices=devices,
+    )  # fmt: skip
+
+
 def evaluate(
     cfg: dict,
     sets: list[GainSet],
@@ -617,15 +630,17 @@ def evaluate(
     devices=None,
     progress=None,
     plots: bool = True,
+    engine: Engine | None = None,
 ) -> dict[str, Any]:
     """The whole job for a validated config: runs, and writes into ``out`` (if given)
-    ``scenarios.csv``, ``summary.json`` and the figures. Returns the summary document."""
-    e, sim = cfg["evaluation"], cfg["simulation"]
-    engine = Engine(
-        cfg["controller"], cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
-        horizon=sim["horizon"], dt=sim["dt"], error_weights=cfg["objective"]["error_weights"],
-        seed=e["seed"], devices=devices,
-    )  # fmt: skip
+    ``scenarios.csv``, ``summary.json`` and the figures. Returns the summary document.
+
+    ``engine`` (default: :func:`make_engine` of the config) may be passed to reuse its compiled
+    programs.
+    """
+    e = cfg["evaluation"]
+    sim = cfg["simulation"]
+    engine = make_engine(cfg, devices=devices) if engine is None else engine
     writes = out is not None and jax.process_index() == 0
     table = TableWriter(Path(out) / "scenarios.csv") if writes else None
     try:

@@ -1,0 +1,429 @@
+"""``dobjax evaluate`` (tuning.evaluate): outputs, agreement with an unchunked batch, one compile
+for every chunk and gain set, one device against two, measurement noise, and one-line errors.
+
+The main run goes through the command line in-process (``cli.main``) on a short horizon with
+initial length offsets wide enough that some scenarios start outside the valid region (they
+diverge at t = 0), so the divergence paths are exercised. The one-device / two-device check runs
+two subprocesses (``XLA_FLAGS`` must be set before JAX is imported), started first so that they
+compile while the in-process tests run.
+"""
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dobjax.metrics import from_summary
+from dobjax.sampling import sample_noise_at, sample_scenarios_at
+from dobjax.scenario import MeasurementNoise
+from dobjax.simulation import rollout_summary
+from tuning import cli, config, evaluate, gainset
+from tuning.objective import controller_for
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNED = str(ROOT / "results" / "tuned_dob.json")
+N, CHUNK = 10, 4  # three chunks, the last one padded
+CONFIG = {
+    "simulation": {"horizon": 0.2},
+    "distribution": {"initial_offset": {"l": [-1.5, 0.5]}},
+    "evaluation": {"scenarios": N, "chunk": CHUNK, "seed": 3},
+}
+
+# ----------------------------------------------------------------------------- devices
+
+DEVICE_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    from tuning import config, evaluate
+    cfg = config.load(overrides=json.loads(sys.argv[1]))
+    sets = evaluate.load_gain_sets([sys.argv[2]], "dob", include_paper=True)
+    engine = evaluate.make_engine(cfg)
+    doc = evaluate.evaluate(cfg, sets, None, engine=engine)
+    print(json.dumps({"devices": len(engine.devices), "chunk": doc["execution"]["chunk"],
+                      "gain_sets": doc["gain_sets"]}))
+    """
+)
+TWO_DEVICE_CHUNK = 6  # two chunks of 6 (3 per device), the last padded by 2
+
+
+@pytest.fixture(scope="module")
+def two_devices():
+    """The main run's config on two forced CPU devices, another chunk size; started at once,
+    collected by the test that needs it."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    env["JAX_PLATFORMS"] = "cpu"
+    cfg = json.loads(json.dumps(CONFIG))
+    cfg["evaluation"]["chunk"] = TWO_DEVICE_CHUNK
+    return subprocess.Popen(
+        [sys.executable, "-c", DEVICE_SCRIPT, json.dumps(cfg), TUNED],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
+    )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the main run
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory, two_devices):
+    d = tmp_path_factory.mktemp("evaluate")
+    cfg_path = d / "config.json"
+    cfg_path.write_text(json.dumps(CONFIG))
+    out = d / "out"
+    engines = []
+    real = evaluate.make_engine
+
+    def recording(cfg, **kw):
+        engines.append(real(cfg, **kw))
+        return engines[-1]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(evaluate, "make_engine", recording)
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            rc = cli.main(
+                ["evaluate", "--gains", TUNED, "--config", str(cfg_path), "--out", str(out)]
+            )
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    with open(out / "scenarios.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return dict(
+        out=out, summary=summary, rows=rows, engine=engines[0], cfg_path=cfg_path,
+        stdout=buf.getvalue(),
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def reference(run):
+    """Every scenario at once (one vmap, no chunks, no padding, no mesh), from the same draws."""
+    cfg = config.load(run["cfg_path"])
+    engine = run["engine"]
+    idx = jnp.arange(N)
+    scenarios = sample_scenarios_at(config.distribution(cfg), engine.key, idx)
+    ctl = controller_for("dob")
+    f = jax.jit(
+        jax.vmap(
+            lambda g, s: from_summary(rollout_summary(ctl, g, s, horizon=0.2, dt=1e-3)),
+            in_axes=(None, 0),
+        )
+    )
+    out = {}
+    for label, gains in (("paper", None), ("tuned_dob", gainset.read(TUNED)[2])):
+        if gains is None:
+            from tuning import parameterisation as pz
+
+            gains = pz.paper_gains("dob")
+        out[label] = jax.tree.map(np.asarray, f(gains, scenarios))
+    return out, jax.tree.map(np.asarray, scenarios)
+
+
+def test_every_output_is_written(run):
+    names = {p.name for p in run["out"].iterdir()}
+    assert names == {
+        "scenarios.csv",
+        "summary.json",
+        "fig_rms_error.png",
+        "fig_influence.png",
+        "fig_worst.png",
+    }
+    for p in run["out"].iterdir():
+        assert p.stat().st_size > 0
+
+
+def test_comparison_table_is_printed(run):
+    lines = [ln for ln in run["stdout"].splitlines() if ln.startswith("|")]
+    assert lines[0].startswith("| gain set | diverged | RMS error mean")
+    s = run["summary"]["gain_sets"]
+    for label in ("paper", "tuned_dob"):
+        row = next(ln for ln in lines if ln.startswith(f"| {label} |"))
+        assert f"| {s[label]['diverged']}/{N} |" in row
+        assert f"{s[label]['rms_error']['mean'][0]:.4g}" in row
+
+
+def test_compiled_once_for_every_chunk_and_gain_set(run):
+    engine = run["engine"]
+    assert run["summary"]["execution"]["chunks"] == math.ceil(N / CHUNK)
+    assert len(run["summary"]["gain_sets"]) == 2
+    assert engine.traces == 1
+
+
+def test_table_matches_an_unchunked_batch(run, reference):
+    ref, scenarios = reference
+    rows = run["rows"]
+    assert len(rows) == 2 * N
+    for label in ("paper", "tuned_dob"):
+        mine = [r for r in rows if r["gain_set"] == label]
+        assert [int(r["scenario"]) for r in mine] == list(range(N))
+        m = ref[label]
+        for i, r in enumerate(mine):
+            assert float(r["M"]) == pytest.approx(float(scenarios.params.M[i]), rel=1e-9)
+            assert float(r["offset_l"]) == pytest.approx(
+                float(scenarios.initial_offset[i, 2]), rel=1e-9, abs=1e-12
+            )
+            assert int(r["diverged"]) == int(m.diverged[i])
+            if m.diverged[i]:
+                assert r["rms_error_phi"] == "" and r["diverged_at"] != ""
+            else:
+                for a, ax in enumerate(("phi", "l")):
+                    assert float(r[f"rms_error_{ax}"]) == pytest.approx(
+                        float(m.rms_error[i, a]), rel=1e-9
+                    )
+                    assert float(r[f"max_abs_error_{ax}"]) == pytest.approx(
+                        float(m.max_abs_error[i, a]), rel=1e-9
+                    )
+                assert float(r["rms_control_u2"]) == pytest.approx(
+                    float(m.rms_control[i, 1]), rel=1e-9
+                )
+                assert r["diverged_at"] == ""
+
+
+def test_summary_statistics(run, reference):
+    ref, _ = reference
+    s = run["summary"]
+    assert s["scenarios"] == N and s["controller"] == "dob"
+    text = (run["out"] / "summary.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    for label, m in ref.items():
+        g = s["gain_sets"][label]
+        div = np.asarray(m.diverged)
+        # the config's wide length offsets make some, not all, diverge (at t = 0)
+        assert 0 < div.sum() < N
+        assert g["n"] == N and g["diverged"] == int(div.sum())
+        assert g["diverged_index"] == np.flatnonzero(div).tolist()
+        ok = m.rms_error[~div]
+        for key, fn in (
+            ("mean", lambda v: np.mean(v, axis=0)),
+            ("p50", lambda v: np.percentile(v, 50, axis=0)),
+            ("p90", lambda v: np.percentile(v, 90, axis=0)),
+            ("p99", lambda v: np.percentile(v, 99, axis=0)),
+            ("max", lambda v: np.max(v, axis=0)),
+        ):
+            np.testing.assert_allclose(g["rms_error"][key], fn(ok), rtol=1e-12)
+        np.testing.assert_allclose(
+            g["rms_control"]["mean"], np.mean(m.rms_control[~div], axis=0), rtol=1e-12
+        )
+        w = g["worst"]
+        assert w["diverged"] and w["index"] in g["diverged_index"]
+        assert w["diverged_at"] == 0.0
+
+
+def test_all_diverged_gives_null_statistics_not_nan():
+    res = evaluate.Results(
+        ["x"], [np.full((3, 2), 1e9)], [np.full(3, 1e9)], [np.ones(3, bool)], [np.zeros(3)],
+        [{k: {"sum": np.zeros(2), "max": np.full(2, -np.inf), "count": np.zeros(2)}
+          for k in evaluate.PER_AXIS[1:]}],
+        {"M": np.arange(3.0)}, 3, 1, None, 0.0,
+    )  # fmt: skip
+    s = evaluate.summarise(res, [evaluate.GainSet("x", "x", None)])["x"]
+    assert s["diverged"] == 3 and s["rms_error"] is None
+    assert s["rms_control"]["mean"] == [None, None]
+    json.dumps(s, allow_nan=False)
+    table = evaluate.comparison_table({"gain_sets": {"x": s}})
+    assert "| x | 3/3 | n/a |" in table
+
+
+def test_worst_scenario_is_resimulated_exactly(run):
+    w = run["summary"]["gain_sets"]["tuned_dob"]["worst"]
+    if w["diverged"]:
+        assert w["check_weighted_rms_error"] is None
+    else:
+        assert w["check_weighted_rms_error"] == pytest.approx(w["weighted_rms_error"], rel=1e-9)
+
+
+def test_influence_is_the_largest_rank_correlation(run):
+    g = run["summary"]["gain_sets"]["tuned_dob"]["influence"]
+    assert g["parameter"] in g["all"]
+    assert abs(g["spearman"]) == max(abs(v) for v in g["all"].values())
+    # fixed leaves (g, bias, unsampled offsets) are not candidates
+    assert "g" not in g["all"] and "d_bias_phi" not in g["all"] and "offset_dphi" not in g["all"]
+
+
+def test_spearman():
+    x = np.array([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert evaluate.spearman(x, x**3) == pytest.approx(1.0)
+    assert evaluate.spearman(x, -np.exp(x)) == pytest.approx(-1.0)
+    y = np.array([2.0, 1.0, 4.0, 3.0, 5.0])
+    assert evaluate.spearman(x, y) == pytest.approx(0.8)  # 1 - 6 * 4 / (5 * 24)
+    assert evaluate.spearman(x, np.array([1.0, 1.0, 2.0, 2.0, 3.0])) == pytest.approx(
+        0.9486832980505138
+    )  # ties share their mean rank (scipy.stats.spearmanr's value)
+
+
+def test_default_chunk():
+    assert evaluate.default_chunk(10, 1) == 10
+    assert evaluate.default_chunk(1024, 1) == 256
+    assert evaluate.default_chunk(100_000, 1) == 6250
+    assert evaluate.default_chunk(7, 2) == 8  # a multiple of the device count
+    assert evaluate.default_chunk(100_001, 3) % 3 == 0
+
+
+def test_one_device_and_two_devices_agree(run, two_devices):
+    out, err = two_devices.communicate(timeout=600)
+    assert two_devices.returncode == 0, err[-3000:]
+    two = json.loads(out.strip().splitlines()[-1])
+    one = run["summary"]
+    assert len(one["execution"]["devices"]) == 1
+    assert two["devices"] == 2 and two["chunk"] == TWO_DEVICE_CHUNK
+    assert one["execution"]["chunk"] == CHUNK
+    for label, a in one["gain_sets"].items():
+        b = two["gain_sets"][label]
+        assert a["n"] == b["n"] == N
+        assert a["diverged_index"] == b["diverged_index"]
+        assert a["influence"]["parameter"] == b["influence"]["parameter"]
+        for key in ("rms_error", "weighted_rms_error", "rms_control", "max_abs_error"):
+            for stat in a[key]:
+                np.testing.assert_allclose(a[key][stat], b[key][stat], rtol=1e-12, atol=0)
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+def test_measurement_noise_reaches_the_controller():
+    cfg = config.load(
+        overrides={
+            "controller": "computed_torque",
+            "simulation": {"horizon": 0.05},
+            "evaluation": {
+                "scenarios": 3,
+                "measurement_noise": {
+                    "phi": [0.0, 0.02],
+                    "l": {"low": 1e-3, "high": 1e-2, "log": True},
+                },
+            },
+        }
+    )
+    noise = config.noise_distribution(cfg)
+    assert noise is not None and noise.std[1].high == 0.0
+    sets = evaluate.load_gain_sets([], "computed_torque", include_paper=True)
+    doc = evaluate.evaluate(cfg, sets, None)
+    assert doc["measurement_noise"] is True
+    # the same rollouts by hand, from the documented draws
+    engine = evaluate.make_engine(cfg)
+    idx = jnp.arange(3)
+    sc = sample_scenarios_at(engine.dist, engine.key, idx)
+    std, keys = sample_noise_at(noise, engine.key, idx)
+    ctl = controller_for("computed_torque")
+    gains = sets[0].gains
+
+    @jax.jit
+    def by_hand(sc, std, keys):
+        def one(s, sd, k):
+            noise = MeasurementNoise(sd, k)
+            return from_summary(
+                rollout_summary(ctl, gains, s, horizon=0.05, dt=1e-3, noise=noise)
+            ).rms_error
+
+        return jax.vmap(one)(sc, std, keys)
+
+    noisy = np.asarray(by_hand(sc, std, keys))
+    clean = np.asarray(by_hand(sc, jnp.zeros_like(std), keys))  # x + 0 z: the noise-free loop
+    got = doc["gain_sets"]["paper"]["rms_error"]["max"]
+    np.testing.assert_allclose(got, np.max(noisy, axis=0), rtol=1e-12)
+    assert not np.allclose(got, np.max(clean, axis=0), rtol=1e-6)
+
+
+def test_zero_noise_is_no_noise():
+    assert config.noise_distribution(config.load()) is None
+    cfg = config.load(overrides={"evaluation": {"measurement_noise": {"phi": [0.0, 0.0]}}})
+    assert config.noise_distribution(cfg) is None
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def assert_one_line_error(capsys, rc, *words):
+    assert rc == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("dobjax evaluate: error: "), err
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def _config(tmp_path, cfg):
+    p = tmp_path / "cfg.json"
+    p.write_text(json.dumps(cfg))
+    return str(p)
+
+
+@pytest.mark.parametrize(
+    ("make_args", "words"),
+    [
+        (lambda t: ["--gains", str(t / "missing.json")], ("does not exist",)),
+        (lambda t: ["--gains", _write(t, "bad.json", "{not json")], ("not valid JSON",)),
+        (
+            lambda t: ["--gains", _write(t, "other.json", json.dumps({"format": "x"}))],
+            ("not a dobjax gain set",),
+        ),
+        (lambda t: ["--gains", TUNED, "--controller", "adaptive"], ("'dob'", "'adaptive'")),
+        (
+            lambda t: ["--gains", TUNED, "--config", _config(t, {"controller": "sliding_mode"})],
+            ("'dob'", "'sliding_mode'"),
+        ),
+        (
+            lambda t: ["--gains", TUNED, str(ROOT / "results" / "tuned_sliding_mode.json")],
+            ("'sliding_mode'", "not for 'dob'"),
+        ),
+        (
+            lambda t: [
+                "--gains",
+                TUNED,
+                "--config",
+                _config(t, {"distribution": {"params": {"k_f": [0.6, 0.3]}}}),
+            ],
+            ("distribution.params.k_f", "empty range"),
+        ),
+        (
+            lambda t: [
+                "--gains",
+                TUNED,
+                "--config",
+                _config(t, {"evaluation": {"measurement_noise": {"l": [0.1, 0.01]}}}),
+            ],
+            ("evaluation.measurement_noise.l", "empty range"),
+        ),
+        (lambda t: ["--gains", TUNED, "--scenarios", "0"], ("--scenarios", "at least 1")),
+        (lambda t: ["--gains", TUNED, "--scenarios", "-5"], ("--scenarios", "at least 1")),
+        (
+            lambda t: ["--gains", TUNED, "--config", _config(t, {"evaluation": {"scenarios": 0}})],
+            ("evaluation.scenarios", "positive"),
+        ),
+        (lambda t: ["--gains", TUNED, "--chunk", "0"], ("--chunk",)),
+        (lambda t: ["--gains", TUNED, "--memory-budget", "0"], ("--memory-budget",)),
+    ],
+)
+def test_bad_input_is_a_one_line_error_without_output(tmp_path, capsys, make_args, words):
+    out = tmp_path / "out"
+    rc = cli.main(["evaluate", *make_args(tmp_path), "--out", str(out)])
+    assert_one_line_error(capsys, rc, *words)
+    assert not out.exists()
+
+
+def test_out_is_a_file(tmp_path, capsys):
+    f = tmp_path / "taken"
+    f.write_text("x")
+    rc = cli.main(["evaluate", "--gains", TUNED, "--out", str(f)])
+    assert_one_line_error(capsys, rc, "not a folder")
+    assert f.read_text() == "x"
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
