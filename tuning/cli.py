@@ -15,10 +15,26 @@ class UsageError(Exception):
     """A problem with what the user asked for; reported in one line, exit code 2."""
 
 
-def _enable_x64():
+def configure_jax() -> None:
+    """Float64, and JAX's persistent compilation cache for every command.
+
+    The cache folder is ``$DOBJAX_CACHE_DIR`` (an empty value turns the cache off), by default
+    ``.cache/jax`` in the working folder; a ``JAX_COMPILATION_CACHE_DIR`` set by the user is
+    left to JAX when ``DOBJAX_CACHE_DIR`` is unset.
+    """
+    import os
+    from pathlib import Path
+
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    folder = os.environ.get("DOBJAX_CACHE_DIR")
+    if folder is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return
+    folder = ".cache/jax" if folder is None else folder
+    if folder:
+        jax.config.update("jax_compilation_cache_dir", str(Path(folder).absolute()))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def cmd_reproduce(args) -> int:
@@ -92,6 +108,28 @@ def cmd_tune(args) -> int:
     tune.checkpoint_path(out).unlink(missing_ok=True)
     print(tune.report(doc))
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from tuning import bench, io
+
+    if importlib.util.find_spec("scipy") is None:
+        raise UsageError("the solve_ivp baseline needs scipy: install the extra '.[bench]'")
+    out = Path(args.out)
+    if out.exists() and out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
+    io.prepare_out_dir(out.parent)  # before the measurements: a bad --out fails at once
+    doc = bench.run_bench(
+        args.quick, progress=lambda msg: print(f"  {msg} ...", file=sys.stderr, flush=True)
+    )
+    io.write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
+    print(bench.table(doc))
+    print(f"wrote {out} in {doc['wall_s']:.1f} s")
     return 0
 
 
@@ -188,13 +226,18 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     e.add_argument("--no-paper", action="store_true", help="leave out the paper's gains")
     e.set_defaults(func=cmd_evaluate)
+
+    b = sub.add_parser("bench", help="rollout, gradient, memory and compile benchmarks")
+    b.add_argument("--quick", action="store_true", help="small sizes (well under a minute)")
+    b.add_argument("--out", default="out/bench.json", help="JSON file (default out/bench.json)")
+    b.set_defaults(func=cmd_bench)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    _enable_x64()
+    configure_jax()
     from dobjax.design import DesignError
 
     try:

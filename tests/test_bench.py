@@ -1,0 +1,138 @@
+"""``dobjax bench`` and its baselines: each baseline agrees with dobjax (and a wrong one is
+refused), and ``--quick`` writes every key of the document. No timing is asserted."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dobjax import paper
+from tuning import baselines as bl
+from tuning import bench, cli
+
+ROOT = Path(__file__).resolve().parents[1]
+H, DT = 0.03, 1e-3  # 30 steps
+
+
+@pytest.fixture(scope="module")
+def case():
+    sc = bench.make_batch(3)
+    _, gains, _ = bench.dob_setup()
+    x_ref, est_ref = bench.reference_trajectory(sc, H, DT)
+    return sc, gains, x_ref, est_ref
+
+
+def test_batch_scenarios_differ_within_the_spread():
+    sc = bench.make_batch(64)
+    M = np.asarray(sc.params.M)
+    true_M = float(paper.TRUE_PARAMS.M)
+    assert M.shape == (64,) and np.unique(M).size == 64
+    assert np.all(np.abs(M / true_M - 1.0) <= bench.SPREAD)
+    assert np.all(np.asarray(sc.params.g) == float(paper.TRUE_PARAMS.g))
+    assert np.asarray(sc.disturbance.amplitude).shape == (64, 2, 2)
+
+
+def test_numpy_baseline_agrees_with_dobjax(case):
+    sc, gains, x_ref, est_ref = case
+    data = bl.loop_data(sc, gains, paper.NOMINAL_PARAMS)
+    y = bl.numpy_rk4(data, horizon=H, dt=DT, record=True)
+    assert y.shape == (bl.STATE_SIZE, round(H / DT) + 1, 3)
+    agree = bench.check_agreement("numpy", y, data, x_ref, est_ref, horizon=H)
+    assert agree["max_scaled_state_diff"] < 1e-12
+    assert agree["max_scaled_estimate_diff"] < 1e-12
+    final = bl.numpy_rk4(data, horizon=H, dt=DT)
+    np.testing.assert_array_equal(final, y[:, -1])
+
+
+def test_solve_ivp_baseline_agrees_with_dobjax(case):
+    sc, gains, x_ref, est_ref = case
+    data = bl.select(bl.loop_data(sc, gains, paper.NOMINAL_PARAMS), slice(1, 2))
+    y, nfev = bl.solve_ivp_dop853(data, horizon=H, dt=DT)
+    assert nfev > 0
+    agree = bench.check_agreement(
+        "solve_ivp", y, data, x_ref[..., 1:2], est_ref[..., 1:2], horizon=H
+    )
+    assert agree["max_scaled_state_diff"] < bench.AGREEMENT_TOL
+
+
+def test_diffrax_baseline_agrees_with_dobjax(case):
+    """diffrax is in the test extra (optional for the bench itself)."""
+    sc, gains, x_ref, est_ref = case
+    data = bl.loop_data(sc, gains, paper.NOMINAL_PARAMS)
+    import jax
+
+    y = bl.diffrax_rk4(horizon=H, dt=DT, record=True)(jax.tree.map(jnp.asarray, data))
+    agree = bench.check_agreement("diffrax", y, data, x_ref, est_ref, horizon=H)
+    assert agree["max_scaled_state_diff"] < 1e-12
+
+
+def test_a_wrong_baseline_is_refused(case):
+    """The same numpy loop on a controller designed on another model (a 1% heavier nominal
+    mass) drifts from dobjax's trajectory, and the check refuses its timing."""
+    sc, gains, x_ref, est_ref = case
+    wrong = paper.NOMINAL_PARAMS._replace(M=1.01 * paper.NOMINAL_PARAMS.M)
+    data = bl.loop_data(sc, gains, wrong)
+    y = bl.numpy_rk4(data, horizon=H, dt=DT, record=True)
+    with pytest.raises(bench.BaselineMismatchError, match="numpy baseline disagrees"):
+        bench.check_agreement("numpy", y, data, x_ref, est_ref, horizon=H)
+
+
+def test_agreement_scales_each_component():
+    b = np.ones((2, 5, 1))
+    b[1] *= 1000.0
+    a = b.copy()
+    a[1, 3, 0] += 1.0  # 1e-3 of component 1's scale
+    assert bl.agreement(a, b) == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match="shapes differ"):
+        bl.agreement(a[:, :4], b)
+
+
+def test_bench_out_is_a_folder_is_a_one_line_error(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("DOBJAX_CACHE_DIR", "")  # no persistent cache in the test process
+    assert cli.main(["bench", "--quick", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("dobjax bench: error: --out")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bench_quick_writes_every_key(tmp_path):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    env["DOBJAX_CACHE_DIR"] = str(tmp_path / "cache")
+    out = tmp_path / "sub" / "bench.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "tuning.cli", "bench", "--quick", "--out", str(out)],
+        capture_output=True, text=True, cwd=tmp_path, env=env,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(out.read_text())
+    assert not [p for p in out.parent.iterdir() if p.name.endswith(".tmp")]
+    m = doc["machine"]
+    for key in ("cpu_model", "cpu_cores", "jax_version", "backend", "device_kind"):
+        assert m[key], key
+    impls = {r["impl"] for r in doc["forward"]}
+    assert {"dobjax", "numpy", "solve_ivp", "diffrax"} <= impls
+    for r in doc["forward"]:
+        assert r["dtype"] in ("float64", "float32")
+        assert r["scenario_steps_per_s"] > 0 and r["batch"] >= 1
+    assert {r["dtype"] for r in doc["forward"] if r["impl"] == "dobjax"} == {"float64", "float32"}
+    for name in ("numpy", "solve_ivp", "diffrax"):
+        assert doc["agreement"][name]["max_scaled_state_diff"] <= bench.AGREEMENT_TOL
+    assert [r["batch"] for r in doc["grad_ratio"]] == list(bench.SIZES[True]["batches"])
+    assert all(r["ratio"] > 0 for r in doc["grad_ratio"])
+    cases = {(r["horizon_s"], r["checkpointed"]) for r in doc["memory"]}
+    assert cases == {(h, c) for h in bench.SIZES[True]["memory_horizons"] for c in (True, False)}
+    for r in doc["memory"]:
+        assert r["batch"] == bench.SIZES[True]["memory_batch"]
+        assert r["peak_bytes"] >= 0 and r["xla_estimate_bytes"] > 0
+    keys = {"rollout_cold", "rollout_warm", "tune_step_cold", "tune_step_warm"}
+    assert set(doc["compile_s"]) == keys and all(v >= 0 for v in doc["compile_s"].values())
+    assert doc["compile_detail"]["tune_step_cold"]["cache_files"] > 0
+    assert 0 <= doc["float32"]["rms_error_max_rel_dev"] < 1e-3
+    assert "| batch | dobjax f64 |" in proc.stdout and str(out) in proc.stdout
+    assert any((tmp_path / "cache").rglob("*")), "the command line's compilation cache is off"
