@@ -175,7 +175,7 @@ def rms_distribution_figure(path: Path, sets) -> Path:
     return _save(fig, path)
 
 
-def influence_figure(path: Path, sets, max_points: int = 4000) -> Path:
+def influence_figure(path: Path, sets, max_points: int = 2000) -> Path:
     """Weighted RMS error against each gain set's most influential parameter.
 
     ``sets``: ``(label, parameter name, x, weighted RMS error, Spearman rho)``.
