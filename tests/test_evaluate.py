@@ -26,7 +26,6 @@ import pytest
 
 from dobjax.metrics import from_summary
 from dobjax.sampling import sample_noise_at, sample_scenarios_at
-from dobjax.scenario import MeasurementNoise
 from dobjax.simulation import rollout_summary
 from tuning import cli, config, evaluate, gainset
 from tuning.objective import controller_for
@@ -162,6 +161,20 @@ def test_compiled_once_for_every_chunk_and_gain_set(run):
     assert engine.traces == 1
 
 
+def test_interrupted_run_leaves_no_partial_files(run, tmp_path):
+    cfg = config.load(run["cfg_path"])
+    sets = evaluate.load_gain_sets([TUNED], "dob", include_paper=True)
+
+    def stop(done, total, text):
+        if done == 3:  # the second chunk: the table has rows by then
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        evaluate.evaluate(cfg, sets, tmp_path, engine=run["engine"], progress=stop)
+    assert list(tmp_path.iterdir()) == []
+    assert run["engine"].traces == 1  # the compiled programs were reused
+
+
 def test_table_matches_an_unchunked_batch(run, reference):
     ref, scenarios = reference
     rows = run["rows"]
@@ -293,48 +306,42 @@ def test_one_device_and_two_devices_agree(run, two_devices):
 # ----------------------------------------------------------------------------- noise
 
 
-def test_measurement_noise_reaches_the_controller():
-    cfg = config.load(
-        overrides={
-            "controller": "computed_torque",
-            "simulation": {"horizon": 0.05},
-            "evaluation": {
-                "scenarios": 3,
-                "measurement_noise": {
-                    "phi": [0.0, 0.02],
-                    "l": {"low": 1e-3, "high": 1e-2, "log": True},
-                },
-            },
-        }
-    )
+def test_measurement_noise_reaches_the_controller(run, reference):
+    """The main run's config with noise on phi and l: one compiled program, which with zero
+    deviations is exactly the main run's noise-free loop."""
+    over = json.loads(json.dumps(CONFIG))
+    over["evaluation"]["measurement_noise"] = {
+        "phi": [0.0, 0.02],
+        "l": {"low": 1e-3, "high": 1e-2, "log": True},
+    }
+    cfg = config.load(overrides=over)
     noise = config.noise_distribution(cfg)
     assert noise is not None and noise.std[1].high == 0.0
-    sets = evaluate.load_gain_sets([], "computed_torque", include_paper=True)
-    doc = evaluate.evaluate(cfg, sets, None)
-    assert doc["measurement_noise"] is True
-    # the same rollouts by hand, from the documented draws
     engine = evaluate.make_engine(cfg)
-    idx = jnp.arange(3)
-    sc = sample_scenarios_at(engine.dist, engine.key, idx)
-    std, keys = sample_noise_at(noise, engine.key, idx)
-    ctl = controller_for("computed_torque")
-    gains = sets[0].gains
-
-    @jax.jit
-    def by_hand(sc, std, keys):
-        def one(s, sd, k):
-            noise = MeasurementNoise(sd, k)
-            return from_summary(
-                rollout_summary(ctl, gains, s, horizon=0.05, dt=1e-3, noise=noise)
-            ).rms_error
-
-        return jax.vmap(one)(sc, std, keys)
-
-    noisy = np.asarray(by_hand(sc, std, keys))
-    clean = np.asarray(by_hand(sc, jnp.zeros_like(std), keys))  # x + 0 z: the noise-free loop
-    got = doc["gain_sets"]["paper"]["rms_error"]["max"]
-    np.testing.assert_allclose(got, np.max(noisy, axis=0), rtol=1e-12)
-    assert not np.allclose(got, np.max(clean, axis=0), rtol=1e-6)
+    sets = evaluate.load_gain_sets([TUNED], "dob", include_paper=False)
+    doc = evaluate.evaluate(cfg, sets, None, engine=engine)
+    assert doc["measurement_noise"] is True and engine.traces == 1
+    sc, (std, keys) = engine.chunk_scenarios(0)
+    # the deviations are the documented draws (to rounding: jit may fuse exp/log)
+    want = np.asarray(sample_noise_at(noise, engine.key, jnp.arange(CHUNK))[0])
+    np.testing.assert_allclose(np.asarray(std), want, rtol=1e-15)
+    assert np.all(want[:, 0] > 0) and np.all(want[:, 1] == 0) and np.all(want[:, 2] >= 1e-3)
+    gains = engine.place(sets[0].gains)
+    zeros = jax.device_put(np.zeros(std.shape), engine.batch)
+    noisy = engine.metrics(gains, sc, (std, keys))
+    clean = engine.metrics(gains, sc, (zeros, keys))
+    ref = reference[0]["tuned_dob"]
+    np.testing.assert_array_equal(clean["diverged"], ref.diverged[:CHUNK])
+    np.testing.assert_array_equal(noisy["diverged"], ref.diverged[:CHUNK])
+    ok = ~ref.diverged[:CHUNK]
+    assert ok.any()
+    np.testing.assert_allclose(clean["rms_error"][ok], ref.rms_error[:CHUNK][ok], rtol=1e-12)
+    assert np.all(np.abs(noisy["rms_error"][ok] / clean["rms_error"][ok] - 1) > 1e-6)
+    # and the summary is of the noisy loop
+    s = doc["gain_sets"]["tuned_dob"]
+    main = run["summary"]["gain_sets"]["tuned_dob"]
+    assert s["diverged_index"] == main["diverged_index"]
+    assert not np.allclose(s["rms_error"]["mean"], main["rms_error"]["mean"], rtol=1e-6)
 
 
 def test_zero_noise_is_no_noise():

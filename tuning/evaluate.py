@@ -639,7 +639,6 @@ def evaluate(
     programs.
     """
     e = cfg["evaluation"]
-    sim = cfg["simulation"]
     engine = make_engine(cfg, devices=devices) if engine is None else engine
     writes = out is not None and jax.process_index() == 0
     table = TableWriter(Path(out) / "scenarios.csv") if writes else None
@@ -648,11 +647,27 @@ def evaluate(
             engine, sets, e["scenarios"], chunk=e["chunk"], budget_mib=e["memory_budget_mib"],
             table=table, progress=progress,
         )  # fmt: skip
+        doc = _document(cfg, engine, sets, res)
+        if not writes:
+            return doc
+        import json
+
+        out = Path(out)
+        written = _figures(out, engine, sets, res, doc) if plots else []
+        summary = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+        written.append(io.write_text_atomic(out / "summary.json", summary))
+        written.insert(0, table.commit())  # the table last: no partial output if interrupted
     except BaseException:
         if table is not None:
             table.abort()
         raise
-    doc = {
+    doc["written"] = [str(p) for p in written]
+    return doc
+
+
+def _document(cfg: dict, engine: Engine, sets, res: Results) -> dict[str, Any]:
+    e, sim = cfg["evaluation"], cfg["simulation"]
+    return {
         "format": FORMAT,
         "controller": cfg["controller"],
         "scenarios": e["scenarios"],
@@ -674,21 +689,6 @@ def evaluate(
         "config": cfg,
         "versions": gainset.versions(),
     }
-    if not writes:
-        return doc
-    import json
-
-    out = Path(out)
-    written = [table.commit()]
-    if plots:
-        written += _figures(out, engine, sets, res, doc)
-    written.append(
-        io.write_text_atomic(
-            out / "summary.json", json.dumps(doc, indent=2, allow_nan=False) + "\n"
-        )
-    )
-    doc["written"] = [str(p) for p in written]
-    return doc
 
 
 def _figures(out: Path, engine: Engine, sets, res: Results, doc) -> list[Path]:
