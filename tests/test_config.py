@@ -268,3 +268,57 @@ def test_file_that_is_not_utf8(tmp_path):
     p.write_bytes('{"controller": "döb"}'.encode("latin-1"))
     msg = error_of(path=p)
     assert str(p) in msg, msg
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def test_evaluation_defaults_and_noise():
+    cfg = config.load()
+    assert cfg["evaluation"]["scenarios"] == 1024 and cfg["evaluation"]["include_paper"] is True
+    assert config.noise_distribution(cfg) is None  # all zero: the noise-free loop
+    cfg = config.load(
+        overrides={
+            "evaluation": {
+                "measurement_noise": {
+                    "phi": [0.0, 0.01],
+                    "dl": {"low": 1e-3, "high": 1e-2, "log": True},
+                }
+            }
+        }
+    )
+    n = config.noise_distribution(cfg)
+    assert n.std == (Range(0.0, 0.01), Range(0.0, 0.0), Range(0.0, 0.0), Range(1e-3, 1e-2, True))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "words"),
+    [
+        ({"evaluation": {"scenarios": 0}}, "evaluation.scenarios", "positive"),
+        ({"evaluation": {"scenarios": 2.5}}, "evaluation.scenarios", "whole number"),
+        ({"evaluation": {"chunk": 0}}, "evaluation.chunk", "positive"),
+        ({"evaluation": {"chunk": True}}, "evaluation.chunk", "number"),
+        ({"evaluation": {"memory_budget_mib": -1}}, "evaluation.memory_budget_mib", "positive"),
+        ({"evaluation": {"include_paper": 1}}, "evaluation.include_paper", "true or false"),
+        ({"evaluation": {"seed": -1}}, "evaluation.seed", "negative"),
+        (
+            {"evaluation": {"measurement_noise": {"l": -0.1}}},
+            "evaluation.measurement_noise.l",
+            "negative",
+        ),
+        (
+            {"evaluation": {"measurement_noise": {"phi": [0.2, 0.1]}}},
+            "evaluation.measurement_noise.phi",
+            "empty range",
+        ),
+        (
+            {"evaluation": {"measurement_noise": {"x": 0.1}}},
+            "evaluation.measurement_noise.x",
+            "unknown",
+        ),
+        ({"evaluation": {"n": 10}}, "evaluation.n", "unknown"),
+    ],
+)
+def test_evaluation_errors(overrides, key, words):
+    msg = error_of(overrides)
+    assert f"'{key}'" in msg and words in msg, msg

@@ -223,3 +223,43 @@ def test_vmapped_rollout_over_a_sampled_batch(dist):
     # Different plants and disturbances give different closed loops.
     x = np.asarray(trajs.x)
     assert np.max(np.abs(x[0] - x[1])) > 1e-6 and np.max(np.abs(x[1] - x[2])) > 1e-6
+
+
+# ----------------------------------------------------------------------------- per-index draws
+
+
+def test_indexed_draws_do_not_depend_on_the_batch(dist):
+    """Scenario i is the same whether drawn among 5 or among 8, in any order, jitted or not."""
+    from dobjax.sampling import sample_scenarios_at
+
+    key = jax.random.PRNGKey(11)
+    a = sample_scenarios_at(dist, key, jnp.arange(5))
+    b = sample_scenarios_at(dist, key, jnp.array([7, 4, 3, 6, 5, 0]))
+    c = jax.jit(lambda i: sample_scenarios_at(dist, key, i))(jnp.arange(3, 5))
+    for x, y, z in zip(leaves(a), leaves(b), leaves(c), strict=True):
+        assert x.shape[0] == 5 and y.shape[0] == 6
+        np.testing.assert_array_equal(x[3], y[2])
+        np.testing.assert_array_equal(x[4], y[1])
+        np.testing.assert_array_equal(x[0], y[5])
+        np.testing.assert_allclose(x[3:5], z, rtol=1e-15, atol=0)
+    # distinct scenarios differ, and each draw lies in its range
+    m = np.asarray(a.params.M)
+    assert len(np.unique(m)) == 5 and np.all((m >= 1.3) & (m <= 1.7))
+    np.testing.assert_array_equal(np.asarray(a.params.g), 9.81)
+
+
+def test_noise_draws():
+    from dobjax.sampling import NoiseDistribution, sample_noise_at
+
+    noise = NoiseDistribution((Range(0.0, 0.1), fixed(0.0), Range(1e-3, 1e-1, True), fixed(0.25)))
+    key = jax.random.PRNGKey(0)
+    std, keys = sample_noise_at(noise, key, jnp.arange(6))
+    std, keys = np.asarray(std), np.asarray(keys)
+    assert std.shape == (6, 4) and keys.shape == (6, 2) and keys.dtype == np.uint32
+    assert np.all((std[:, 0] >= 0) & (std[:, 0] <= 0.1)) and len(np.unique(std[:, 0])) == 6
+    assert np.all(std[:, 1] == 0.0) and np.all(std[:, 3] == 0.25)
+    assert np.all((std[:, 2] >= 1e-3) & (std[:, 2] <= 1e-1))
+    assert len({tuple(k) for k in keys}) == 6
+    s2, k2 = sample_noise_at(noise, key, jnp.array([5, 2]))
+    np.testing.assert_array_equal(np.asarray(s2), std[[5, 2]])
+    np.testing.assert_array_equal(np.asarray(k2), keys[[5, 2]])
