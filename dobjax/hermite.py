@@ -34,7 +34,20 @@ def evaluate(c, s):
 
 
 def integral_of_power(h, c, power: int) -> Array:
-    """``integral of p(t)^power dt`` over the step (exact for power <= 2)."""
+    """``integral of p(t)^power dt`` over the step, in closed form for powers 1 and 2.
+
+    Higher powers use the 4-point Gauss-Legendre rule (exact up to degree 7, so power 2 too).
+    """
+    a0, a1, a2, a3 = c
+    if power == 1:
+        return h * (a0 + a1 / 2.0 + a2 / 3.0 + a3 / 4.0)
+    if power == 2:
+        return h * (
+            a0 * (a0 + a1 + (2.0 / 3.0) * a2 + 0.5 * a3)
+            + a1 * ((1.0 / 3.0) * a1 + 0.5 * a2 + 0.4 * a3)
+            + a2 * (0.2 * a2 + (1.0 / 3.0) * a3)
+            + (1.0 / 7.0) * a3 * a3
+        )
     return h * sum(w * evaluate(c, s) ** power for s, w in zip(GL_NODES, GL_WEIGHTS, strict=True))
 
 

@@ -11,7 +11,7 @@ in tests/test_integrate.py.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 
@@ -57,3 +57,42 @@ def rk4(f: VectorField, t, y, dt, f_rest=None):
 
 
 INTEGRATORS = {"euler": euler, "heun": heun, "rk4": rk4}
+
+
+class Tableau(NamedTuple):
+    """An explicit Runge-Kutta method: stage nodes ``c``, coefficients ``a`` and weights ``b``."""
+
+    nodes: tuple[float, ...]
+    a: tuple[tuple[float, ...], ...]  # a[i] combines stages 0..i-1 into stage i
+    b: tuple[float, ...]
+
+
+#: The same three methods as tableaus, for :func:`explicit_rk`.
+TABLEAUS = {
+    "euler": Tableau((0.0,), ((),), (1.0,)),
+    "heun": Tableau((0.0, 1.0), ((), (1.0,)), (0.5, 0.5)),
+    "rk4": Tableau(
+        (0.0, 0.5, 0.5, 1.0),
+        ((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
+        (1 / 6, 1 / 3, 1 / 3, 1 / 6),
+    ),
+}
+
+
+def explicit_rk(tableau: Tableau, f, t, y, dt):
+    """One step of ``tableau`` for a field ``f(i, t, y) -> (y_dot, aux)`` told its stage ``i``.
+
+    The stage index lets the caller hand each stage inputs it computed once (the rollout gives
+    the reference and disturbance at each node) and build ``aux`` only at stage 0. The
+    arithmetic is that of :func:`euler`, :func:`heun` and :func:`rk4` (zero coefficients are
+    skipped), so both forms give the same numbers.
+    """
+    ks, aux = [], None
+    for i, (c, a) in enumerate(zip(tableau.nodes, tableau.a, strict=True)):
+        pairs = [(w, k) for w, k in zip(a, ks, strict=False) if w != 0.0]
+        yi = _combine(y, dt, [k for _, k in pairs], [w for w, _ in pairs]) if pairs else y
+        k_i, aux_i = f(i, t + c * dt if c else t, yi)
+        if i == 0:
+            aux = aux_i
+        ks.append(k_i)
+    return _combine(y, dt, ks, list(tableau.b)), aux

@@ -19,6 +19,8 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from dobjax.fastmath import sincos
+
 
 class ArmParams(NamedTuple):
     """Physical parameters of the arm (Section 4.1). Every leaf may carry a batch axis."""
@@ -47,13 +49,17 @@ def drift(params: ArmParams, x: Array) -> Array:
     a2 = params.alpha_s / (M * l**2)
     a3 = params.k_f / M
     a4 = params.k_s / M - dphi**2
-    ddphi = -a1 * dphi - a2 * phi - (g / l) * jnp.sin(phi)
-    ddl = -a3 * dl - a4 * l + g * jnp.cos(phi)
+    sin_phi, cos_phi = sincos(phi)
+    ddphi = -a1 * dphi - a2 * phi - (g / l) * sin_phi
+    ddl = -a3 * dl - a4 * l + g * cos_phi
     return jnp.stack([ddphi, ddl])
 
 
 def arm_dynamics(params: ArmParams, x: Array, u: Array, d: Array) -> Array:
     """Time derivative of the arm state, ``x_dot`` of shape (4,), for one scenario.
+
+    The same equations as ``input_gain(x) * u + drift(x) - d``, with ``sin``, ``cos``, ``1/l``
+    and ``1/(M l^2)`` computed once: this is the closed loop's inner loop.
 
     Args:
       params: the arm's physical parameters.
@@ -61,13 +67,33 @@ def arm_dynamics(params: ArmParams, x: Array, u: Array, d: Array) -> Array:
       u: actuator inputs ``[u1, u2]``, shape (2,).
       d: external disturbances ``[d1, d2]`` (accelerations), shape (2,).
     """
-    qdd = input_gain(params, x) * u + drift(params, x) - d
-    return jnp.stack([x[1], qdd[0], x[3], qdd[1]])
+    phi, dphi, l, dl = x[0], x[1], x[2], x[3]
+    M, g = params.M, params.g
+    sin_phi, cos_phi = sincos(phi)
+    inv_l = 1.0 / l
+    inv_Ml2 = inv_l * inv_l / M
+    ddphi = (
+        (params.alpha_m * u[0] - params.alpha_f * dphi - params.alpha_s * phi) * inv_Ml2
+        - (2.0 * dl * dphi + g * sin_phi) * inv_l
+        - d[0]
+    )
+    ddl = (params.k_m * u[1] - params.k_f * dl - params.k_s * l) / M + (
+        dphi * dphi * l + g * cos_phi - d[1]
+    )
+    return jnp.stack([dphi, ddphi, dl, ddl])
 
 
 def nominal_inverse(params: ArmParams, x: Array, v: Array) -> Array:
     """Computed-torque input ``u`` that makes the model ``params`` accelerate as ``v`` (Sec. 3.2).
 
-    Solves ``b(x) u + f(x) = v`` for ``u``: ``u = (v - f(x)) / b(x)``, shape (2,).
+    Solves ``b(x) u + f(x) = v`` for ``u``: ``u = (v - f(x)) / b(x)``, shape (2,), written out
+    so that it costs no division by ``b``.
     """
-    return (v - drift(params, x)) / input_gain(params, x)
+    phi, dphi, l, dl = x[0], x[1], x[2], x[3]
+    M, g = params.M, params.g
+    sin_phi, cos_phi = sincos(phi)
+    u1 = (v[0] + (2.0 * dl * dphi + g * sin_phi) / l) * (M * l * l) + (
+        params.alpha_f * dphi + params.alpha_s * phi
+    )
+    u2 = (v[1] - dphi * dphi * l - g * cos_phi) * M + (params.k_f * dl + params.k_s * l)
+    return jnp.stack([u1 / params.alpha_m, u2 / params.k_m])

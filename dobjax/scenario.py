@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from dobjax.fastmath import sum_last
 from dobjax.plant import ArmParams
 
 
@@ -53,6 +54,17 @@ class Scenario(NamedTuple):
     initial_offset: ArrayLike  # (4,) added to [phi_d(0), phi_d'(0), l_d(0), l_d'(0)]
 
 
+class MeasurementNoise(NamedTuple):
+    """Gaussian measurement noise on the state the controller sees (one draw per step).
+
+    ``key`` is raw PRNG key data (``jax.random.PRNGKey(seed)``, shape (2,)), so a batch of noises
+    is the same pytree with a leading axis, like a batch of scenarios.
+    """
+
+    std: ArrayLike  # (4,) standard deviation per state component [phi, phi', l, l']
+    key: Array  # (2,) uint32
+
+
 class ReferenceSample(NamedTuple):
     """The reference and its first two derivatives at one instant; each (2,)."""
 
@@ -73,7 +85,7 @@ def reference_at(reference: Reference, t: ArrayLike) -> ReferenceSample:
 def disturbance_at(disturbance: Disturbance, t: ArrayLike) -> Array:
     """Evaluates the external disturbance ``d(t)``, shape (2,)."""
     arg = 2.0 * jnp.pi * jnp.asarray(disturbance.frequency) * t + disturbance.phase
-    return disturbance.bias + jnp.sum(disturbance.amplitude * jnp.sin(arg), axis=-1)
+    return disturbance.bias + sum_last(disturbance.amplitude * jnp.sin(arg))
 
 
 def initial_state(scenario: Scenario) -> Array:

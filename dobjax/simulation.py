@@ -16,6 +16,7 @@ finite but has left every meaningful regime (an unstable loop growing exponentia
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import jax
@@ -24,8 +25,16 @@ from jax import Array
 
 from dobjax import hermite, integrate
 from dobjax.controllers.base import Controller
+from dobjax.fastmath import sum_last
 from dobjax.plant import arm_dynamics
-from dobjax.scenario import ReferenceSample, Scenario, disturbance_at, initial_state, reference_at
+from dobjax.scenario import (
+    MeasurementNoise,
+    ReferenceSample,
+    Scenario,
+    disturbance_at,
+    initial_state,
+    reference_at,
+)
 
 
 class Trajectory(NamedTuple):
@@ -103,6 +112,78 @@ def _check_options(horizon: float, dt: float, integrator: str) -> int:
     return n
 
 
+class _Signals(NamedTuple):
+    """``sin`` and ``cos`` of every sinusoid's phase at the current instant."""
+
+    reference: tuple[Array, Array]  # (2,) each
+    disturbance: tuple[Array, Array]  # (2, J) each
+
+
+def _rotation(omega, dt, dtype):
+    """``(cos, sin)`` of ``omega dt``: the rotation that advances a phase by one interval."""
+    a = jnp.asarray(omega, dtype) * jnp.asarray(dt, dtype)
+    return jnp.cos(a), jnp.sin(a)
+
+
+def _rotate(sc, rot):
+    s, c = sc
+    cr, sr = rot
+    return s * cr + c * sr, c * cr - s * sr
+
+
+class _TimeSignals(NamedTuple):
+    """The time-only part of the closed loop, advanced by rotations instead of ``sin`` calls.
+
+    A sinusoid's phase at ``t + dt/2`` and ``t + dt`` follows from its ``(sin, cos)`` at ``t`` by
+    two fixed rotations, computed once per rollout. Each step starts from the end of the last, so
+    a step costs no transcendental call for the reference and the disturbance (the rounding
+    error grows by about one ulp per step: ~1e-12 relative after 10^4 steps).
+    """
+
+    omega_ref: Array  # (2,)
+    omega_dist: Array  # (2, J)
+    rotations: tuple  # per node offset (0.5, 1.0): ((ref cos, sin), (dist cos, sin))
+
+
+def _time_signals(scenario: Scenario, dt: float, dtype) -> tuple[_TimeSignals, _Signals]:
+    ref, dist = scenario.reference, scenario.disturbance
+    w_ref = 2.0 * jnp.pi * jnp.asarray(ref.frequency, dtype)
+    w_dist = 2.0 * jnp.pi * jnp.asarray(dist.frequency, dtype)
+    rotations = tuple(
+        (_rotation(w_ref, c * dt, dtype), _rotation(w_dist, c * dt, dtype)) for c in (0.5, 1.0)
+    )
+    p_ref = jnp.asarray(ref.phase, dtype)
+    p_dist = jnp.asarray(dist.phase, dtype)
+    sig0 = _Signals((jnp.sin(p_ref), jnp.cos(p_ref)), (jnp.sin(p_dist), jnp.cos(p_dist)))
+    return _TimeSignals(w_ref, w_dist, rotations), sig0
+
+
+def _advance(ts: _TimeSignals, sig: _Signals, node: float) -> _Signals:
+    rot_ref, rot_dist = ts.rotations[(0.5, 1.0).index(node)]
+    return _Signals(_rotate(sig.reference, rot_ref), _rotate(sig.disturbance, rot_dist))
+
+
+def _inputs(scenario: Scenario, ts: _TimeSignals, sig: _Signals):
+    """The reference sample, its time derivative (a tangent) and the disturbance at ``sig``."""
+    ref, dist = scenario.reference, scenario.disturbance
+    s, c = sig.reference
+    a, w = jnp.asarray(ref.amplitude), ts.omega_ref
+    aw, aww = a * w, a * w * w
+    r = ReferenceSample(q=ref.offset + a * s, dq=aw * c, ddq=-aww * s)
+    r_dot = ReferenceSample(q=aw * c, dq=-aww * s, ddq=-aww * w * c)
+    d = dist.bias + sum_last(jnp.asarray(dist.amplitude) * sig.disturbance[0])
+    return r, r_dot, d
+
+
+def _measurement(noise: MeasurementNoise | None, k, x):
+    """What the controller sees of ``x`` during step ``k``: ``x`` plus the step's noise draw."""
+    if noise is None:
+        return x
+    key = jax.random.fold_in(noise.key, jnp.asarray(k).astype(jnp.uint32))
+    z = jax.random.normal(key, x.shape, x.dtype)
+    return x + noise.std * z
+
+
 def _scan(
     controller,
     gains,
@@ -116,47 +197,102 @@ def _scan(
     emit,
     emit_init,
     checkpoint=False,
+    noise=None,
 ):
     """The shared scan: integrates, flags divergence and folds ``emit`` over the samples.
 
     ``emit(acc, k, t, x, sample) -> (acc, out)`` sees the sample at the start of each step (and,
-    after the scan, the final one); ``out`` is stacked over the steps.
+    after the scan, the final one); ``out`` is stacked over the steps. ``checkpoint`` nests the
+    scan in segments of about sqrt(n) steps whose insides are recomputed in reverse mode, so the
+    gradient stores O(sqrt(n)) carries and residuals instead of O(n).
     """
-    step_fn = integrate.INTEGRATORS[integrator]
-    f = closed_loop(controller, gains, scenario)
+    tableau = integrate.TABLEAUS[integrator]
     x0 = initial_state(scenario)
-    c0 = controller.init(gains, 0.0, x0, reference_at(scenario.reference, 0.0))
-    y0 = (x0, c0)
     dtype = x0.dtype
+    ts, sig0 = _time_signals(scenario, dt, dtype)
+    c0 = controller.init(
+        gains, 0.0, _measurement(noise, 0, x0), reference_at(scenario.reference, 0.0)
+    )
+    y0 = (x0, c0)
+
+    def dynamics(t, y, inputs, k, with_sample):
+        x, c = y
+        r, r_dot, d = inputs
+        xm = _measurement(noise, k, x)
+
+        def law(t_, x_, c_, r_):
+            return controller.step(gains, c_, t_, x_, r_)
+
+        out = law(t, xm, c, r)
+        x_dot = arm_dynamics(scenario.params, x, out.u, d)
+        y_dot = (x_dot, out.state_dot)
+        if not with_sample:
+            return y_dot, None
+        one = jnp.ones_like(t)
+        _, u_dot = jax.jvp(lambda *a: law(*a).u, (t, xm, c, r), (one, x_dot, out.state_dot, r_dot))
+        return y_dot, _Sample(out.u, u_dot, out.estimate, r)
 
     def is_bad(y):
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(y)]))
         return ~finite | (y[0][2] <= min_length) | (y[0][2] > max_length)
 
+    def step(y, sig, t, k):
+        nodes = {0.0: sig}
+        for node in tableau.nodes:
+            if node not in nodes:
+                nodes[node] = _advance(ts, sig, node)
+        inputs = {node: _inputs(scenario, ts, s) for node, s in nodes.items()}
+        return integrate.explicit_rk(
+            tableau,
+            lambda i, t_, y_: dynamics(t_, y_, inputs[tableau.nodes[i]], k, i == 0),
+            t, y, dt,
+        ), nodes[1.0] if 1.0 in nodes else _advance(ts, sig, 1.0)  # fmt: skip
+
     def body(carry, k):
-        y, diverged, diverged_at, acc = carry
+        y, sig, diverged, diverged_at, acc = carry
         t = k * jnp.asarray(dt, dtype)
-        y_new, sample = step_fn(f, t, y, dt, f.dynamics)
+        (y_new, sample), sig_next = step(y, sig, t, k)
         acc, out = emit(acc, k, t, y[0], sample)
         bad = is_bad(y_new)
         diverged_at = jnp.where(bad & ~diverged, t + dt, diverged_at)
         diverged = diverged | bad
         y_next = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), y, y_new)
-        return (y_next, diverged, diverged_at, acc), out
+        return (y_next, sig_next, diverged, diverged_at, acc), out
 
-    if checkpoint:
-        body = jax.checkpoint(body)
     # An initial state outside the valid region has diverged at t = 0 (it is frozen there).
     bad0 = is_bad(y0)
     at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
-    init = (y0, bad0, at0, emit_init(dtype))
-    (y_final, diverged, diverged_at, acc), outs = jax.lax.scan(
-        body, init, jnp.arange(n, dtype=dtype)
-    )
+    init = (y0, sig0, bad0, at0, emit_init(dtype))
+    steps = jnp.arange(n, dtype=dtype)
+    if checkpoint:
+        carry, outs = _nested_scan(body, init, steps)
+    else:
+        carry, outs = jax.lax.scan(body, init, steps)
+    y_final, sig_final, diverged, diverged_at, acc = carry
     t_final = jnp.asarray(n * dt, dtype)
-    _, sample_final = f(t_final, y_final)
+    _, sample_final = dynamics(
+        t_final, y_final, _inputs(scenario, ts, sig_final), jnp.asarray(n, dtype), True
+    )
     acc, out_final = emit(acc, jnp.asarray(n, dtype), t_final, y_final[0], sample_final)
     return acc, outs, out_final, diverged, diverged_at
+
+
+def _nested_scan(body, init, xs):
+    """``lax.scan(body, init, xs)`` in checkpointed segments of ~sqrt(n) steps (same result)."""
+    n = xs.shape[0]
+    seg = max(1, math.isqrt(n))
+    whole, rest = divmod(n, seg)
+
+    @jax.checkpoint
+    def segment(carry, xs_seg):
+        return jax.lax.scan(body, carry, xs_seg)
+
+    carry, outs = jax.lax.scan(segment, init, xs[: whole * seg].reshape(whole, seg))
+    outs = jax.tree.map(lambda o: o.reshape(whole * seg, *o.shape[2:]), outs)
+    if rest:
+        carry, outs_rest = segment(carry, xs[whole * seg :])
+        outs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outs, outs_rest)
+    return carry, outs
 
 
 def rollout(
@@ -169,6 +305,7 @@ def rollout(
     integrator: str = "rk4",
     min_length: float = 1e-3,
     max_length: float = 100.0,
+    noise: MeasurementNoise | None = None,
 ) -> Trajectory:
     """Simulates one closed-loop scenario and returns its sampled trajectory.
 
@@ -181,6 +318,9 @@ def rollout(
       integrator: ``"rk4"`` (default), ``"heun"`` or ``"euler"``; static.
       min_length: arm length [m] at or below which the rollout counts as diverged; static.
       max_length: arm length [m] above which the rollout counts as diverged; static.
+      noise: optional measurement noise: the controller sees ``x + std * N(0, 1)``, one draw per
+        step held over the step (a sampled sensor); the plant and the metrics use the true
+        ``x``. ``None`` (default): noise-free.
 
     Returns:
       The :class:`Trajectory` with its divergence flag.
@@ -192,7 +332,7 @@ def rollout(
         return acc, (x, sample)
 
     _, (xs, samples), (x_final, sample_final), diverged, diverged_at = _scan(
-        controller, gains, scenario, emit=emit, emit_init=lambda dtype: (),
+        controller, gains, scenario, emit=emit, emit_init=lambda dtype: (), noise=noise,
         **opts,
     )  # fmt: skip
 
@@ -262,11 +402,13 @@ def rollout_summary(
     min_length: float = 1e-3,
     max_length: float = 100.0,
     checkpoint: bool = False,
+    noise: MeasurementNoise | None = None,
 ) -> Summary:
     """Simulates one closed-loop scenario keeping only its :class:`Summary`.
 
     Arguments as for :func:`rollout`; ``settle_time`` starts the "after transients" interval and
-    ``checkpoint`` rematerialises each step in reverse mode (memory O(carry) per step).
+    ``checkpoint`` recomputes the rollout in reverse mode in segments of about sqrt(n) steps, so
+    the gradient's memory grows as sqrt(n) instead of n (same values).
     ``sq_control_rate`` uses the trapezoidal rule (it needs ``u''``, which is not recorded).
     """
     opts = _options(horizon, dt, integrator, min_length, max_length)
@@ -304,7 +446,7 @@ def rollout_summary(
 
     (_, sums), _, _, diverged, diverged_at = _scan(
         controller, gains, scenario, emit=emit, emit_init=emit_init, checkpoint=checkpoint,
-        **opts,
+        noise=noise, **opts,
     )  # fmt: skip
     return Summary(
         horizon=jnp.asarray(n * dt, diverged_at.dtype),

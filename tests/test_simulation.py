@@ -359,3 +359,49 @@ def test_summary_checkpoint_gives_the_same_value_and_gradient():
     assert float(v1) == pytest.approx(float(v0), rel=1e-14)
     assert np.all(np.asarray(g0) != 0)
     np.testing.assert_allclose(g1, g0, rtol=1e-12, atol=0)
+
+
+def test_checkpoint_segments_cover_any_step_count():
+    """sqrt(n) segments plus a remainder: 0.307 s is 307 steps = 17 x 18 + 1."""
+    setup = SETUPS["dob"]
+    sc = paper.scenario()
+    a, b = (
+        rollout_summary(setup.controller, setup.gains, sc, horizon=0.307, checkpoint=c)
+        for c in (False, True)
+    )
+    for key, v in a._asdict().items():
+        np.testing.assert_allclose(getattr(b, key), v, rtol=1e-14, atol=0, err_msg=key)
+
+
+# ----------------------------------------------------------------------------- noise
+
+
+def test_measurement_noise():
+    from dobjax.scenario import MeasurementNoise
+
+    setup = SETUPS["dob"]
+    sc = paper.scenario()
+    key = jax.random.PRNGKey(3)
+
+    def run_with(noise):
+        return rollout(setup.controller, setup.gains, sc, horizon=0.2, noise=noise)
+
+    clean = run_with(None)
+    zero = run_with(MeasurementNoise(jnp.zeros(4), key))
+    np.testing.assert_allclose(zero.x, clean.x, rtol=1e-13, atol=1e-14)  # rounding only
+    std = jnp.array([1e-3, 1e-2, 1e-3, 1e-2])
+    noisy = run_with(MeasurementNoise(std, key))
+    again = run_with(MeasurementNoise(std, key))
+    other = run_with(MeasurementNoise(std, jax.random.PRNGKey(4)))
+    np.testing.assert_array_equal(noisy.x, again.x)  # reproducible from the key
+    assert float(jnp.max(jnp.abs(noisy.x - clean.x))) > 1e-6
+    assert float(jnp.max(jnp.abs(noisy.x - other.x))) > 1e-6
+    assert not bool(noisy.diverged)
+    # batched: one key per scenario, vmapped with the scenario
+    keys = jax.random.split(key, 3)
+    batched = jax.vmap(
+        lambda k: rollout_summary(
+            setup.controller, setup.gains, sc, horizon=0.2, noise=MeasurementNoise(std, k)
+        )
+    )(keys)
+    assert len(set(np.asarray(batched.sq_error[:, 0]).tolist())) == 3

@@ -40,6 +40,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from dobjax.controllers.base import Controller, ControlOutput, pd_acceleration, split_axes
+from dobjax.fastmath import sincos, sum_last
 from dobjax.plant import ArmParams
 
 
@@ -82,10 +83,11 @@ def adaptive(model: ArmParams, *, input_gain_floor: float = 0.1) -> Controller:
         q, dq = split_axes(x)
         phi, dphi, l, dl = x[0], x[1], x[2], x[3]
         n = jnp.stack([1.0 / (model.M * l**2), 1.0 / model.M * jnp.ones_like(l)])
+        sin_phi, cos_phi = sincos(phi)
         g_known = jnp.stack(
             [
-                -2.0 * dl * dphi / l - model.g / l * jnp.sin(phi),
-                dphi**2 * l + model.g * jnp.cos(phi),
+                -2.0 * dl * dphi / l - model.g / l * sin_phi,
+                dphi**2 * l + model.g * cos_phi,
             ]
         )
         th = state.theta_hat
@@ -95,7 +97,7 @@ def adaptive(model: ArmParams, *, input_gain_floor: float = 0.1) -> Controller:
         f = n[:, None] * jnp.stack([-q, -dq, u], axis=-1)  # regressor, (2, 3)
         e = state.x_hat - jnp.stack([q, dq], axis=-1)
         c0, c1 = gains.observer[:, 0], gains.observer[:, 1]
-        model_acc = jnp.sum(th * f, axis=-1) + g_known
+        model_acc = sum_last(th * f) + g_known
         x_hat_dot = jnp.stack([state.x_hat[:, 1], model_acc - c0 * e[:, 0] - c1 * e[:, 1]], axis=-1)
         BtPe = gains.P[:, 1, 0] * e[:, 0] + gains.P[:, 1, 1] * e[:, 1]
         theta_dot = -f * BtPe[:, None]

@@ -36,6 +36,7 @@ from jax.typing import ArrayLike
 
 from dobjax import design
 from dobjax.controllers.base import Controller, ControlOutput, pd_acceleration, split_axes
+from dobjax.fastmath import sum_last
 from dobjax.plant import ArmParams, drift, input_gain, nominal_inverse
 
 OBSERVER_INPUTS = ("uncorrected", "corrected")
@@ -105,7 +106,7 @@ def dob(
         q, dq = split_axes(x)
         e = state.x_hat - jnp.stack([q, dq], axis=-1)  # observer error, (2, 2)
         K_o = state.K_o if integrated else gains.K_o
-        d_hat = state.d_hat_o - jnp.sum(K_o * e, axis=-1) if correction else state.d_hat_o
+        d_hat = state.d_hat_o - sum_last(K_o * e) if correction else state.d_hat_o
         v = pd_acceleration(gains.k, q, dq, r) - d_hat
         u = nominal_inverse(model, x, v) if nominal == "computed_torque" else v
         d_obs = state.d_hat_o if observer_input == "uncorrected" else d_hat
