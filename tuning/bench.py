@@ -88,6 +88,10 @@ class BaselineMismatchError(RuntimeError):
     """A baseline's trajectory does not agree with dobjax's: its timing is not reported."""
 
 
+class WorkerError(RuntimeError):
+    """A measurement process failed; the message ends with its last line of stderr."""
+
+
 # ----------------------------------------------------------------------------- inputs
 
 
@@ -532,7 +536,7 @@ def run_worker(kind: str, params: dict, *, cache_dir: str | None = None) -> dict
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(_RESULT)]
     if proc.returncode != 0 or not lines:
         tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
-        raise RuntimeError(f"bench worker {kind} failed (exit {proc.returncode}): {tail}")
+        raise WorkerError(f"bench worker {kind} failed (exit {proc.returncode}): {tail}")
     return json.loads(lines[-1][len(_RESULT) :])
 
 

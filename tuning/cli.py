@@ -15,6 +15,23 @@ class UsageError(Exception):
     """A problem with what the user asked for; reported in one line, exit code 2."""
 
 
+def _cpu_devices() -> None:
+    """One JAX CPU device per core (before JAX is imported), so batches shard over every core.
+
+    XLA runs one program on one core; ``dobjax evaluate`` and ``dobjax bench`` split their batch
+    over ``jax.local_devices()``, which on a CPU-only machine then means every core.
+    ``DOBJAX_CPU_DEVICES`` overrides the count; an ``XLA_FLAGS`` that already sets it wins.
+    """
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" in flags or "jax" in sys.modules:
+        return
+    count = int(os.environ.get("DOBJAX_CPU_DEVICES") or os.cpu_count() or 1)
+    if count > 1:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
 def configure_jax() -> None:
     """Float64, and JAX's persistent compilation cache for every command.
 
@@ -25,6 +42,7 @@ def configure_jax() -> None:
     import os
     from pathlib import Path
 
+    _cpu_devices()
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -124,9 +142,13 @@ def cmd_bench(args) -> int:
     if out.exists() and out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a folder, not a file")
     io.prepare_out_dir(out.parent)  # before the measurements: a bad --out fails at once
-    doc = bench.run_bench(
-        args.quick, progress=lambda msg: print(f"  {msg} ...", file=sys.stderr, flush=True)
-    )
+    try:
+        doc = bench.run_bench(
+            args.quick, progress=lambda msg: print(f"  {msg} ...", file=sys.stderr, flush=True)
+        )
+    except (bench.BaselineMismatchError, bench.WorkerError) as e:  # not the user's doing: exit 1
+        print(f"dobjax bench: error: {e}", file=sys.stderr)
+        return 1
     io.write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
     print(bench.table(doc))
     print(f"wrote {out} in {doc['wall_s']:.1f} s")
