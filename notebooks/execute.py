@@ -105,7 +105,8 @@ def _kernel_manager(kernel_dir: Path):
     from jupyter_client.kernelspec import KernelSpecManager
     from jupyter_client.manager import KernelManager
 
-    write_kernel_spec(kernel_dir / KERNEL_NAME)
+    if not (kernel_dir / KERNEL_NAME).exists():
+        write_kernel_spec(kernel_dir / KERNEL_NAME)
     ksm = KernelSpecManager(kernel_dirs=[str(kernel_dir)], ensure_native_kernel=False)
     return KernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=ksm)
 
@@ -160,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
                 problems.append(f"no '{MARKER.strip()}' line in the outputs")
             elif args.write:
                 nbformat.write(nb, path)
+                if committed is not None:
+                    for change in compare(committed, fresh, rtol=args.rtol):
+                        print(f"     {path.name} changed: {change}")
             elif committed is None:
                 problems.append("the committed notebook has no findings: run with --write")
             else:
