@@ -12,8 +12,9 @@ dt = 1e-3) on batches whose plant parameters are spread +-10% per scenario
 2. ``value_and_grad`` of the tuner's tracking cost (``tuning.objective``, gains through
    ``make_dob_gains``, ``checkpoint=True``) as a ratio to the forward pass;
 3. the peak memory of that gradient, checkpointed and not, each case in a fresh process
-   (``ru_maxrss`` above the process's footprint before compiling, with XLA's own estimate; a
-   case whose estimate exceeds the limit is not run);
+   (the kernel's peak resident size during the call above the size before it, with XLA's
+   own estimate of temp + argument + output bytes; a case whose estimate exceeds the limit
+   is not run);
 4. cold and warm compile time of the forward rollout and of the tuning step
    (``tuning.optimise.make_step``), each in a fresh process with the command line's persistent
    compilation cache: empty folder, then the folder the cold run filled;
@@ -591,9 +592,29 @@ def _rss_now() -> int:
         return 0
 
 
-def _maxrss() -> int:
+def _peak_rss() -> int:
+    """This process's peak resident memory: the kernel's high-water mark ``VmHWM``.
+
+    Not ``ru_maxrss``: on Linux that carries over the parent's resident size from the fork
+    into the exec'd child, so a child of a large process starts with the parent's peak.
+    """
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return r if sys.platform == "darwin" else r * 1024  # Linux reports KiB
+
+
+def _reset_peak_rss() -> bool:
+    """Resets ``VmHWM`` to the current resident size (Linux ``clear_refs`` 5); False if not."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return True
 
 
 class _RssSampler:
@@ -625,16 +646,17 @@ def _worker_memory(p: dict) -> dict:
     vg, z0 = grad_problem(H, checkpoint=ck, dt=p["dt"])
     sc = make_batch(B)
     _block(jax.numpy.zeros(()) + 1.0)  # the runtime is up
-    base = _maxrss()
+    base = _rss_now()
+    _reset_peak_rss()
     compiled = vg.lower(z0, sc).compile()
-    after_compile = _maxrss()
+    compile_peak = _peak_rss() - base
     ma = compiled.memory_analysis()
     est = None
     if ma is not None:
         est = int(ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes)
     row = {
         "horizon_s": H, "batch": B, "checkpointed": ck, "peak_bytes": None,
-        "xla_estimate_bytes": est, "compile_peak_bytes": after_compile - base,
+        "xla_estimate_bytes": est, "compile_peak_bytes": compile_peak,
     }  # fmt: skip
     if est is not None and est > p["limit"]:
         row["skipped"] = (
@@ -643,12 +665,16 @@ def _worker_memory(p: dict) -> dict:
         )
         return row
     before = _rss_now()
+    # Peak of the call alone where the kernel lets the high-water mark be reset after
+    # compiling; otherwise it includes compilation (peak_includes_compile).
+    row["peak_includes_compile"] = not _reset_peak_rss()
+    start = before if not row["peak_includes_compile"] else base
     t0 = time.perf_counter()
     with _RssSampler() as s:
         _block(compiled(z0, sc))
     row["seconds"] = time.perf_counter() - t0
-    row["peak_bytes"] = _maxrss() - base
-    row["run_peak_bytes"] = s.peak - before
+    row["peak_bytes"] = _peak_rss() - start
+    row["sampled_peak_bytes"] = s.peak - before
     return row
 
 
@@ -850,7 +876,7 @@ def table(doc: dict[str, Any]) -> str:
         "",
         "Gradient memory (value_and_grad of the tracking cost):",
         "",
-        "| horizon [s] | batch | checkpointed | peak RSS (a) | XLA estimate (b) | run RSS (c) "
+        "| horizon [s] | batch | checkpointed | peak RSS (a) | XLA estimate (b) | sampled (c) "
         "| run [s] |",
         "|---|---|---|---|---|---|---|",
     ]
@@ -859,14 +885,14 @@ def table(doc: dict[str, Any]) -> str:
         sec = f"{r['seconds']:.3g}" if "seconds" in r else "-"
         lines.append(
             f"| {r['horizon_s']} | {r['batch']} | {'yes' if r['checkpointed'] else 'no'} | {peak} "
-            f"| {_bytes(r['xla_estimate_bytes'])} | {_bytes(r.get('run_peak_bytes'))} | {sec} |"
+            f"| {_bytes(r['xla_estimate_bytes'])} | {_bytes(r.get('sampled_peak_bytes'))} | {sec} |"
         )
     c = doc["compile_s"]
     lines += [
         "",
-        "(a) the process's peak resident memory (ru_maxrss) above its footprint before compiling,"
-        " compilation included; (b) temp + argument + output bytes of the compiled executable;"
-        " (c) resident memory growth during the call, sampled every 2 ms.",
+        "(a) the process's peak resident memory during the call (kernel high-water mark VmHWM,"
+        " reset after compiling) above its resident size before the call; (b) temp + argument"
+        " + output bytes of the compiled executable; (c) the same peak sampled every 2 ms.",
         "",
         "Compile time [s] (first call minus a steady call, fresh process each):",
         "",
