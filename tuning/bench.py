@@ -122,7 +122,33 @@ def make_batch(batch: int, *, seed: int = 0, spread: float = SPREAD, dtype=None)
         sc = sc._replace(
             **{name: _tree_map(lambda a: jnp.broadcast_to(a, (batch, *jnp.shape(a))), tree)}
         )
-    return cast(sc, dtype) if dtype is not None else sc
+    sc = cast(sc, dtype) if dtype is not None else sc
+    return shard(sc)
+
+
+def shard(tree, axis: int = 0):
+    """Spreads the batch axis (``axis`` of every leaf) over every local device when it divides.
+
+    The command line exposes one CPU device per core (``tuning.cli``), so a jitted batch then
+    runs on every core, as ``dobjax evaluate`` does; the diffrax baseline gets the same. With
+    one device this is the identity.
+    """
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.local_devices()
+    leaves = jax.tree.leaves(tree)
+    batch = leaves[0].shape[axis]
+    if len(devices) < 2 or batch % len(devices):
+        return tree
+    mesh = Mesh(np.array(devices), ("batch",))
+
+    def put(a):
+        spec = [None] * a.ndim
+        spec[axis] = "batch"
+        return jax.device_put(a, NamedSharding(mesh, PartitionSpec(*spec)))
+
+    return jax.tree.map(put, tree)
 
 
 def cast(tree, dtype):
@@ -452,7 +478,7 @@ def bench_diffrax(sz, gains, model, dt, say) -> tuple[list[dict], dict | None]:
     rows = []
     for B in sz["batches"]:
         say(f"diffrax baseline, batch {B}")
-        d = _tree_map(jnp.asarray, bl.loop_data(make_batch(B), gains, model))
+        d = shard(_tree_map(jnp.asarray, bl.loop_data(make_batch(B), gains, model)), axis=-1)
         t = best_time(
             lambda d=d: solve(d), min_time_s=sz["min_time_s"], max_repeats=sz["max_repeats"]
         )
@@ -849,7 +875,8 @@ def table(doc: dict[str, Any]) -> str:
     head += ["dobjax f32", "dobjax / numpy", "grad / forward"]
     lines = [
         f"Machine: {m['cpu_model']}, {m['cpu_cores']} cores, JAX {m['jax_version']} "
-        f"({m['backend']}, {m['device_kind']}); load average at start {m.get('load_average_start')}"
+        f"({m['backend']}, {m['device_kind']} x {m['device_count']} devices); "
+        f"load average at start {m.get('load_average_start')}"
         f", at end {m.get('load_average_end')}.",
         "",
         "Forward throughput, scenario-steps per second (float64 unless stated):",
