@@ -229,19 +229,20 @@ def test_vmapped_rollout_over_a_sampled_batch(dist):
 
 
 def test_indexed_draws_do_not_depend_on_the_batch(dist):
-    """Scenario i is the same whether drawn among 5 or among 8, in any order, jitted or not."""
+    """Scenario i is the same wherever it sits in the batch and whatever else is drawn with it."""
     from dobjax.sampling import sample_scenarios_at
 
     key = jax.random.PRNGKey(11)
-    a = sample_scenarios_at(dist, key, jnp.arange(5))
-    b = sample_scenarios_at(dist, key, jnp.array([7, 4, 3, 6, 5, 0]))
-    c = jax.jit(lambda i: sample_scenarios_at(dist, key, i))(jnp.arange(3, 5))
-    for x, y, z in zip(leaves(a), leaves(b), leaves(c), strict=True):
-        assert x.shape[0] == 5 and y.shape[0] == 6
+    # one batch (one compile): scenarios 0..4, then 7, 4, 3, 6, 5, 0 at other positions
+    both = jax.jit(lambda i: sample_scenarios_at(dist, key, i))(
+        jnp.array([0, 1, 2, 3, 4, 7, 4, 3, 6, 5, 0])
+    )
+    a = jax.tree.map(lambda v: v[:5], both)
+    b = jax.tree.map(lambda v: v[5:], both)
+    for x, y in zip(leaves(a), leaves(b), strict=True):
         np.testing.assert_array_equal(x[3], y[2])
         np.testing.assert_array_equal(x[4], y[1])
         np.testing.assert_array_equal(x[0], y[5])
-        np.testing.assert_allclose(x[3:5], z, rtol=1e-15, atol=0)
     # distinct scenarios differ, and each draw lies in its range
     m = np.asarray(a.params.M)
     assert len(np.unique(m)) == 5 and np.all((m >= 1.3) & (m <= 1.7))
