@@ -75,7 +75,7 @@ SIZES: dict[bool, dict[str, Any]] = {
         ivp_horizon=0.05,
         float32_batch=4,
         memory_batch=4,
-        memory_horizons=(0.05, 0.2),
+        memory_horizons=(0.05,),  # one horizon, checkpointed and not: the keys, not the trend
         memory_parallel=True,
         compile_rollout=dict(batch=2, horizon=0.05),
         compile_tune=dict(batch=2, horizon=0.05),
