@@ -380,6 +380,7 @@ class TableWriter:
 
     def commit(self) -> Path:
         self.file.close()
+        os.chmod(self.tmp, io.file_mode())
         os.replace(self.tmp, self.path)
         return self.path
 
