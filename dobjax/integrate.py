@@ -28,37 +28,6 @@ def _combine(y, dt, ks, weights):
     return jax.tree.map(one, y, *ks)
 
 
-def _rest(f, f_rest):
-    return f_rest if f_rest is not None else (lambda t, y: f(t, y)[0])
-
-
-def euler(f: VectorField, t, y, dt, f_rest=None):
-    """Forward Euler, order 1."""
-    k1, aux = f(t, y)
-    return _combine(y, dt, [k1], [1.0]), aux
-
-
-def heun(f: VectorField, t, y, dt, f_rest=None):
-    """Heun's method (explicit trapezoid), order 2."""
-    g = _rest(f, f_rest)
-    k1, aux = f(t, y)
-    k2 = g(t + dt, _combine(y, dt, [k1], [1.0]))
-    return _combine(y, dt, [k1, k2], [0.5, 0.5]), aux
-
-
-def rk4(f: VectorField, t, y, dt, f_rest=None):
-    """The classical fourth-order Runge-Kutta method."""
-    g = _rest(f, f_rest)
-    k1, aux = f(t, y)
-    k2 = g(t + 0.5 * dt, _combine(y, dt, [k1], [0.5]))
-    k3 = g(t + 0.5 * dt, _combine(y, dt, [k2], [0.5]))
-    k4 = g(t + dt, _combine(y, dt, [k3], [1.0]))
-    return _combine(y, dt, [k1, k2, k3, k4], [1 / 6, 1 / 3, 1 / 3, 1 / 6]), aux
-
-
-INTEGRATORS = {"euler": euler, "heun": heun, "rk4": rk4}
-
-
 class Tableau(NamedTuple):
     """An explicit Runge-Kutta method: stage nodes ``c``, coefficients ``a`` and weights ``b``."""
 
@@ -67,7 +36,8 @@ class Tableau(NamedTuple):
     b: tuple[float, ...]
 
 
-#: The same three methods as tableaus, for :func:`explicit_rk`.
+#: The three methods of this module as tableaus (:func:`euler`, :func:`heun` and :func:`rk4`
+#: are :func:`explicit_rk` of these).
 TABLEAUS = {
     "euler": Tableau((0.0,), ((),), (1.0,)),
     "heun": Tableau((0.0, 1.0), ((), (1.0,)), (0.5, 0.5)),
@@ -79,13 +49,33 @@ TABLEAUS = {
 }
 
 
+def _stepper(tableau: Tableau, doc: str):
+    def step(f: VectorField, t, y, dt, f_rest=None):
+        def stage(i, t_, y_):
+            if i == 0 or f_rest is None:
+                return f(t_, y_)
+            return f_rest(t_, y_), None
+
+        return explicit_rk(tableau, stage, t, y, dt)
+
+    step.__doc__ = doc
+    return step
+
+
+euler = _stepper(TABLEAUS["euler"], "Forward Euler, order 1.")
+heun = _stepper(TABLEAUS["heun"], "Heun's method (explicit trapezoid), order 2.")
+rk4 = _stepper(TABLEAUS["rk4"], "The classical fourth-order Runge-Kutta method.")
+
+
+INTEGRATORS = {"euler": euler, "heun": heun, "rk4": rk4}
+
+
 def explicit_rk(tableau: Tableau, f, t, y, dt):
     """One step of ``tableau`` for a field ``f(i, t, y) -> (y_dot, aux)`` told its stage ``i``.
 
     The stage index lets the caller hand each stage inputs it computed once (the rollout gives
-    the reference and disturbance at each node) and build ``aux`` only at stage 0. The
-    arithmetic is that of :func:`euler`, :func:`heun` and :func:`rk4` (zero coefficients are
-    skipped), so both forms give the same numbers.
+    the reference and disturbance at each node) and build ``aux`` only at stage 0; zero
+    coefficients are skipped.
     """
     ks, aux = [], None
     for i, (c, a) in enumerate(zip(tableau.nodes, tableau.a, strict=True)):
