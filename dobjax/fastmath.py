@@ -75,6 +75,19 @@ def _sincos_jvp(primals, tangents):
     return (s, c), (c * dx, -s * dx)
 
 
+def unstack(a: Array, axis: int = -1) -> tuple[Array, ...]:
+    """The slices of ``a`` along ``axis``, as ``tuple(jnp.moveaxis(a, axis, 0))`` gives them.
+
+    One ``lax.split`` instead of an indexing per component: in reverse mode the cotangents of
+    the parts are joined by one concatenation, where indexing gives each its own zero-padded
+    copy of ``a`` to add up (inside a batched scan that is most of the backward pass).
+    """
+    a = jnp.asarray(a)
+    axis = axis % a.ndim
+    parts = jax.lax.split(a, (1,) * a.shape[axis], axis=axis)
+    return tuple(jax.lax.squeeze(p, (axis,)) for p in parts)
+
+
 def sum_last(a: Array) -> Array:
     """``jnp.sum(a, axis=-1)`` written as adds of the slices, for short last axes.
 
@@ -82,8 +95,8 @@ def sum_last(a: Array) -> Array:
     a scan, costs more than the rest of the closed-loop step; unrolled adds fuse with their
     neighbours instead. The order of the adds is left to right, as a sequential sum.
     """
-    a = jnp.asarray(a)
-    out = a[..., 0]
-    for i in range(1, a.shape[-1]):
-        out = out + a[..., i]
+    parts = unstack(a, -1)
+    out = parts[0]
+    for p in parts[1:]:
+        out = out + p
     return out

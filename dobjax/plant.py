@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from dobjax.fastmath import sincos
+from dobjax.fastmath import sincos, unstack
 
 
 class ArmParams(NamedTuple):
@@ -43,7 +43,7 @@ def input_gain(params: ArmParams, x: Array) -> Array:
 
 def drift(params: ArmParams, x: Array) -> Array:
     """``f(x)`` in ``q'' = b u + f - d``: the unforced accelerations, shape (2,)."""
-    phi, dphi, l, dl = x[0], x[1], x[2], x[3]
+    phi, dphi, l, dl = unstack(x)
     M, g = params.M, params.g
     a1 = params.alpha_f / (M * l**2) + 2.0 * dl / l
     a2 = params.alpha_s / (M * l**2)
@@ -67,18 +67,20 @@ def arm_dynamics(params: ArmParams, x: Array, u: Array, d: Array) -> Array:
       u: actuator inputs ``[u1, u2]``, shape (2,).
       d: external disturbances ``[d1, d2]`` (accelerations), shape (2,).
     """
-    phi, dphi, l, dl = x[0], x[1], x[2], x[3]
+    phi, dphi, l, dl = unstack(x)
+    u1, u2 = unstack(u)
+    d1, d2 = unstack(d)
     M, g = params.M, params.g
     sin_phi, cos_phi = sincos(phi)
     inv_l = 1.0 / l
     inv_Ml2 = inv_l * inv_l / M
     ddphi = (
-        (params.alpha_m * u[0] - params.alpha_f * dphi - params.alpha_s * phi) * inv_Ml2
+        (params.alpha_m * u1 - params.alpha_f * dphi - params.alpha_s * phi) * inv_Ml2
         - (2.0 * dl * dphi + g * sin_phi) * inv_l
-        - d[0]
+        - d1
     )
-    ddl = (params.k_m * u[1] - params.k_f * dl - params.k_s * l) / M + (
-        dphi * dphi * l + g * cos_phi - d[1]
+    ddl = (params.k_m * u2 - params.k_f * dl - params.k_s * l) / M + (
+        dphi * dphi * l + g * cos_phi - d2
     )
     return jnp.stack([dphi, ddphi, dl, ddl])
 
@@ -89,11 +91,12 @@ def nominal_inverse(params: ArmParams, x: Array, v: Array) -> Array:
     Solves ``b(x) u + f(x) = v`` for ``u``: ``u = (v - f(x)) / b(x)``, shape (2,), written out
     so that it costs no division by ``b``.
     """
-    phi, dphi, l, dl = x[0], x[1], x[2], x[3]
+    phi, dphi, l, dl = unstack(x)
     M, g = params.M, params.g
     sin_phi, cos_phi = sincos(phi)
-    u1 = (v[0] + (2.0 * dl * dphi + g * sin_phi) / l) * (M * l * l) + (
+    v1, v2 = unstack(v)
+    u1 = (v1 + (2.0 * dl * dphi + g * sin_phi) / l) * (M * l * l) + (
         params.alpha_f * dphi + params.alpha_s * phi
     )
-    u2 = (v[1] - dphi * dphi * l - g * cos_phi) * M + (params.k_f * dl + params.k_s * l)
+    u2 = (v2 - dphi * dphi * l - g * cos_phi) * M + (params.k_f * dl + params.k_s * l)
     return jnp.stack([u1 / params.alpha_m, u2 / params.k_m])

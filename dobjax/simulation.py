@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from dobjax import hermite, integrate
-from dobjax.controllers.base import Controller
+from dobjax.controllers.base import Controller, split_axes
 from dobjax.fastmath import sum_last
 from dobjax.plant import arm_dynamics
 from dobjax.scenario import (
@@ -403,9 +403,8 @@ def step_summary(h, e0, de0, e1, de1, u0, du0, u1, du1, after):
 
 
 def _errors(x, r: ReferenceSample):
-    e = jnp.stack([x[0], x[2]]) - r.q
-    de = jnp.stack([x[1], x[3]]) - r.dq
-    return e, de
+    q, dq = split_axes(x)
+    return q - r.q, dq - r.dq
 
 
 def rollout_summary(

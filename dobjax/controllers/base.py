@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
+from dobjax.fastmath import unstack
 from dobjax.scenario import ReferenceSample
 
 
@@ -47,7 +48,8 @@ def stateless_init(gains, t0, x0, r0) -> tuple:
 
 def split_axes(x: Array) -> tuple[Array, Array]:
     """``[phi, phi', l, l']`` -> positions ``q = [phi, l]`` and velocities ``dq = [phi', l']``."""
-    return jnp.stack([x[0], x[2]]), jnp.stack([x[1], x[3]])
+    phi, dphi, l, dl = unstack(x)
+    return jnp.stack([phi, l]), jnp.stack([dphi, dl])
 
 
 def pd_acceleration(k: Array, q: Array, dq: Array, r: ReferenceSample) -> Array:
@@ -57,7 +59,7 @@ def pd_acceleration(k: Array, q: Array, dq: Array, r: ReferenceSample) -> Array:
     those of l; ``e = q - q_d``. The error dynamics ``e'' + k_v e' + k_p e = 0`` are Hurwitz for
     positive gains (NOTES.md §1 on the sign of Section 4.4).
     """
-    k = jnp.asarray(k)
-    kv = jnp.stack([k[0], k[2]])
-    kp = jnp.stack([k[1], k[3]])
+    k1, k2, k3, k4 = unstack(k)
+    kv = jnp.stack([k1, k3])
+    kp = jnp.stack([k2, k4])
     return r.ddq - kv * (dq - r.dq) - kp * (q - r.q)

@@ -36,7 +36,7 @@ from jax.typing import ArrayLike
 
 from dobjax import design
 from dobjax.controllers.base import Controller, ControlOutput, pd_acceleration, split_axes
-from dobjax.fastmath import sum_last
+from dobjax.fastmath import sum_last, unstack
 from dobjax.plant import ArmParams, drift, input_gain, nominal_inverse
 
 OBSERVER_INPUTS = ("uncorrected", "corrected")
@@ -110,9 +110,12 @@ def dob(
         v = pd_acceleration(gains.k, q, dq, r) - d_hat
         u = nominal_inverse(model, x, v) if nominal == "computed_torque" else v
         d_obs = state.d_hat_o if observer_input == "uncorrected" else d_hat
-        c0, c1 = gains.observer[:, 0], gains.observer[:, 1]
-        x_hat_dot = jnp.stack([state.x_hat[:, 1], v + d_obs - c0 * e[:, 0] - c1 * e[:, 1]], axis=-1)
-        d_hat_o_dot = -(gains.P[:, 1, 0] * e[:, 0] + gains.P[:, 1, 1] * e[:, 1])
+        c0, c1 = unstack(gains.observer)
+        e0, e1 = unstack(e)
+        _, p1 = unstack(gains.P, -2)  # the second row of each axis' P: B^T P
+        p10, p11 = unstack(p1)
+        x_hat_dot = jnp.stack([unstack(state.x_hat)[1], v + d_obs - c0 * e0 - c1 * e1], axis=-1)
+        d_hat_o_dot = -(p10 * e0 + p11 * e1)
         K_o_dot = -_riccati_residual(state.K_o, gains.observer, gains.P) if integrated else ()
         return ControlOutput(
             u=u, state_dot=DOBState(x_hat_dot, d_hat_o_dot, K_o_dot), estimate=d_hat
