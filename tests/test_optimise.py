@@ -190,3 +190,22 @@ def test_backtracking_never_accepts_an_infeasible_point(tuner):
         backtracked += b > 0
     assert backtracked > 0  # the constraint was active at least once
     assert np.isfinite(float(state.best_cost))
+
+
+def test_the_step_from_the_program_cache_is_the_jitted_step(tuner, tmp_path):
+    """dobjax tune runs the step through tuning.programs: exported once, loaded by a warm
+    start. Both give the jitted step's states bit for bit."""
+    from tuning import programs
+
+    step = tuner["step"]
+    state = tuner["init"](0.05)
+    key = {"program": "test"}
+    exported = programs.cached_jit(step, (state,), key=key, folder=tmp_path)
+    loaded = programs.cached_jit(step, (state,), key=key, folder=tmp_path)
+    a = b = c = state
+    for _ in range(2):
+        a, info_a = step(a)
+        b, info_b = exported(b)
+        c, info_c = loaded(c)
+        assert trees_equal(a, b) and trees_equal(a, c)
+        assert trees_equal(info_a, info_b) and trees_equal(info_a, info_c)

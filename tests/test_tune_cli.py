@@ -99,13 +99,13 @@ RESUME = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
-    from tuning import config, optimise, tune
+    from tuning import config, programs, tune
 
     calls = []
-    make_step = optimise.make_step
+    cached_jit = programs.cached_jit
 
-    def counting_make_step(*args, **kw):
-        step = make_step(*args, **kw)
+    def counting_cached_jit(*args, **kw):  # tune runs its step through the program cache
+        step = cached_jit(*args, **kw)
 
         def counted(state):
             calls.append(int(state.step))
@@ -113,7 +113,7 @@ RESUME = textwrap.dedent(
 
         return counted
 
-    optimise.make_step = counting_make_step
+    programs.cached_jit = counting_cached_jit
     cfg_path, out, report = sys.argv[1:]
     cfg = config.load(cfg_path)
     out = Path(out)

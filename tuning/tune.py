@@ -25,7 +25,7 @@ from dobjax.metrics import from_summary
 from dobjax.sampling import sample_scenarios
 from dobjax.simulation import rollout_summary
 from tuning import config as cfglib
-from tuning import gainset, io, optimise
+from tuning import gainset, io, optimise, programs
 from tuning import parameterisation as pz
 from tuning.objective import controller_for, make_objective
 
@@ -219,6 +219,7 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     step = optimise.make_step(
         objective, optimizer, train, dt=cfg["simulation"]["dt"], constraints=cfg["constraints"]
     )
+    step = programs.cached_jit(step, (state,), key={"program": "tune_step", "config": cfg})
     ckpt = checkpoint_path(out)
     fingerprint = _fingerprint(cfg, z0)
     history: list[dict[str, Any]] = []

@@ -1,0 +1,133 @@
+"""Warm starts without tracing: jitted programs saved with ``jax.export`` beside JAX's cache.
+
+JAX's persistent compilation cache skips XLA's compile of a program compiled before, but not the
+Python tracing and the lowering that come first. For the tuning step (``value_and_grad`` through
+a vmapped, checkpointed scan) those are most of a warm start (``dobjax bench``, README).
+:func:`cached_jit` exports the program once (StableHLO, serialised by ``jax.export``) under a key
+made of everything that decides it: the source of ``dobjax`` and ``tuning``, the versions of
+jax, jaxlib, optax and numpy, the backend, the float64 flag, the caller's key (the config) and
+the arguments' structure, shapes and dtypes. A later process with the same key loads the program
+instead of tracing it, and its compile then comes from JAX's cache.
+
+The programs sit in ``programs/`` under JAX's compilation cache folder, so turning that cache
+off (``DOBJAX_CACHE_DIR=``) turns this one off too. A file that cannot be read is ignored and
+written again.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import pickle
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from tuning.io import write_bytes_atomic
+
+_FORMAT = 1  # bump when the file layout changes
+
+
+def default_folder() -> Path | None:
+    """``programs/`` under JAX's compilation cache folder, or ``None`` if that cache is off."""
+    import jax
+
+    cache = jax.config.jax_compilation_cache_dir
+    return Path(cache) / "programs" if cache else None
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """SHA-256 of every Python source file of ``dobjax`` and ``tuning`` and of the versions of
+    the libraries that shape a traced program."""
+    from importlib import metadata
+
+    import dobjax
+    import tuning
+
+    h = hashlib.sha256()
+    for package in (dobjax, tuning):
+        root = Path(package.__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            h.update(str(path.relative_to(root.parent)).encode())
+            h.update(path.read_bytes())
+    for dist in ("jax", "jaxlib", "optax", "numpy"):
+        try:
+            h.update(f"{dist}={metadata.version(dist)}".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{dist}=none".encode())
+    return h.hexdigest()
+
+
+def _digest(key: Any, leaves, in_tree) -> str:
+    import jax
+
+    doc = {
+        "format": _FORMAT,
+        "code": code_digest(),
+        "backend": jax.default_backend(),
+        "devices": [str(d.device_kind) for d in jax.local_devices()],
+        "x64": bool(jax.config.jax_enable_x64),
+        "key": key,
+        "tree": str(in_tree),
+        "args": [[list(x.shape), str(x.dtype)] for x in leaves],
+    }
+    text = json.dumps(doc, sort_keys=True, default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def _load(path: Path):
+    import jax
+
+    try:
+        doc = pickle.loads(path.read_bytes())
+        if doc.get("format") != _FORMAT:
+            return None
+        return doc["in_tree"], doc["out_tree"], jax.export.deserialize(doc["exported"])
+    except Exception:  # a missing, truncated or foreign file: export again
+        return None
+
+
+def cached_jit(fn: Callable, args: tuple, *, key: Any, folder: Path | None = None) -> Callable:
+    """``fn`` (a jitted function) for arguments shaped like ``args``, loaded from or saved to
+    the program cache under ``key`` (JSON-able: what, besides the code, decides the program).
+
+    The returned function takes arguments with the structure, shapes and dtypes of ``args`` and
+    returns what ``fn`` returns. With no cache folder it is ``fn`` itself.
+    """
+    import jax
+
+    folder = default_folder() if folder is None else Path(folder)
+    if folder is None:
+        return fn
+    leaves, in_tree = jax.tree.flatten(args)
+    path = folder / f"{_digest(key, leaves, in_tree)}.jaxprog"
+    loaded = _load(path) if path.exists() else None
+    if loaded is not None and loaded[0] == in_tree:
+        _, out_tree, exported = loaded
+    else:
+        trees = {}
+
+        def flat(*xs):
+            out, trees["out"] = jax.tree.flatten(fn(*jax.tree.unflatten(in_tree, xs)))
+            return out
+
+        exported = jax.export.export(jax.jit(flat))(*leaves)
+        out_tree = trees["out"]
+        doc = {"format": _FORMAT, "in_tree": in_tree, "out_tree": out_tree,
+               "exported": exported.serialize()}  # fmt: skip
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            write_bytes_atomic(path, pickle.dumps(doc))
+        except OSError:
+            pass  # a read-only cache: this process still runs, the next one traces again
+    call = jax.jit(exported.call)
+
+    def run(*a):
+        xs, tree = jax.tree.flatten(a)
+        if tree != in_tree:
+            raise TypeError(f"arguments of structure {tree} where {in_tree} was cached")
+        return jax.tree.unflatten(out_tree, call(*xs))
+
+    return run
