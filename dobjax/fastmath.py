@@ -81,11 +81,28 @@ def unstack(a: Array, axis: int = -1) -> tuple[Array, ...]:
     One ``lax.split`` instead of an indexing per component: in reverse mode the cotangents of
     the parts are joined by one concatenation, where indexing gives each its own zero-padded
     copy of ``a`` to add up (inside a batched scan that is most of the backward pass).
+    A tuple is taken to be unstacked already and returned as it is, so a function may be
+    handed either the array or its components.
     """
+    if isinstance(a, tuple):
+        return a
     a = jnp.asarray(a)
     axis = axis % a.ndim
     parts = jax.lax.split(a, (1,) * a.shape[axis], axis=axis)
     return tuple(jax.lax.squeeze(p, (axis,)) for p in parts)
+
+
+def stack(arrays, axis: int = 0) -> Array:
+    """``jnp.stack(arrays, axis)``, written as a concatenation of the expanded arrays.
+
+    Under ``vmap``, ``jnp.stack`` stacks on a new leading axis and then transposes the batch
+    axis back to the front: a copy of the result inside the closed-loop step, for each stack. A
+    concatenation keeps the batch axis where it is.
+    """
+    arrays = [jnp.asarray(a) for a in arrays]
+    dtype = jnp.result_type(*arrays)
+    axis = axis % (arrays[0].ndim + 1)
+    return jax.lax.concatenate([jnp.expand_dims(a.astype(dtype), axis) for a in arrays], axis)
 
 
 def sum_last(a: Array) -> Array:

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from dobjax.fastmath import sincos, unstack
+from dobjax.fastmath import sincos, stack, unstack
 
 
 class ArmParams(NamedTuple):
@@ -38,7 +38,7 @@ class ArmParams(NamedTuple):
 def input_gain(params: ArmParams, x: Array) -> Array:
     """``b(x)`` in ``q'' = b u + f - d``: ``[alpha_m / (M l^2), k_m / M]``, shape (2,)."""
     l = x[2]
-    return jnp.stack([params.alpha_m / (params.M * l**2), params.k_m / params.M * jnp.ones_like(l)])
+    return stack([params.alpha_m / (params.M * l**2), params.k_m / params.M * jnp.ones_like(l)])
 
 
 def drift(params: ArmParams, x: Array) -> Array:
@@ -52,7 +52,7 @@ def drift(params: ArmParams, x: Array) -> Array:
     sin_phi, cos_phi = sincos(phi)
     ddphi = -a1 * dphi - a2 * phi - (g / l) * sin_phi
     ddl = -a3 * dl - a4 * l + g * cos_phi
-    return jnp.stack([ddphi, ddl])
+    return stack([ddphi, ddl])
 
 
 def arm_dynamics(params: ArmParams, x: Array, u: Array, d: Array) -> Array:
@@ -63,7 +63,7 @@ def arm_dynamics(params: ArmParams, x: Array, u: Array, d: Array) -> Array:
 
     Args:
       params: the arm's physical parameters.
-      x: state ``[phi, phi', l, l']``, shape (4,).
+      x: state ``[phi, phi', l, l']``, shape (4,), or the tuple of its four components.
       u: actuator inputs ``[u1, u2]``, shape (2,).
       d: external disturbances ``[d1, d2]`` (accelerations), shape (2,).
     """
@@ -82,7 +82,7 @@ def arm_dynamics(params: ArmParams, x: Array, u: Array, d: Array) -> Array:
     ddl = (params.k_m * u2 - params.k_f * dl - params.k_s * l) / M + (
         dphi * dphi * l + g * cos_phi - d2
     )
-    return jnp.stack([dphi, ddphi, dl, ddl])
+    return stack([dphi, ddphi, dl, ddl])
 
 
 def nominal_inverse(params: ArmParams, x: Array, v: Array) -> Array:
@@ -99,4 +99,4 @@ def nominal_inverse(params: ArmParams, x: Array, v: Array) -> Array:
         params.alpha_f * dphi + params.alpha_s * phi
     )
     u2 = (v2 - dphi * dphi * l - g * cos_phi) * M + (params.k_f * dl + params.k_s * l)
-    return jnp.stack([u1 / params.alpha_m, u2 / params.k_m])
+    return stack([u1 / params.alpha_m, u2 / params.k_m])

@@ -25,7 +25,7 @@ from jax import Array
 
 from dobjax import hermite, integrate
 from dobjax.controllers.base import Controller, split_axes
-from dobjax.fastmath import sum_last
+from dobjax.fastmath import sum_last, unstack
 from dobjax.plant import arm_dynamics
 from dobjax.scenario import (
     MeasurementNoise,
@@ -202,9 +202,10 @@ def _scan(
     """The shared scan: integrates, flags divergence and folds ``emit`` over the samples.
 
     ``emit(acc, k, t, x, sample) -> (acc, out)`` sees the sample at the start of each step (and,
-    after the scan, the final one); ``out`` is stacked over the steps. ``checkpoint`` nests the
-    scan in segments of about sqrt(n) steps whose insides are recomputed in reverse mode, so the
-    gradient stores O(sqrt(n)) carries and residuals instead of O(n).
+    after the scan, the final one); ``out`` is stacked over the steps. ``checkpoint`` (see
+    :data:`CHECKPOINTS`) rematerialises every step in reverse mode and, unless it is
+    ``"steps"``, nests the scan in segments of about sqrt(n) steps recomputed in reverse mode
+    too, so the gradient stores O(sqrt(n)) carries instead of O(n).
     """
     tableau = integrate.TABLEAUS[integrator]
     x0 = initial_state(scenario)
@@ -223,13 +224,18 @@ def _scan(
         def law(t_, x_, c_, r_):
             return controller.step(gains, c_, t_, x_, r_)
 
+        # The plant and the controller get the state as its four components, split once per
+        # stage: each split is one concatenation in reverse mode (fastmath.unstack).
+        xs = unstack(x)
+        xm = xs if noise is None else unstack(xm)
         out = law(t, xm, c, r)
-        x_dot = arm_dynamics(scenario.params, x, out.u, d)
+        x_dot = arm_dynamics(scenario.params, xs, out.u, d)
         y_dot = (x_dot, out.state_dot)
         if not with_sample:
             return y_dot, None
         one = jnp.ones_like(t)
-        _, u_dot = jax.jvp(lambda *a: law(*a).u, (t, xm, c, r), (one, x_dot, out.state_dot, r_dot))
+        tangents = (one, unstack(x_dot), out.state_dot, r_dot)
+        _, u_dot = jax.jvp(lambda *a: law(*a).u, (t, xm, c, r), tangents)
         return y_dot, _Sample(out.u, u_dot, out.estimate, r)
 
     def is_bad(y):
@@ -264,7 +270,9 @@ def _scan(
     at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
     init = (y0, sig0, bad0, at0, emit_init(dtype))
     steps = jnp.arange(n, dtype=dtype)
-    if checkpoint:
+    if checkpoint == "steps":
+        carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
+    elif checkpoint:
         carry, outs = _nested_scan(jax.checkpoint(body), init, steps)
     else:
         carry, outs = jax.lax.scan(body, init, steps)
@@ -275,6 +283,10 @@ def _scan(
     )
     acc, out_final = emit(acc, jnp.asarray(n, dtype), t_final, y_final[0], sample_final)
     return acc, outs, out_final, diverged, diverged_at
+
+
+#: Reverse-mode policies of :func:`rollout_summary` (``True`` is ``"segments"``).
+CHECKPOINTS = (False, True, "segments", "steps")
 
 
 def _segment_length(n: int) -> int:
@@ -418,16 +430,20 @@ def rollout_summary(
     integrator: str = "rk4",
     min_length: float = 1e-3,
     max_length: float = 100.0,
-    checkpoint: bool = False,
+    checkpoint: bool | str = False,
     noise: MeasurementNoise | None = None,
 ) -> Summary:
     """Simulates one closed-loop scenario keeping only its :class:`Summary`.
 
-    Arguments as for :func:`rollout`; ``settle_time`` starts the "after transients" interval and
-    ``checkpoint`` recomputes the rollout in reverse mode in segments of about sqrt(n) steps, so
-    the gradient's memory grows as sqrt(n) instead of n (same values).
+    Arguments as for :func:`rollout`; ``settle_time`` starts the "after transients" interval.
+    ``checkpoint`` is the reverse-mode policy (same values; :data:`CHECKPOINTS`): ``False``
+    stores every step's residuals; ``"steps"`` stores one carry per step and recomputes each
+    step; ``True`` (or ``"segments"``) also recomputes segments of about sqrt(n) steps, so the
+    gradient's memory grows as sqrt(n) instead of n, for one more forward pass.
     ``sq_control_rate`` uses the trapezoidal rule (it needs ``u''``, which is not recorded).
     """
+    if checkpoint not in CHECKPOINTS:
+        raise ValueError(f"checkpoint must be one of {CHECKPOINTS}, got {checkpoint!r}")
     opts = _options(horizon, dt, integrator, min_length, max_length)
     n = opts["n"]
     h = dt

@@ -59,7 +59,7 @@ def test_load_does_not_modify_the_defaults(tmp_path):
 def test_file_then_overrides_are_merged(tmp_path):
     p = write(tmp_path, json.dumps({"simulation": {"horizon": 0.5}, "training": {"batch": 3}}))
     cfg = config.load(p, {"training": {"batch": 2}, "seed": 4})
-    assert cfg["simulation"] == {"horizon": 0.5, "dt": 1e-3, "checkpoint": True}
+    assert cfg["simulation"] == {"horizon": 0.5, "dt": 1e-3, "checkpoint": "auto"}
     assert config.load(overrides={"simulation": {"dt": 5e-4}})["simulation"]["dt"] == 5e-4
     assert cfg["training"] == {"batch": 2, "heldout_batch": 64}
     assert cfg["seed"] == 4
@@ -128,6 +128,7 @@ def test_unknown_key_in_a_file_is_named(tmp_path):
         ({"distribution": {"phase": {"low": 0, "high": 1, "log": "yes"}}}, "distribution.phase"),
         ({"simulation": 5}, "simulation"),
         ({"simulation": {"checkpoint": 1}}, "simulation.checkpoint"),
+        ({"simulation": {"checkpoint": "always"}}, "simulation.checkpoint"),
         ({"training": {"batch": 2.5}}, "training.batch"),
         ({"optimizer": {"method": "sgd"}}, "optimizer.method"),
     ],

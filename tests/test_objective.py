@@ -181,3 +181,34 @@ def test_all_diverged_batch(setup):
     assert np.all(np.isfinite(np.asarray(info.rms_error)))
     np.testing.assert_array_equal(info.rms_error, [0.0, 0.0])
     assert np.isfinite(float(cost))
+
+
+# ----------------------------------------------------------------------------- checkpointing
+
+
+def test_auto_checkpoint_policy_follows_the_memory_of_the_batch():
+    from tuning.objective import STEP_CARRY_BYTES, STEPS_BUDGET_BYTES, checkpoint_policy
+
+    fits = STEPS_BUDGET_BYTES // STEP_CARRY_BYTES  # scenario-steps that fit
+    assert checkpoint_policy("auto", 16, 5.0, 1e-3) == "steps"  # the default training batch
+    assert checkpoint_policy("auto", fits // 1000, 1.0, 1e-3) == "steps"
+    assert checkpoint_policy("auto", fits // 1000 + 1, 1.0, 1e-3) == "segments"
+    assert checkpoint_policy("auto", 1024, 20.0, 1e-3) == "segments"
+    for setting in (True, False, "steps", "segments"):
+        assert checkpoint_policy(setting, 1, 1.0, 1e-3) == setting
+
+
+def test_step_carry_bytes_bounds_xla_s_estimate():
+    """The "steps" policy's memory is what STEP_CARRY_BYTES says, per scenario and step: XLA's
+    estimate of the gradient's temporaries over 2000 steps, where the carries dominate."""
+    from tuning.objective import STEP_CARRY_BYTES
+
+    cfg = config.load(overrides={"simulation": {"horizon": 2.0, "checkpoint": "steps"}})
+    obj = make_objective(cfg, config.distribution(cfg), batch=8)
+    z0 = obj.param.from_gains(pz.paper_gains("dob"))
+    with jax.numpy_rank_promotion("allow"):
+        scenarios = obj.sample(jax.random.PRNGKey(0))
+    vg = jax.jit(jax.value_and_grad(lambda z, s: obj.batch_loss(z, s)[0]))
+    temp = vg.lower(z0, scenarios).compile().memory_analysis().temp_size_in_bytes
+    per_step = temp / (8 * 2000)
+    assert 0.5 * STEP_CARRY_BYTES < per_step <= STEP_CARRY_BYTES, per_step

@@ -354,11 +354,21 @@ def test_summary_checkpoint_gives_the_same_value_and_gradient():
         )  # fmt: skip
         return jnp.sum(from_summary(s).rms_error ** 2)
 
-    results = {c: jax.jit(jax.value_and_grad(lambda k, c=c: cost(k, c)))(k0) for c in (False, True)}
-    (v0, g0), (v1, g1) = results[False], results[True]
-    assert float(v1) == pytest.approx(float(v0), rel=1e-14)
+    policies = (False, True, "steps")
+    results = {c: jax.jit(jax.value_and_grad(lambda k, c=c: cost(k, c)))(k0) for c in policies}
+    v0, g0 = results[False]
     assert np.all(np.asarray(g0) != 0)
-    np.testing.assert_allclose(g1, g0, rtol=1e-12, atol=0)
+    for c in policies[1:]:
+        v1, g1 = results[c]
+        assert float(v1) == pytest.approx(float(v0), rel=1e-14), c
+        np.testing.assert_allclose(g1, g0, rtol=1e-12, atol=0, err_msg=str(c))
+
+
+def test_an_unknown_checkpoint_policy_is_refused():
+    setup = SETUPS["dob"]
+    with pytest.raises(ValueError, match="checkpoint must be one of"):
+        rollout_summary(setup.controller, setup.gains, paper.scenario(), horizon=0.01,
+                        checkpoint="every")  # fmt: skip
 
 
 def test_checkpoint_segments_cover_any_step_count():

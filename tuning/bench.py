@@ -188,8 +188,9 @@ def forward_fn(horizon: float, dt: float = DT):
     return jax.jit(run)
 
 
-def grad_problem(horizon: float, *, checkpoint: bool = True, dt: float = DT):
-    """The tuner's cost and its variables: ``(jit(value_and_grad(loss)), z0)``.
+def grad_problem(horizon: float, *, checkpoint=True, dt: float = DT, value: bool = False):
+    """The tuner's cost and its variables: ``(jit(value_and_grad(loss)), z0)``, or with
+    ``value`` also ``jit(loss)``: ``(vg, z0, loss)``.
 
     ``loss(z, scenarios)`` is ``tuning.objective``'s batch tracking cost, the gains coming from
     ``z`` through the DOB parameterisation (``make_dob_gains``: Lyapunov and K_o solves).
@@ -205,6 +206,8 @@ def grad_problem(horizon: float, *, checkpoint: bool = True, dt: float = DT):
     obj = objective.make_objective(cfg, config.distribution(cfg))
     z0 = obj.param.from_gains(pz.paper_gains("dob"))
     vg = jax.jit(jax.value_and_grad(lambda z, s: obj.batch_loss(z, s)[0]))
+    if value:
+        return vg, z0, jax.jit(lambda z, s: obj.batch_loss(z, s)[0])
     return vg, z0
 
 
@@ -490,17 +493,24 @@ def bench_diffrax(sz, gains, model, dt, say) -> tuple[list[dict], dict | None]:
 
 def bench_grad(sz, forward_times, dt, say) -> list[dict]:
     H = sz["horizon"]
-    vg, z0 = grad_problem(H, checkpoint=True, dt=dt)
+    from tuning.objective import checkpoint_policy
+
+    vg, z0, cost = grad_problem(H, checkpoint="auto", dt=dt, value=True)  # as dobjax tune runs
     rows = []
     for B in sz["batches"]:
         say(f"value_and_grad, batch {B}")
         sc = make_batch(B)
-        t = best_time(
-            lambda sc=sc: vg(z0, sc), min_time_s=sz["min_time_s"], max_repeats=sz["max_repeats"]
-        )
+        reps = dict(min_time_s=sz["min_time_s"], max_repeats=sz["max_repeats"])
+        t = best_time(lambda sc=sc: vg(z0, sc), **reps)
+        # the cost alone: the same rollouts, keeping only what the cost reads (XLA drops the
+        # control's time derivative and the other metrics of the forward pass)
+        t_cost = best_time(lambda sc=sc: cost(z0, sc), **reps)
         rows.append({
             "batch": B, "ratio": t / forward_times[B], "horizon_s": H, "grad_seconds": t,
             "forward_seconds": forward_times[B], "checkpointed": True,
+            "checkpoint_policy": checkpoint_policy("auto", B, H, dt),
+            "cost_seconds": t_cost, "ratio_to_cost": t / t_cost,
+            "cost_scenario_steps_per_s": B * _steps(H, dt) / t_cost,
         })  # fmt: skip
     return rows
 
@@ -728,7 +738,7 @@ def _worker_compile_rollout(p: dict) -> dict:
 def _worker_compile_tune_step(p: dict) -> dict:
     import jax
 
-    from tuning import config, optimise
+    from tuning import config, optimise, programs
     from tuning import parameterisation as pz
     from tuning.objective import make_objective
 
@@ -748,11 +758,14 @@ def _worker_compile_tune_step(p: dict) -> dict:
         objective, optimizer, train, dt=cfg["simulation"]["dt"], constraints=cfg["constraints"]
     )
     _block(state)
-    return {
-        **_first_and_steady(lambda: step(state)),
-        "batch": p["batch"],
-        "horizon_s": p["horizon"],
-    }
+    t0 = time.perf_counter()
+    # as dobjax tune does: traced and exported once, loaded by a warm start (tuning.programs)
+    step = programs.cached_jit(step, (state,), key={"program": "tune_step", "config": cfg})
+    load_s = time.perf_counter() - t0
+    timing = _first_and_steady(lambda: step(state))
+    timing["first_call_s"] += load_s
+    timing["compile_s"] += load_s
+    return {**timing, "trace_or_load_s": load_s, "batch": p["batch"], "horizon_s": p["horizon"]}
 
 
 _WORKERS = {
@@ -867,12 +880,12 @@ def table(doc: dict[str, Any]) -> str:
 
     ivp = [r for r in fw if r["impl"] == "solve_ivp"]
     ivp_rate = ivp[0]["scenario_steps_per_s"] if ivp else None
-    grad = {r["batch"]: r["ratio"] for r in doc["grad_ratio"]}
+    grad = {r["batch"]: r for r in doc["grad_ratio"]}
     has_diffrax = any(r["impl"] == "diffrax" for r in fw)
     batches = sorted({r["batch"] for r in fw if r["impl"] == "dobjax" and r["dtype"] == "float64"})
     head = ["batch", "dobjax f64", "numpy", "solve_ivp (per scenario)"]
     head += ["diffrax"] if has_diffrax else []
-    head += ["dobjax f32", "dobjax / numpy", "grad / forward"]
+    head += ["dobjax f32", "dobjax / numpy", "cost only (d)", "grad / forward", "grad / cost"]
     lines = [
         f"Machine: {m['cpu_model']}, {m['cpu_cores']} cores, JAX {m['jax_version']} "
         f"({m['backend']}, {m['device_kind']} x {m['device_count']} devices); "
@@ -891,11 +904,20 @@ def table(doc: dict[str, Any]) -> str:
         cells += [
             _fmt_rate(rate("dobjax", B, "float32")),
             "-" if not (d and n) else f"{d / n:.3g}x",
-            "-" if B not in grad else f"{grad[B]:.3g}",
+        ]
+        g = grad.get(B, {})
+        cells += [
+            _fmt_rate(g.get("cost_scenario_steps_per_s")),
+            "-" if "ratio" not in g else f"{g['ratio']:.3g}",
+            "-" if "ratio_to_cost" not in g else f"{g['ratio_to_cost']:.3g}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     f32 = doc["float32"]
     lines += [
+        "",
+        "(d) the tuner's tracking cost alone (`value` of what the gradient columns differentiate):"
+        " the same rollouts, keeping only the squared error that the cost reads. grad / forward"
+        " divides the gradient's time by the full forward pass, grad / cost by the cost alone.",
         "",
         f"float32 (batch {f32['batch']}, {f32['horizon_s']} s): RMS error within "
         f"{f32['rms_error_max_rel_dev']:.2g} relative of float64, RMS control within "

@@ -21,6 +21,9 @@ CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
 AGGREGATES = ("mean", "cvar", "max")
 METHODS = ("adam", "cmaes")
 SCHEDULES = ("constant", "cosine")
+# reverse-mode policies besides true / false (dobjax.simulation.rollout_summary); "auto" lets
+# tuning.objective pick by the memory of the batch
+CHECKPOINTS = ("auto", "segments", "steps")
 
 
 #: Default integration step per controller [s]. The adaptive loop is stiff (closed-loop Jacobian
@@ -42,7 +45,7 @@ DEFAULTS: dict[str, Any] = {
     "controller": "dob",
     "seed": 0,
     # dt None: 1e-3, or 2.5e-4 for the stiff adaptive loop (see dobjax.paper.DT_ADAPTIVE).
-    "simulation": {"horizon": 5.0, "dt": None, "checkpoint": True},
+    "simulation": {"horizon": 5.0, "dt": None, "checkpoint": "auto"},
     "objective": {
         "error_weights": _ERROR_WEIGHTS,
         "control_weight": 0.0,
@@ -173,8 +176,12 @@ def validate(cfg: dict) -> dict:
     if s["dt"] is None:
         s["dt"] = DEFAULT_DT[cfg["controller"]]
     _number(s["dt"], "simulation.dt", positive=True)
-    if not isinstance(s["checkpoint"], bool):
-        raise ConfigError("config key 'simulation.checkpoint' must be true or false")
+    c = s["checkpoint"]
+    if not (isinstance(c, bool) or (isinstance(c, str) and c in CHECKPOINTS)):
+        raise ConfigError(
+            "config key 'simulation.checkpoint' must be true, false, "
+            + ", ".join(json.dumps(c) for c in CHECKPOINTS) + f", got {json.dumps(c)}"
+        )  # fmt: skip
     n = round(s["horizon"] / s["dt"])
     if abs(n * s["dt"] - s["horizon"]) > 1e-9 * s["horizon"]:
         raise ConfigError("config key 'simulation.horizon' is not a whole number of steps dt")

@@ -72,6 +72,27 @@ def controller_for(name: str) -> base.Controller:
     return factories[name](paper.NOMINAL_PARAMS)
 
 
+#: Bytes per scenario and step that the ``"steps"`` policy keeps for the gradient: a bound on
+#: XLA's estimate, 210 B for the DOB (tests/test_objective.py measures it).
+STEP_CARRY_BYTES = 256
+#: Memory the ``"auto"`` policy lets the ``"steps"`` policy take before it nests segments: 8192
+#: scenarios of 1000 steps fit, 1024 of 20 s do not.
+STEPS_BUDGET_BYTES = 2 * 2**30
+
+
+def checkpoint_policy(setting, batch: int, horizon: float, dt: float):
+    """The reverse-mode policy of the rollouts (:func:`dobjax.simulation.rollout_summary`).
+
+    ``"auto"`` stores one carry per step (``"steps"``: one forward pass fewer, and a simpler
+    program to compile than nested segments) while the batch's carries fit in
+    :data:`STEPS_BUDGET_BYTES`, and nests sqrt(n) segments (``"segments"``) beyond.
+    """
+    if setting != "auto":
+        return setting
+    steps = round(horizon / dt)
+    return "steps" if batch * steps * STEP_CARRY_BYTES <= STEPS_BUDGET_BYTES else "segments"
+
+
 class Objective(NamedTuple):
     """``loss(z, key) -> (cost, LossInfo)`` and what it was built from."""
 
@@ -89,15 +110,21 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
     sim, obj = cfg["simulation"], cfg["objective"]
     batch = cfg["training"]["batch"] if batch is None else batch
 
-    def summary(gains, scenario):
+    def summary(gains, scenario, checkpoint):
         return rollout_summary(
             controller, gains, scenario, horizon=sim["horizon"], dt=sim["dt"],
-            checkpoint=sim["checkpoint"],
+            checkpoint=checkpoint,
         )  # fmt: skip
 
     def batch_loss(z, scenarios):
         gains = param.to_gains(z)
-        s = jax.vmap(summary, in_axes=(None, 0))(gains, scenarios)
+        # One copy of the gains per scenario: in reverse mode each scenario then carries its
+        # own gain cotangent through the scan, and the batch is summed once at the end instead
+        # of at every step (value_and_grad 1.63 s -> 1.17 s at batch 1024, 1 s; README).
+        n = jax.tree.leaves(scenarios)[0].shape[0]
+        gains = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), gains)
+        checkpoint = checkpoint_policy(sim["checkpoint"], n, sim["horizon"], sim["dt"])
+        s = jax.vmap(lambda g, sc: summary(g, sc, checkpoint))(gains, scenarios)
         J = jax.vmap(
             lambda si: scenario_cost(si, obj["error_weights"], obj["control_weight"],
                                      obj["smoothness_weight"])

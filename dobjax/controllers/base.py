@@ -7,6 +7,9 @@ A controller is a pair of pure functions, ``Controller(init, step)``:
 - ``step(gains, state, t, x, reference) -> ControlOutput``: the control law at one instant. It
   returns the plant input ``u`` (2,), the time derivative of the controller state (the observers
   and estimation laws are continuous-time, Eqs. 2-3 and 8-10) and the estimates to record.
+  The plant state ``x = [phi, phi', l, l']`` comes as a (4,) array or, from the rollout, as the
+  tuple of its four components: read it with :func:`split_axes`, ``fastmath.unstack`` or
+  ``x[i]``, and hand it on to the plant's functions, which take either.
 
 The rollout integrates plant and controller state together as one closed-loop ODE, so the
 controller is exactly the paper's continuous-time design and converges with the integrator.
@@ -18,10 +21,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-import jax.numpy as jnp
 from jax import Array
 
-from dobjax.fastmath import unstack
+from dobjax.fastmath import stack, unstack
 from dobjax.scenario import ReferenceSample
 
 
@@ -49,7 +51,7 @@ def stateless_init(gains, t0, x0, r0) -> tuple:
 def split_axes(x: Array) -> tuple[Array, Array]:
     """``[phi, phi', l, l']`` -> positions ``q = [phi, l]`` and velocities ``dq = [phi', l']``."""
     phi, dphi, l, dl = unstack(x)
-    return jnp.stack([phi, l]), jnp.stack([dphi, dl])
+    return stack([phi, l]), stack([dphi, dl])
 
 
 def pd_acceleration(k: Array, q: Array, dq: Array, r: ReferenceSample) -> Array:
@@ -60,6 +62,6 @@ def pd_acceleration(k: Array, q: Array, dq: Array, r: ReferenceSample) -> Array:
     positive gains (NOTES.md §1 on the sign of Section 4.4).
     """
     k1, k2, k3, k4 = unstack(k)
-    kv = jnp.stack([k1, k3])
-    kp = jnp.stack([k2, k4])
+    kv = stack([k1, k3])
+    kp = stack([k2, k4])
     return r.ddq - kv * (dq - r.dq) - kp * (q - r.q)

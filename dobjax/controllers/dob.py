@@ -36,7 +36,7 @@ from jax.typing import ArrayLike
 
 from dobjax import design
 from dobjax.controllers.base import Controller, ControlOutput, pd_acceleration, split_axes
-from dobjax.fastmath import sum_last, unstack
+from dobjax.fastmath import stack, sum_last, unstack
 from dobjax.plant import ArmParams, drift, input_gain, nominal_inverse
 
 OBSERVER_INPUTS = ("uncorrected", "corrected")
@@ -104,7 +104,7 @@ def dob(
     def step(gains, state, t, x, r):
         del t
         q, dq = split_axes(x)
-        e = state.x_hat - jnp.stack([q, dq], axis=-1)  # observer error, (2, 2)
+        e = state.x_hat - stack([q, dq], axis=-1)  # observer error, (2, 2)
         K_o = state.K_o if integrated else gains.K_o
         d_hat = state.d_hat_o - sum_last(K_o * e) if correction else state.d_hat_o
         v = pd_acceleration(gains.k, q, dq, r) - d_hat
@@ -114,7 +114,7 @@ def dob(
         e0, e1 = unstack(e)
         _, p1 = unstack(gains.P, -2)  # the second row of each axis' P: B^T P
         p10, p11 = unstack(p1)
-        x_hat_dot = jnp.stack([unstack(state.x_hat)[1], v + d_obs - c0 * e0 - c1 * e1], axis=-1)
+        x_hat_dot = stack([unstack(state.x_hat)[1], v + d_obs - c0 * e0 - c1 * e1], axis=-1)
         d_hat_o_dot = -(p10 * e0 + p11 * e1)
         K_o_dot = -_riccati_residual(state.K_o, gains.observer, gains.P) if integrated else ()
         return ControlOutput(
