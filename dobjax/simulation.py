@@ -5,7 +5,8 @@ default) advances it. Written for one scenario; batch it with ``jax.vmap`` over 
 if wanted, the gains). Two entry points share one scan: :func:`rollout` returns the sampled
 :class:`Trajectory`; :func:`rollout_summary` keeps only running integrals (a :class:`Summary`,
 the same numbers the metrics of a trajectory give) so that memory does not grow with the horizon
-and, with ``checkpoint=True``, reverse-mode gradients store only the carry per step.
+and, with ``checkpoint="steps"``, reverse-mode gradients store only the carry per step (with
+``checkpoint=True``, one carry per sqrt(n)-step segment).
 
 A rollout whose state stops being finite or whose arm length falls to
 ``min_length`` has diverged (NOTES.md §7): from that step on the state is frozen at its last valid
