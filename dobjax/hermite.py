@@ -56,7 +56,10 @@ def turning_points(c) -> tuple[Array, Array]:
     _, a1, a2, a3 = c
     a, b = 3.0 * a3, 2.0 * a2
     disc = b * b - 4.0 * a * a1
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    # sqrt only where disc > 0: sqrt(max(disc, 0)) has an infinite derivative wherever disc <= 0
+    # (no turning point), and 0 * inf made every reverse-mode gradient of these metrics NaN
+    real = disc > 0.0
+    sq = jnp.where(real, jnp.sqrt(jnp.where(real, disc, 1.0)), 0.0)
     q = -0.5 * (b + jnp.where(b >= 0.0, sq, -sq))
     safe_a = jnp.where(a == 0.0, 1.0, a)
     safe_q = jnp.where(q == 0.0, 1.0, q)

@@ -121,3 +121,32 @@ def test_vmap_of_grad_over_scenarios_equals_loop(grads):
         for a, b in zip(batched, ref, strict=True):
             np.testing.assert_allclose(a[i], b, rtol=1e-11, atol=1e-15)
     assert not np.allclose(ref0[0], ref1[0])
+
+
+def test_every_summary_metric_has_a_finite_gradient_matching_differences():
+    """Each running metric of rollout_summary, differentiated on its own with respect to k1..k4.
+
+    The maxima and total variations go through the cubic's turning points; their square root
+    once had an infinite derivative wherever there is no turning point, which made these
+    gradients NaN (0 * inf) although the metrics themselves were right.
+    """
+    from dobjax.simulation import Summary, rollout_summary
+
+    fields = [f for f in Summary._fields if f not in ("horizon", "settle_span", "diverged",
+                                                      "diverged_at")]  # fmt: skip
+    sc, gains = paper.scenario(), SETUPS["dob"].gains
+
+    def metrics(k):
+        s = rollout_summary(CONTROLLER, gains._replace(k=k), sc, horizon=HORIZON, dt=DT)
+        return jnp.stack([jnp.sum(getattr(s, f)) for f in fields])
+
+    k0 = jnp.asarray(gains.k)
+    jac = np.asarray(jax.jit(jax.jacrev(metrics))(k0))
+    assert np.all(np.isfinite(jac)), dict(zip(fields, jac, strict=True))
+    m = jax.jit(metrics)
+    for i in range(4):
+        h = 1e-6 * max(1.0, abs(float(k0[i])))
+        e = jnp.zeros(4).at[i].set(h)
+        fd = (np.asarray(m(k0 + e)) - np.asarray(m(k0 - e))) / (2 * h)
+        for f, a, b in zip(fields, jac[:, i], fd, strict=True):
+            assert abs(a - b) <= 1e-5 * max(abs(b), 1e-8), (f, i, a, b)
