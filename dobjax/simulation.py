@@ -62,33 +62,55 @@ def num_steps(horizon: float, dt: float) -> int:
 
 
 def closed_loop(controller: Controller, gains: Any, scenario: Scenario):
-    """The closed-loop vector field ``f(t, (x, c)) -> ((x', c'), Sample)``.
+    """The closed-loop vector field ``f(t, (x, c)) -> ((x', c'), Sample)``, from ``t`` alone.
 
     The sample records the control, its time derivative along the closed-loop flow (one
     forward-mode product), the estimates and the reference. ``f.dynamics(t, y) -> (x', c')`` is
-    the same field without the sample, for the integrator's later stages.
+    the same field without the sample, for the integrator's later stages. It is the field the
+    rollout integrates (:func:`_field`), fed with the reference and the disturbance evaluated
+    at ``t`` instead of advanced by rotations.
     """
+    field = _field(controller, gains, scenario.params, None)
 
-    def law(t, x, c):
-        r = reference_at(scenario.reference, t)
-        return controller.step(gains, c, t, x, r), r
-
-    def dynamics_and_law(t, y):
-        x, c = y
-        out, r = law(t, x, c)
-        d = disturbance_at(scenario.disturbance, t)
-        x_dot = arm_dynamics(scenario.params, x, out.u, d)
-        return (x_dot, out.state_dot), out, r
+    def inputs(t):
+        ref = lambda t_: reference_at(scenario.reference, t_)  # noqa: E731
+        r, r_dot = jax.jvp(ref, (t,), (jnp.ones_like(t),))
+        return r, r_dot, disturbance_at(scenario.disturbance, t)
 
     def f(t, y):
-        y_dot, out, r = dynamics_and_law(t, y)
-        _, u_dot = jax.jvp(
-            lambda t_, x_, c_: law(t_, x_, c_)[0].u, (t, *y), (jnp.ones_like(t), *y_dot)
-        )
+        return field(t, y, inputs(t), None, True)
+
+    f.dynamics = lambda t, y: field(t, y, inputs(t), None, False)[0]
+    return f
+
+
+def _field(controller: Controller, gains: Any, params, noise: MeasurementNoise | None):
+    """The closed-loop field at one instant from its inputs there:
+    ``dynamics(t, y, (r, r_dot, d), k, with_sample) -> (y_dot, Sample or None)``, ``k`` the step
+    (for the measurement noise)."""
+
+    def law(t_, x_, c_, r_):
+        return controller.step(gains, c_, t_, x_, r_)
+
+    def dynamics(t, y, inputs, k, with_sample):
+        x, c = y
+        r, r_dot, d = inputs
+        xm = _measurement(noise, k, x)
+        # The plant and the controller get the state as its four components, split once per
+        # stage: each split is one concatenation in reverse mode (fastmath.unstack).
+        xs = unstack(x)
+        xm = xs if noise is None else unstack(xm)
+        out = law(t, xm, c, r)
+        x_dot = arm_dynamics(params, xs, out.u, d)
+        y_dot = (x_dot, out.state_dot)
+        if not with_sample:
+            return y_dot, None
+        one = jnp.ones_like(t)
+        tangents = (one, unstack(x_dot), out.state_dot, r_dot)
+        _, u_dot = jax.jvp(lambda *a: law(*a).u, (t, xm, c, r), tangents)
         return y_dot, _Sample(out.u, u_dot, out.estimate, r)
 
-    f.dynamics = lambda t, y: dynamics_and_law(t, y)[0]
-    return f
+    return dynamics
 
 
 class _Sample(NamedTuple):
@@ -217,27 +239,7 @@ def _scan(
     )
     y0 = (x0, c0)
 
-    def dynamics(t, y, inputs, k, with_sample):
-        x, c = y
-        r, r_dot, d = inputs
-        xm = _measurement(noise, k, x)
-
-        def law(t_, x_, c_, r_):
-            return controller.step(gains, c_, t_, x_, r_)
-
-        # The plant and the controller get the state as its four components, split once per
-        # stage: each split is one concatenation in reverse mode (fastmath.unstack).
-        xs = unstack(x)
-        xm = xs if noise is None else unstack(xm)
-        out = law(t, xm, c, r)
-        x_dot = arm_dynamics(scenario.params, xs, out.u, d)
-        y_dot = (x_dot, out.state_dot)
-        if not with_sample:
-            return y_dot, None
-        one = jnp.ones_like(t)
-        tangents = (one, unstack(x_dot), out.state_dot, r_dot)
-        _, u_dot = jax.jvp(lambda *a: law(*a).u, (t, xm, c, r), tangents)
-        return y_dot, _Sample(out.u, u_dot, out.estimate, r)
+    dynamics = _field(controller, gains, scenario.params, noise)
 
     def is_bad(y):
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(y)]))
