@@ -95,11 +95,10 @@ def _field(controller: Controller, gains: Any, params, noise: MeasurementNoise |
     def dynamics(t, y, inputs, k, with_sample):
         x, c = y
         r, r_dot, d = inputs
-        xm = _measurement(noise, k, x)
         # The plant and the controller get the state as its four components, split once per
         # stage: each split is one concatenation in reverse mode (fastmath.unstack).
         xs = unstack(x)
-        xm = xs if noise is None else unstack(xm)
+        xm = xs if noise is None else unstack(_measurement(noise, k, x))
         out = law(t, xm, c, r)
         x_dot = arm_dynamics(params, xs, out.u, d)
         y_dot = (x_dot, out.state_dot)

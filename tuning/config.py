@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from dobjax import paper
+from dobjax import paper, simulation
 from dobjax.plant import ArmParams
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
 
@@ -21,9 +21,9 @@ CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
 AGGREGATES = ("mean", "cvar", "max")
 METHODS = ("adam", "cmaes")
 SCHEDULES = ("constant", "cosine")
-# reverse-mode policies besides true / false (dobjax.simulation.rollout_summary); "auto" lets
-# tuning.objective pick by the memory of the batch
-CHECKPOINTS = ("auto", "segments", "steps")
+# reverse-mode policies besides true / false: those of dobjax.simulation.rollout_summary, and
+# "auto", which lets tuning.objective pick by the memory of the batch
+CHECKPOINTS = ("auto", *(c for c in simulation.CHECKPOINTS if isinstance(c, str)))
 
 
 #: Default integration step per controller [s]. The adaptive loop is stiff (closed-loop Jacobian
