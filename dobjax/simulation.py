@@ -2,10 +2,11 @@
 
 The closed loop is one ODE in ``y = (x, controller_state)``; a fixed-step integrator (RK4 by
 default) advances it. Written for one scenario; batch it with ``jax.vmap`` over the scenario (and,
-if wanted, the gains). Two entry points share one scan: :func:`rollout` returns the sampled
-:class:`Trajectory`; :func:`rollout_summary` keeps only running integrals (a :class:`Summary`,
-the same numbers the metrics of a trajectory give) so that memory does not grow with the horizon
-and, with ``checkpoint="steps"``, reverse-mode gradients store only the carry per step (with
+if wanted, the gains). Three entry points share one scan: :func:`rollout` returns the sampled
+:class:`Trajectory`; :func:`rollout_final` only the end state (:class:`FinalState`);
+:func:`rollout_summary` keeps only running integrals (a :class:`Summary`, the same numbers the
+metrics of a trajectory give) so that memory does not grow with the horizon and, with
+``checkpoint="steps"``, reverse-mode gradients store only the carry per step (with
 ``checkpoint=True``, one carry per sqrt(n)-step segment).
 
 A rollout whose state stops being finite or whose arm length falls to
@@ -220,11 +221,14 @@ def _scan(
     emit_init,
     checkpoint=False,
     noise=None,
+    samples=True,
 ):
     """The shared scan: integrates, flags divergence and folds ``emit`` over the samples.
 
     ``emit(acc, k, t, x, sample) -> (acc, out)`` sees the sample at the start of each step (and,
-    after the scan, the final one); ``out`` is stacked over the steps. ``checkpoint`` (see
+    after the scan, the final one); ``out`` is stacked over the steps. With ``samples=False``
+    no sample is built (``emit`` gets ``None``, and is not called after the scan: the final
+    output is ``None``), for a rollout that wants only its end state. ``checkpoint`` (see
     :data:`CHECKPOINTS`) rematerialises every step in reverse mode and, unless it is
     ``"steps"``, nests the scan in segments of about sqrt(n) steps recomputed in reverse mode
     too, so the gradient stores O(sqrt(n)) carries instead of O(n).
@@ -252,7 +256,7 @@ def _scan(
         inputs = {node: _inputs(scenario, ts, s) for node, s in nodes.items()}
         return integrate.explicit_rk(
             tableau,
-            lambda i, t_, y_: dynamics(t_, y_, inputs[tableau.nodes[i]], k, i == 0),
+            lambda i, t_, y_: dynamics(t_, y_, inputs[tableau.nodes[i]], k, samples and i == 0),
             t, y, dt,
         ), nodes[1.0] if 1.0 in nodes else _advance(ts, sig, 1.0)  # fmt: skip
 
@@ -279,12 +283,14 @@ def _scan(
     else:
         carry, outs = jax.lax.scan(body, init, steps)
     y_final, sig_final, diverged, diverged_at, acc = carry
+    if not samples:
+        return acc, outs, None, diverged, diverged_at, y_final
     t_final = jnp.asarray(n * dt, dtype)
     _, sample_final = dynamics(
         t_final, y_final, _inputs(scenario, ts, sig_final), jnp.asarray(n, dtype), True
     )
     acc, out_final = emit(acc, jnp.asarray(n, dtype), t_final, y_final[0], sample_final)
-    return acc, outs, out_final, diverged, diverged_at
+    return acc, outs, out_final, diverged, diverged_at, y_final
 
 
 #: Reverse-mode policies of :func:`rollout_summary` (``True`` is ``"segments"``).
@@ -363,7 +369,7 @@ def rollout(
     def emit(acc, k, t, x, sample):
         return acc, (x, sample)
 
-    _, (xs, samples), (x_final, sample_final), diverged, diverged_at = _scan(
+    _, (xs, samples), (x_final, sample_final), diverged, diverged_at, _ = _scan(
         controller, gains, scenario, emit=emit, emit_init=lambda dtype: (), noise=noise,
         **opts,
     )  # fmt: skip
@@ -377,6 +383,42 @@ def rollout(
     return Trajectory(
         t, x, sample.reference, sample.u, sample.u_dot, sample.estimate, diverged, diverged_at
     )
+
+
+class FinalState(NamedTuple):
+    """Where a rollout ends: the closed loop's state at ``t = N dt`` and its divergence flag."""
+
+    x: Array  # (4,) plant state [phi, phi', l, l'] (frozen at the divergence if it diverged)
+    controller_state: Any  # the controller's state (observer states, estimates)
+    diverged: Array  # () bool
+    diverged_at: Array  # () time of divergence, +inf if it never diverged
+
+
+def rollout_final(
+    controller: Controller,
+    gains: Any,
+    scenario: Scenario,
+    *,
+    horizon: float = 5.0,
+    dt: float = 1e-3,
+    integrator: str = "rk4",
+    min_length: float = 1e-3,
+    max_length: float = 100.0,
+    noise: MeasurementNoise | None = None,
+) -> FinalState:
+    """Integrates one closed-loop scenario to the horizon and keeps only its end state.
+
+    Arguments as for :func:`rollout`. The cheapest rollout: no sample is recorded or
+    accumulated (no control derivative, no metric), so it is the same work as a plain ODE
+    solve of the closed loop, plus the divergence flags. For terminal costs and sets of end
+    states; ``dobjax bench`` times it against the baselines that integrate the same loop.
+    """
+    opts = _options(horizon, dt, integrator, min_length, max_length)
+    _, _, _, diverged, diverged_at, (x, c) = _scan(
+        controller, gains, scenario, emit=lambda acc, k, t, x, sample: (acc, ()),
+        emit_init=lambda dtype: (), noise=noise, samples=False, **opts,
+    )  # fmt: skip
+    return FinalState(x, c, diverged, diverged_at)
 
 
 class Summary(NamedTuple):
@@ -479,7 +521,7 @@ def rollout_summary(
         )
         return (z2, z2, z2, z2), sums
 
-    (_, sums), _, _, diverged, diverged_at = _scan(
+    (_, sums), _, _, diverged, diverged_at, _ = _scan(
         controller, gains, scenario, emit=emit, emit_init=emit_init, checkpoint=checkpoint,
         noise=noise, **opts,
     )  # fmt: skip

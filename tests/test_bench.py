@@ -122,6 +122,11 @@ def test_bench_quick_writes_every_key(tmp_path):
         assert r["dtype"] in ("float64", "float32")
         assert r["scenario_steps_per_s"] > 0 and r["batch"] >= 1
     assert {r["dtype"] for r in doc["forward"] if r["impl"] == "dobjax"} == {"float64", "float32"}
+    ours = [r for r in doc["forward"] if r["impl"] == "dobjax" and r["dtype"] == "float64"]
+    for output in bench.OUTPUTS:
+        assert sorted(r["batch"] for r in ours if r["output"] == output) == sorted(
+            bench.SIZES[True]["batches"]
+        )
     for name in ("numpy", "solve_ivp", "diffrax"):
         assert doc["agreement"][name]["max_scaled_state_diff"] <= bench.AGREEMENT_TOL
     assert [r["batch"] for r in doc["grad_ratio"]] == list(bench.SIZES[True]["batches"])
@@ -135,5 +140,6 @@ def test_bench_quick_writes_every_key(tmp_path):
     assert set(doc["compile_s"]) == keys and all(v >= 0 for v in doc["compile_s"].values())
     assert doc["compile_detail"]["tune_step_cold"]["cache_files"] > 0
     assert 0 <= doc["float32"]["rms_error_max_rel_dev"] < 1e-3
-    assert "| batch | dobjax f64 |" in proc.stdout and str(out) in proc.stdout
+    assert "| batch | dobjax end state (e) | dobjax summary |" in proc.stdout
+    assert str(out) in proc.stdout
     assert any((tmp_path / "cache").rglob("*")), "the command line's compilation cache is off"

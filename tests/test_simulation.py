@@ -15,7 +15,7 @@ from dobjax import compute_metrics, paper, rollout
 from dobjax.integrate import rk4
 from dobjax.metrics import from_summary, summarize
 from dobjax.scenario import initial_state, reference_at
-from dobjax.simulation import Summary, closed_loop, num_steps, rollout_summary
+from dobjax.simulation import Summary, closed_loop, num_steps, rollout_final, rollout_summary
 
 
 def batch(scenarios):
@@ -184,6 +184,42 @@ def test_only_the_bad_scenario_is_flagged_in_a_batch():
     single = run("computed_torque", _bad_scenario(), 1.0, 1e-3)
     np.testing.assert_allclose(trajs.x[1], single.x, rtol=1e-13, atol=1e-13)
     assert float(trajs.diverged_at[1]) == float(single.diverged_at)
+
+
+@pytest.mark.parametrize("name", ["dob", "adaptive"])
+def test_rollout_final_is_the_trajectory_end(name):
+    """The end state alone is the trajectory's last sample, under vmap, with its flags."""
+    setup = SETUPS[name]
+    scs = batch(three_scenarios())
+
+    def both(sc):
+        kw = dict(horizon=0.2, dt=setup.dt)
+        return (
+            rollout(setup.controller, setup.gains, sc, **kw),
+            rollout_final(setup.controller, setup.gains, sc, **kw),
+        )
+
+    traj, final = jax.jit(jax.vmap(both))(scs)
+    np.testing.assert_allclose(final.x, traj.x[:, -1], rtol=1e-13, atol=1e-15)
+    sc0 = paper.scenario()
+    c0 = setup.controller.init(
+        setup.gains, 0.0, initial_state(sc0), reference_at(sc0.reference, 0.0)
+    )
+    assert jax.tree.structure(final.controller_state) == jax.tree.structure(c0)
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree.leaves(final.controller_state))
+    np.testing.assert_array_equal(final.diverged, traj.diverged)
+    np.testing.assert_array_equal(final.diverged_at, traj.diverged_at)
+
+
+def test_rollout_final_flags_divergence():
+    setup = SETUPS["computed_torque"]
+    kw = dict(horizon=1.0, dt=1e-3)
+    traj = run("computed_torque", _bad_scenario(), 1.0, 1e-3)
+    final = jax.jit(lambda sc: rollout_final(setup.controller, setup.gains, sc, **kw))(
+        _bad_scenario()
+    )
+    assert bool(final.diverged) and float(final.diverged_at) == float(traj.diverged_at)
+    np.testing.assert_array_equal(final.x, traj.x[-1])  # frozen at the last valid state
 
 
 def test_length_limits_trigger_at_the_first_crossing():

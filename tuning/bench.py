@@ -4,11 +4,14 @@ Everything runs the DOB closed loop of the paper's scenario (``dobjax.paper.setu
 dt = 1e-3) on batches whose plant parameters are spread +-10% per scenario
 (:func:`make_batch`). :func:`run_bench` measures, on this machine:
 
-1. forward throughput (scenario-steps per second) of dobjax (``jit(vmap(rollout_summary))``,
-   the path of tuning and evaluation), of the independent baselines of :mod:`tuning.baselines`
-   (numpy RK4 over the batch, ``solve_ivp`` DOP853 per scenario, diffrax RK4 vmapped, the last
-   only if diffrax imports), each baseline's state trajectory first checked against
-   ``dobjax.simulation.rollout`` (:data:`AGREEMENT_TOL`; a baseline that fails is refused);
+1. forward throughput (scenario-steps per second) of dobjax and of the independent baselines
+   of :mod:`tuning.baselines` (numpy RK4 over the batch, ``solve_ivp`` DOP853 per scenario,
+   diffrax RK4 vmapped, the last only if diffrax imports), each baseline's state trajectory
+   first checked against ``dobjax.simulation.rollout`` (:data:`AGREEMENT_TOL`; a baseline that
+   fails is refused). dobjax runs twice (:data:`OUTPUTS`): ``"final_state"``
+   (``jit(vmap(rollout_final))``, the same work as the baselines: integrate the closed loop to
+   the horizon) and ``"summary"`` (``jit(vmap(rollout_summary))``, the path of evaluation: also
+   the control's time derivative and every metric at every step);
 2. ``value_and_grad`` of the tuner's tracking cost (``tuning.objective``, gains through
    ``make_dob_gains``, ``checkpoint=True``) as a ratio to the forward pass;
 3. the peak memory of that gradient, checkpointed and not, each case in a fresh process
@@ -172,18 +175,22 @@ def dob_setup():
     return s.controller, s.gains, s.dt
 
 
-def forward_fn(horizon: float, dt: float = DT):
-    """``jit(f)(gains, scenarios) -> Summary``: dobjax's batched forward rollout."""
+#: What dobjax's forward rows compute: the end state (the baselines' work), or the summary.
+OUTPUTS = ("final_state", "summary")
+
+
+def forward_fn(horizon: float, dt: float = DT, output: str = "summary"):
+    """``jit(f)(gains, scenarios)``: dobjax's batched forward rollout, returning the
+    ``Summary`` (``output="summary"``) or the ``FinalState`` (``"final_state"``)."""
     import jax
 
-    from dobjax.simulation import rollout_summary
+    from dobjax.simulation import rollout_final, rollout_summary
 
     controller, _, _ = dob_setup()
+    entry = {"summary": rollout_summary, "final_state": rollout_final}[output]
 
     def run(gains, scenarios):
-        return jax.vmap(lambda s: rollout_summary(controller, gains, s, horizon=horizon, dt=dt))(
-            scenarios
-        )
+        return jax.vmap(lambda s: entry(controller, gains, s, horizon=horizon, dt=dt))(scenarios)
 
     return jax.jit(run)
 
@@ -373,17 +380,21 @@ def _steps(horizon: float, dt: float) -> int:
 
 
 def bench_dobjax_forward(sz, gains, dt, say) -> tuple[list[dict], dict]:
+    """The forward rows of dobjax, both outputs; the times returned are the summary's."""
     rows, times = [], {}
     H = sz["horizon"]
-    run = forward_fn(H, dt)
+    runs = {output: forward_fn(H, dt, output) for output in OUTPUTS}
     for B in sz["batches"]:
-        say(f"dobjax forward, batch {B}")
         sc = make_batch(B)
-        t = best_time(
-            lambda sc=sc: run(gains, sc), min_time_s=sz["min_time_s"], max_repeats=sz["max_repeats"]
-        )
-        times[B] = t
-        rows.append(_row("dobjax", B, "float64", H, dt, t))
+        for output, run in runs.items():
+            say(f"dobjax forward ({output}), batch {B}")
+            t = best_time(
+                lambda sc=sc, run=run: run(gains, sc),
+                min_time_s=sz["min_time_s"], max_repeats=sz["max_repeats"],
+            )  # fmt: skip
+            if output == "summary":
+                times[B] = t
+            rows.append(_row("dobjax", B, "float64", H, dt, t, output=output))
     return rows, times
 
 
@@ -549,7 +560,7 @@ def bench_float32(sz, gains, dt, say) -> tuple[dict, dict]:
         "summary_max_rel_dev": {f: rel(getattr(s32, f), getattr(s64, f)) for f in fields},
         "diverged_differ": int(np.sum(np.asarray(s32.diverged) != np.asarray(s64.diverged))),
     }
-    return _row("dobjax", B, "float32", H, dt, t), dev
+    return _row("dobjax", B, "float32", H, dt, t, output="summary"), dev
 
 
 # ----------------------------------------------------------------------------- subprocesses
@@ -874,8 +885,12 @@ def table(doc: dict[str, Any]) -> str:
     m = doc["machine"]
     fw = doc["forward"]
 
-    def rate(impl, B, dtype="float64"):
-        hits = [r for r in fw if r["impl"] == impl and r["batch"] == B and r["dtype"] == dtype]
+    def rate(impl, B, dtype="float64", output="summary"):
+        hits = [
+            r for r in fw
+            if r["impl"] == impl and r["batch"] == B and r["dtype"] == dtype
+            and r.get("output", "summary") == output
+        ]  # fmt: skip
         return hits[0]["scenario_steps_per_s"] if hits else None
 
     ivp = [r for r in fw if r["impl"] == "solve_ivp"]
@@ -883,9 +898,9 @@ def table(doc: dict[str, Any]) -> str:
     grad = {r["batch"]: r for r in doc["grad_ratio"]}
     has_diffrax = any(r["impl"] == "diffrax" for r in fw)
     batches = sorted({r["batch"] for r in fw if r["impl"] == "dobjax" and r["dtype"] == "float64"})
-    head = ["batch", "dobjax f64", "numpy", "solve_ivp (per scenario)"]
+    head = ["batch", "dobjax end state (e)", "dobjax summary", "numpy", "solve_ivp (per scenario)"]
     head += ["diffrax"] if has_diffrax else []
-    head += ["dobjax f32", "dobjax / numpy", "cost only (d)", "grad / forward", "grad / cost"]
+    head += ["dobjax f32", "end state / numpy", "cost only (d)", "grad / forward", "grad / cost"]
     lines = [
         f"Machine: {m['cpu_model']}, {m['cpu_cores']} cores, JAX {m['jax_version']} "
         f"({m['backend']}, {m['device_kind']} x {m['device_count']} devices); "
@@ -898,12 +913,13 @@ def table(doc: dict[str, Any]) -> str:
         "|" + "---|" * len(head),
     ]
     for B in batches:
-        d, n = rate("dobjax", B), rate("numpy", B)
-        cells = [str(B), _fmt_rate(d), _fmt_rate(n), _fmt_rate(ivp_rate)]
+        e, n = rate("dobjax", B, output="final_state"), rate("numpy", B)
+        cells = [str(B), _fmt_rate(e), _fmt_rate(rate("dobjax", B)), _fmt_rate(n)]
+        cells += [_fmt_rate(ivp_rate)]
         cells += [_fmt_rate(rate("diffrax", B))] if has_diffrax else []
         cells += [
             _fmt_rate(rate("dobjax", B, "float32")),
-            "-" if not (d and n) else f"{d / n:.3g}x",
+            "-" if not (e and n) else f"{e / n:.3g}x",
         ]
         g = grad.get(B, {})
         cells += [
@@ -915,9 +931,13 @@ def table(doc: dict[str, Any]) -> str:
     f32 = doc["float32"]
     lines += [
         "",
-        "(d) the tuner's tracking cost alone (`value` of what the gradient columns differentiate):"
-        " the same rollouts, keeping only the squared error that the cost reads. grad / forward"
-        " divides the gradient's time by the full forward pass, grad / cost by the cost alone.",
+        "(e) `rollout_final`: the closed loop integrated to the horizon, the work the baselines"
+        " do; the summary (`rollout_summary`) also takes the control's time derivative and every"
+        " metric at every step, and the f32 column is the summary too."
+        " (d) the tuner's tracking cost alone (`value` of what the gradient columns"
+        " differentiate): the same rollouts, keeping only the squared error that the cost reads."
+        " grad / forward divides the gradient's time by the summary, grad / cost by the cost"
+        " alone.",
         "",
         f"float32 (batch {f32['batch']}, {f32['horizon_s']} s): RMS error within "
         f"{f32['rms_error_max_rel_dev']:.2g} relative of float64, RMS control within "
