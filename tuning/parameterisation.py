@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -93,14 +94,14 @@ def _dob_matrices(z: DOBVariables):
     """``(k, c, A_k, P)`` per axis, shared by the pole and the margin constraints."""
     k, c, Q = _dob_design(z)
     A_k = design.observer_error_matrix(c)
-    P = jnp.stack([design.lyapunov(A_k[i], Q[i]) for i in range(2)])
+    P = jax.vmap(design.lyapunov)(A_k, Q)
     return k, c, A_k, P
 
 
 def _dob_fastest(z: DOBVariables) -> Array:
     k, c, A_k, P = _dob_matrices(z)
     B = jnp.asarray(_B, A_k.dtype)
-    H = jnp.stack([design.estimator_error_system(A_k[i], B, P[i]) for i in range(2)])
+    H = jax.vmap(lambda a, p: design.estimator_error_system(a, B, p))(A_k, P)
     est = jnp.max(jnp.abs(jnp.linalg.eigvals(H)))
     obs = jnp.max(_quadratic_fastest(c[:, 0], c[:, 1]))
     return jnp.maximum(jnp.maximum(est, obs), _tracking_fastest(k))
@@ -109,8 +110,7 @@ def _dob_fastest(z: DOBVariables) -> Array:
 def _dob_margin(z: DOBVariables) -> Array:
     _, _, A_k, P = _dob_matrices(z)
     B = jnp.asarray(_B, A_k.dtype)
-    margins = [design.correction_gain_margin(A_k[i], B, P[i]) for i in range(2)]
-    return jnp.min(jnp.stack(margins))
+    return jnp.min(jax.vmap(lambda a, p: design.correction_gain_margin(a, B, p))(A_k, P))
 
 
 def _dob_names(g: ctl.DOBGains) -> dict[str, Any]:
