@@ -42,6 +42,29 @@ def test_a_loaded_program_gives_the_traced_result_without_tracing(tmp_path):
             np.testing.assert_array_equal(g, w)
 
 
+def test_feeding_the_outputs_back_compiles_once(tmp_path, caplog):
+    """A loop that feeds a step's outputs back in (as dobjax tune does) compiles the step once.
+
+    The exported call returns committed arrays, so fresh (uncommitted) arguments at the first
+    call were another signature to jit: every cold ``dobjax tune`` compiled its step twice."""
+
+    @jax.jit
+    def step(p: Pair):
+        return Pair(p.a + 1.0, p.b * 0.5)
+
+    run = programs.cached_jit(step, (ARGS[0],), key={"job": "loop"}, folder=tmp_path)
+    with jax.log_compiles(True):
+        p = run(Pair(jnp.arange(3.0), jnp.ones(3)))  # uncommitted, as a fresh state is
+        first = [r for r in caplog.records if "Compiling" in r.getMessage()]
+        caplog.clear()
+        for _ in range(2):
+            p = run(p)
+        again = [r for r in caplog.records if "Compiling" in r.getMessage()]
+    assert first, "the first call should compile (is jax_log_compiles logging?)"
+    assert again == [], [r.getMessage() for r in again]
+    np.testing.assert_array_equal(p.a, jnp.arange(3.0) + 3.0)
+
+
 def test_another_key_or_shape_is_another_program(tmp_path):
     programs.cached_jit(make_fn([]), ARGS, key={"job": "t"}, folder=tmp_path)
     traces = []

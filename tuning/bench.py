@@ -773,10 +773,19 @@ def _worker_compile_tune_step(p: dict) -> dict:
     # as dobjax tune does: traced and exported once, loaded by a warm start (tuning.programs)
     step = programs.cached_jit(step, (state,), key={"program": "tune_step", "config": cfg})
     load_s = time.perf_counter() - t0
-    timing = _first_and_steady(lambda: step(state))
-    timing["first_call_s"] += load_s
-    timing["compile_s"] += load_s
-    return {**timing, "trace_or_load_s": load_s, "batch": p["batch"], "horizon_s": p["horizon"]}
+    # the loop of dobjax tune: each call gets the state the last one returned, so a second
+    # compile for the returned arrays' signature (committed, say) counts here too
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        state, _ = _block(step(state))
+        times.append(time.perf_counter() - t0)
+    first, second, steady = times
+    return {
+        "first_call_s": first + load_s, "second_call_s": second, "steady_call_s": steady,
+        "compile_s": load_s + max(first - steady, 0.0) + max(second - steady, 0.0),
+        "trace_or_load_s": load_s, "batch": p["batch"], "horizon_s": p["horizon"],
+    }  # fmt: skip
 
 
 _WORKERS = {

@@ -124,10 +124,17 @@ def cached_jit(fn: Callable, args: tuple, *, key: Any, folder: Path | None = Non
             pass  # a read-only cache: this process still runs, the next one traces again
     call = jax.jit(exported.call)
 
+    def commit(x):
+        # The exported call returns arrays committed to their device; an uncommitted argument
+        # (a fresh jnp array) is another signature to jit, so a loop that feeds the outputs
+        # back would compile the program a second time. Commit every argument where it is.
+        x = jax.numpy.asarray(x)
+        return x if x.committed else jax.device_put(x, next(iter(x.devices())))
+
     def run(*a):
         xs, tree = jax.tree.flatten(a)
         if tree != in_tree:
             raise TypeError(f"arguments of structure {tree} where {in_tree} was cached")
-        return jax.tree.unflatten(out_tree, call(*xs))
+        return jax.tree.unflatten(out_tree, call(*map(commit, xs)))
 
     return run
