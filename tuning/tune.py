@@ -248,7 +248,9 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
         if stop_after is not None and done >= stop_after and done < total:
             return None, history, {}
     valid = [r for r in history if r["valid"]]
-    z = state.best_z if np.isfinite(float(state.best_cost)) else z0
+    # host arrays: the step's outputs are committed to a device, and gains made from them
+    # would be another signature to the held-out evaluation than the start's (a second compile)
+    z = jax.tree.map(np.asarray, state.best_z if np.isfinite(float(state.best_cost)) else z0)
     summary = {
         "method": "adam",
         "steps": total,
