@@ -429,6 +429,7 @@ def test_measurement_noise():
     sc = paper.scenario()
     key = jax.random.PRNGKey(3)
 
+    @jax.jit  # one compile for the noise-free run, one for every noise (the same pytree)
     def run_with(noise):
         return rollout(setup.controller, setup.gains, sc, horizon=0.2, noise=noise)
 
