@@ -13,7 +13,8 @@ dt = 1e-3) on batches whose plant parameters are spread +-10% per scenario
    the horizon) and ``"summary"`` (``jit(vmap(rollout_summary))``, the path of evaluation: also
    the control's time derivative and every metric at every step);
 2. ``value_and_grad`` of the tuner's tracking cost (``tuning.objective``, gains through
-   ``make_dob_gains``, ``checkpoint=True``) as a ratio to the forward pass;
+   ``make_dob_gains``, checkpointed as ``dobjax tune`` runs it: ``"auto"``) as a ratio to the
+   forward pass (the summary) and to the cost alone;
 3. the peak memory of that gradient, checkpointed and not, each case in a fresh process
    (the kernel's peak resident size during the call above the size before it, with XLA's
    own estimate of temp + argument + output bytes; a case whose estimate exceeds the limit
@@ -972,7 +973,9 @@ def table(doc: dict[str, Any]) -> str:
         " reset after compiling) above its resident size before the call; (b) temp + argument"
         " + output bytes of the compiled executable; (c) the same peak sampled every 2 ms.",
         "",
-        "Compile time [s] (first call minus a steady call, fresh process each):",
+        "Compile time [s] (first call minus a steady call, fresh process each; the tuning"
+        " step: its first two calls, each fed the state the last returned, minus two steady"
+        " calls):",
         "",
         "| | cold (empty cache) | warm (persistent cache) |",
         "|---|---|---|",
