@@ -14,7 +14,7 @@ dt = 1e-3) on batches whose plant parameters are spread +-10% per scenario
    the control's time derivative and every metric at every step);
 2. ``value_and_grad`` of the tuner's tracking cost (``tuning.objective``, gains through
    ``make_dob_gains``, checkpointed as ``dobjax tune`` runs it: ``"auto"``) as a ratio to the
-   forward pass (the summary) and to the cost alone;
+   cost alone (the forward pass of the same function: ``ratio``) and to the summary;
 3. the peak memory of that gradient, checkpointed and not, each case in a fresh process
    (the kernel's peak resident size during the call above the size before it, with XLA's
    own estimate of temp + argument + output bytes; a case whose estimate exceeds the limit
@@ -517,11 +517,12 @@ def bench_grad(sz, forward_times, dt, say) -> list[dict]:
         # the cost alone: the same rollouts, keeping only what the cost reads (XLA drops the
         # control's time derivative and the other metrics of the forward pass)
         t_cost = best_time(lambda sc=sc: cost(z0, sc), **reps)
+        # ratio: value_and_grad of the cost over the cost itself, the same function's value
         rows.append({
-            "batch": B, "ratio": t / forward_times[B], "horizon_s": H, "grad_seconds": t,
-            "forward_seconds": forward_times[B], "checkpointed": True,
-            "checkpoint_policy": checkpoint_policy("auto", B, H, dt),
+            "batch": B, "ratio": t / t_cost, "horizon_s": H, "grad_seconds": t,
             "cost_seconds": t_cost, "ratio_to_cost": t / t_cost,
+            "forward_seconds": forward_times[B], "ratio_to_summary": t / forward_times[B],
+            "checkpointed": True, "checkpoint_policy": checkpoint_policy("auto", B, H, dt),
             "cost_scenario_steps_per_s": B * _steps(H, dt) / t_cost,
         })  # fmt: skip
     return rows
@@ -910,7 +911,7 @@ def table(doc: dict[str, Any]) -> str:
     batches = sorted({r["batch"] for r in fw if r["impl"] == "dobjax" and r["dtype"] == "float64"})
     head = ["batch", "dobjax end state (e)", "dobjax summary", "numpy", "solve_ivp (per scenario)"]
     head += ["diffrax"] if has_diffrax else []
-    head += ["dobjax f32", "end state / numpy", "cost only (d)", "grad / forward", "grad / cost"]
+    head += ["dobjax f32", "end state / numpy", "cost only (d)", "grad / cost", "grad / summary"]
     lines = [
         f"Machine: {m['cpu_model']}, {m['cpu_cores']} cores, JAX {m['jax_version']} "
         f"({m['backend']}, {m['device_kind']} x {m['device_count']} devices); "
@@ -935,7 +936,7 @@ def table(doc: dict[str, Any]) -> str:
         cells += [
             _fmt_rate(g.get("cost_scenario_steps_per_s")),
             "-" if "ratio" not in g else f"{g['ratio']:.3g}",
-            "-" if "ratio_to_cost" not in g else f"{g['ratio_to_cost']:.3g}",
+            "-" if "ratio_to_summary" not in g else f"{g['ratio_to_summary']:.3g}",
         ]
         lines.append("| " + " | ".join(cells) + " |")
     f32 = doc["float32"]
@@ -946,8 +947,8 @@ def table(doc: dict[str, Any]) -> str:
         " metric at every step, and the f32 column is the summary too."
         " (d) the tuner's tracking cost alone (`value` of what the gradient columns"
         " differentiate): the same rollouts, keeping only the squared error that the cost reads."
-        " grad / forward divides the gradient's time by the summary, grad / cost by the cost"
-        " alone.",
+        " grad / cost divides the gradient's time by the cost alone (the value of the same"
+        " function: the `ratio` of the JSON), grad / summary by the summary.",
         "",
         f"float32 (batch {f32['batch']}, {f32['horizon_s']} s): RMS error within "
         f"{f32['rms_error_max_rel_dev']:.2g} relative of float64, RMS control within "
