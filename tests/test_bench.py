@@ -132,7 +132,7 @@ def test_bench_quick_writes_every_key(tmp_path):
     assert [r["batch"] for r in doc["grad_ratio"]] == list(bench.SIZES[True]["batches"])
     assert all(r["ratio"] > 0 for r in doc["grad_ratio"])
     # the ratio is to the cost itself (the same function's value), the summary's beside it
-    assert all(r["ratio"] == r["ratio_to_cost"] > 0 for r in doc["grad_ratio"])
+    assert all(r["ratio"] == r["grad_seconds"] / r["cost_seconds"] > 0 for r in doc["grad_ratio"])
     assert all(r["ratio_to_summary"] > 0 for r in doc["grad_ratio"])
     cases = {(r["horizon_s"], r["checkpointed"]) for r in doc["memory"]}
     assert cases == {(h, c) for h in bench.SIZES[True]["memory_horizons"] for c in (True, False)}

@@ -520,7 +520,7 @@ def bench_grad(sz, forward_times, dt, say) -> list[dict]:
         # ratio: value_and_grad of the cost over the cost itself, the same function's value
         rows.append({
             "batch": B, "ratio": t / t_cost, "horizon_s": H, "grad_seconds": t,
-            "cost_seconds": t_cost, "ratio_to_cost": t / t_cost,
+            "cost_seconds": t_cost,
             "forward_seconds": forward_times[B], "ratio_to_summary": t / forward_times[B],
             "checkpointed": True, "checkpoint_policy": checkpoint_policy("auto", B, H, dt),
             "cost_scenario_steps_per_s": B * _steps(H, dt) / t_cost,
