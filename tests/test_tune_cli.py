@@ -420,6 +420,19 @@ def test_reproduce_with_a_missing_gain_file(capsys, tmp_path, gain_files):
     assert_one_line_error(proc, "nope.json", "does not exist")
 
 
+@pytest.mark.parametrize("command", ["evaluate", "reproduce"])
+def test_gains_with_no_eq5_solution_are_refused_everywhere(capsys, tmp_path, gain_files, command):
+    """Not only tune's start check: reading the file derives K_o, which has no real stable
+    solution for Q = 100 I, and every command that reads gains says so instead of running."""
+    out = tmp_path / "result"
+    proc = cli_error(
+        capsys, tmp_path, command, "--gains", str(gain_files["q100"]), "--out", str(out),
+        out=False,
+    )  # fmt: skip
+    assert_one_line_error(proc, "Eq. (5)", "no real stable solution")
+    assert not out.exists()
+
+
 def test_cmaes_without_cma_names_the_package(work, tmp_path, capsys, monkeypatch):
     """With ``cma`` hidden (an import of it fails), --method cmaes is a one-line error."""
     _, _, cfg = work

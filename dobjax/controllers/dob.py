@@ -30,7 +30,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
@@ -71,8 +70,10 @@ def make_dob_gains(k: ArrayLike, observer: ArrayLike, Q: ArrayLike) -> DOBGains:
     observer = jnp.asarray(observer)
     A_k = design.observer_error_matrix(observer)
     B = jnp.array([[0.0], [1.0]], dtype=A_k.dtype)
-    P = jax.vmap(design.lyapunov)(A_k, jnp.asarray(Q, A_k.dtype))
-    K_o = jax.vmap(lambda a, p: design.correction_gain(a, B, p)[0])(A_k, P)
+    # One call per axis, not a vmap: design checks concrete inputs (Hurwitz A_k, SPD Q, a real
+    # stable solution of Eq. 5) and raises DesignError, which a vmap's tracers would skip.
+    P = jnp.stack([design.lyapunov(A_k[i], jnp.asarray(Q)[i]) for i in range(2)])
+    K_o = jnp.stack([design.correction_gain(A_k[i], B, P[i])[0] for i in range(2)])
     return DOBGains(k=jnp.asarray(k), observer=observer, P=P, K_o=K_o)
 
 
