@@ -23,6 +23,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from dobjax import hermite, integrate
@@ -274,7 +275,7 @@ def _scan(
     # An initial state outside the valid region has diverged at t = 0 (it is frozen there).
     bad0 = is_bad(y0)
     at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
-    init = (y0, sig0, bad0, at0, emit_init(dtype))
+    init = (_tie(y0, gains), sig0, bad0, at0, _tie(emit_init(dtype), gains))
     steps = jnp.arange(n, dtype=dtype)
     if checkpoint == "steps":
         carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
@@ -291,6 +292,34 @@ def _scan(
     )
     acc, out_final = emit(acc, jnp.asarray(n, dtype), t_final, y_final[0], sample_final)
     return acc, outs, out_final, diverged, diverged_at, y_final
+
+
+@jax.custom_jvp
+def _tie(x, z):
+    """``x`` itself; in forward mode its floating tangents depend on ``z``'s (times zero).
+
+    ``lax.scan``'s linearisation finds which carries have a nonzero tangent by a fixed point,
+    linearising the whole step once per round (0.7 s for the tuning step's scan). The state and
+    the running metrics start with none, as the initial state does not depend on the gains, and
+    have one after the first step. Tied to the gains they start with one, the first round is
+    the fixed point, and the scan's program is the same. Batching, whose fixed point is of the
+    same kind, then finds them batched from the start too.
+    """
+    return x
+
+
+@_tie.defjvp
+def _tie_jvp(primals, tangents):
+    x, _ = primals
+    dx, dz = tangents
+    inexact = [t for t in jax.tree.leaves(dz) if jnp.issubdtype(t.dtype, jnp.inexact)]
+    # An added constant zero would be found to be zero again, so the zero is 0 * dz.
+    zero = 0.0 * sum(jnp.sum(t) for t in inexact) if inexact else 0.0
+
+    def tie(t):
+        return t + jnp.asarray(zero).astype(t.dtype) if jnp.issubdtype(t.dtype, jnp.inexact) else t
+
+    return x, jax.tree.map(tie, dx)
 
 
 #: Reverse-mode policies of :func:`rollout_summary` (``True`` is ``"segments"``).
@@ -504,6 +533,7 @@ def rollout_summary(
                 jnp.maximum(sums[key], use * v) if key == "max_abs_error" else sums[key] + use * v
             )
             for key, v in terms.items()
+            if key in sums
         }
         return (cur, new), ()
 
@@ -517,7 +547,6 @@ def rollout_summary(
             sq_control=z2,
             control_variation=z2,
             sq_control_rate=z2,
-            settle_span=jnp.zeros((), dtype),
         )
         return (z2, z2, z2, z2), sums
 
@@ -525,9 +554,23 @@ def rollout_summary(
         controller, gains, scenario, emit=emit, emit_init=emit_init, checkpoint=checkpoint,
         noise=noise, **opts,
     )  # fmt: skip
+    dtype = diverged_at.dtype
     return Summary(
-        horizon=jnp.asarray(n * dt, diverged_at.dtype),
+        horizon=jnp.asarray(n * dt, dtype),
+        settle_span=_settle_span(n, dt, settle_time, horizon, dtype),
         diverged=diverged,
         diverged_at=diverged_at,
         **sums,
     )
+
+
+def _settle_span(n, dt, settle_time, horizon, dtype):
+    """``settle_span`` of :func:`rollout_summary`, known before the rollout: the sum, in order
+    and in ``dtype``, of ``h`` over the steps ``k = 1..n`` whose start ``t_k - h`` is after
+    ``settle_time``, with ``t_k`` as the scan computes it (not a carry of the scan, so the
+    scan's fixed points need not find out that it depends on nothing)."""
+    dtype = np.dtype(dtype)
+    h = np.asarray(dt, dtype)
+    t = np.append(np.arange(1, n, dtype=dtype) * h, np.asarray(n * dt, dtype))
+    after = (t - h >= np.asarray(settle_time - 1e-9 * horizon, dtype)).astype(dtype)
+    return jnp.asarray(np.cumsum(after * h, dtype=dtype)[-1] if n else 0.0, dtype)

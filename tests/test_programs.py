@@ -65,6 +65,26 @@ def test_feeding_the_outputs_back_compiles_once(tmp_path, caplog):
     np.testing.assert_array_equal(p.a, jnp.arange(3.0) + 3.0)
 
 
+@pytest.mark.parametrize("cached", [True, False], ids=["cache folder", "no cache folder"])
+def test_compiler_options_reach_the_compile(tmp_path, monkeypatch, cached):
+    """The options are XLA's for both the loaded program and the function itself: a valid one
+    gives the same result, one XLA does not know fails the compile."""
+    folder = tmp_path if cached else None
+    if not cached:
+        monkeypatch.setattr(programs, "default_folder", lambda: None)
+    good = programs.cached_jit(
+        make_fn([]), ARGS, key={"job": "t"}, folder=folder,
+        compiler_options={"xla_cpu_use_fusion_emitters": False},
+    )  # fmt: skip
+    np.testing.assert_array_equal(good(*ARGS)[0]["prod"], ARGS[0].b * ARGS[1])
+    bad = programs.cached_jit(
+        make_fn([]), ARGS, key={"job": "u"}, folder=folder,
+        compiler_options={"xla_no_such_option": True},
+    )  # fmt: skip
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        bad(*ARGS)
+
+
 def test_another_key_or_shape_is_another_program(tmp_path):
     programs.cached_jit(make_fn([]), ARGS, key={"job": "t"}, folder=tmp_path)
     traces = []

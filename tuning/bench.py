@@ -773,7 +773,10 @@ def _worker_compile_tune_step(p: dict) -> dict:
     _block(state)
     t0 = time.perf_counter()
     # as dobjax tune does: traced and exported once, loaded by a warm start (tuning.programs)
-    step = programs.cached_jit(step, (state,), key={"program": "tune_step", "config": cfg})
+    step = programs.cached_jit(
+        step, (state,), key={"program": "tune_step", "config": cfg},
+        compiler_options=optimise.step_compiler_options(),
+    )  # fmt: skip
     load_s = time.perf_counter() - t0
     # the loop of dobjax tune: each call gets the state the last one returned, so a second
     # compile for the returned arrays' signature (committed, say) counts here too

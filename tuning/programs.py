@@ -89,18 +89,27 @@ def _load(path: Path):
         return None
 
 
-def cached_jit(fn: Callable, args: tuple, *, key: Any, folder: Path | None = None) -> Callable:
+def cached_jit(
+    fn: Callable,
+    args: tuple,
+    *,
+    key: Any,
+    folder: Path | None = None,
+    compiler_options: dict[str, Any] | None = None,
+) -> Callable:
     """``fn`` (a jitted function) for arguments shaped like ``args``, loaded from or saved to
     the program cache under ``key`` (JSON-able: what, besides the code, decides the program).
 
     The returned function takes arguments with the structure, shapes and dtypes of ``args`` and
-    returns what ``fn`` returns. With no cache folder it is ``fn`` itself.
+    returns what ``fn`` returns; with no cache folder it is ``fn`` itself. ``compiler_options``
+    are XLA's options for compiling the program (given here, not to ``fn``'s ``jax.jit``: options
+    apply to a top-level jit only, and an exported program does not keep them).
     """
     import jax
 
     folder = default_folder() if folder is None else Path(folder)
     if folder is None:
-        return fn
+        return jax.jit(fn, compiler_options=compiler_options) if compiler_options else fn
     leaves, in_tree = jax.tree.flatten(args)
     path = folder / f"{_digest(key, leaves, in_tree)}.jaxprog"
     loaded = _load(path) if path.exists() else None
@@ -122,7 +131,7 @@ def cached_jit(fn: Callable, args: tuple, *, key: Any, folder: Path | None = Non
             write_bytes_atomic(path, pickle.dumps(doc))
         except OSError:
             pass  # a read-only cache: this process still runs, the next one traces again
-    call = jax.jit(exported.call)
+    call = jax.jit(exported.call, compiler_options=compiler_options)
 
     def commit(x):
         # The exported call returns arrays committed to their device; an uncommitted argument

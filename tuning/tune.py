@@ -219,7 +219,10 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     step = optimise.make_step(
         objective, optimizer, train, dt=cfg["simulation"]["dt"], constraints=cfg["constraints"]
     )
-    step = programs.cached_jit(step, (state,), key={"program": "tune_step", "config": cfg})
+    step = programs.cached_jit(
+        step, (state,), key={"program": "tune_step", "config": cfg},
+        compiler_options=optimise.step_compiler_options(),
+    )  # fmt: skip
     ckpt = checkpoint_path(out)
     fingerprint = _fingerprint(cfg, z0)
     history: list[dict[str, Any]] = []
