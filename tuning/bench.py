@@ -775,7 +775,7 @@ def _worker_compile_tune_step(p: dict) -> dict:
     # as dobjax tune does: traced and exported once, loaded by a warm start (tuning.programs)
     step = programs.cached_jit(
         step, (state,), key={"program": "tune_step", "config": cfg},
-        compiler_options=optimise.step_compiler_options(),
+        compiler_options=programs.quick_compile_options(),
     )  # fmt: skip
     load_s = time.perf_counter() - t0
     # the loop of dobjax tune: each call gets the state the last one returned, so a second

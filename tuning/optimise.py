@@ -91,20 +91,6 @@ def init_state(z0, optimizer: optax.GradientTransformation) -> TuneState:
     )  # fmt: skip
 
 
-def step_compiler_options() -> dict[str, Any]:
-    """XLA options for the tuning step's compile (``tuning.programs.cached_jit`` applies them).
-
-    On the CPU, XLA's newer fusion emitters (MLIR, one context per fused kernel) take 8.7 s to
-    compile the step, the older ones 5.0 s, and the step runs as fast or faster with the older
-    ones at the tuning batch sizes (16 to 256 scenarios; ``python -m tuning.bench
-    compile_tune_step``, README). The forward rollouts keep XLA's defaults: there the newer
-    emitters run 16 to 22% faster.
-    """
-    import jax
-
-    return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
-
-
 def make_step(objective: Objective, optimizer, scenarios, *, dt: float, constraints: dict):
     """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch."""
     param = objective.param

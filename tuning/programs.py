@@ -89,6 +89,21 @@ def _load(path: Path):
         return None
 
 
+def quick_compile_options() -> dict[str, Any]:
+    """XLA options for programs whose compile outweighs their run: the tuning step at the
+    tuner's batch sizes, and the single-scenario rollouts of ``dobjax reproduce``.
+
+    On the CPU these select XLA's older fusion emitters. The newer ones (MLIR, one context per
+    fused kernel) took 8.7 s to compile the tuning step, the older ones 5.0 s, and the step ran
+    as fast or faster with the older ones (16 to 256 scenarios); ``dobjax reproduce`` went from
+    44.1 to 31.5 s (README, Performance). They round a few results differently in the last bit.
+    The batched forward rollouts keep XLA's defaults, under which they run 16 to 22% faster.
+    """
+    import jax
+
+    return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
+
+
 def cached_jit(
     fn: Callable,
     args: tuple,

@@ -8,6 +8,7 @@ hold: a claim that fails is reported as failing, with the reason.
 
 from __future__ import annotations
 
+import functools
 import json
 from typing import Any, NamedTuple
 
@@ -16,7 +17,7 @@ import numpy as np
 
 import dobjax
 from dobjax import paper
-from tuning import io
+from tuning import io, programs
 
 #: Metrics written per controller, in this order.
 METRIC_FIELDS = (
@@ -69,7 +70,7 @@ def _relative_change(a: dobjax.Metrics, b: dobjax.Metrics) -> float:
 def simulate(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HORIZON):
     """One jitted rollout and its metrics."""
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=programs.quick_compile_options())
     def run(gains, scenario):
         traj = dobjax.rollout(setup.controller, gains, scenario, horizon=horizon, dt=dt)
         return traj, dobjax.compute_metrics(traj)

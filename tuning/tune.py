@@ -221,7 +221,7 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     )
     step = programs.cached_jit(
         step, (state,), key={"program": "tune_step", "config": cfg},
-        compiler_options=optimise.step_compiler_options(),
+        compiler_options=programs.quick_compile_options(),
     )  # fmt: skip
     ckpt = checkpoint_path(out)
     fingerprint = _fingerprint(cfg, z0)
