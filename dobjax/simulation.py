@@ -296,14 +296,16 @@ def _scan(
 
 @jax.custom_jvp
 def _tie(x, z):
-    """``x`` itself; in forward mode its floating tangents depend on ``z``'s (times zero).
+    """``x`` itself; differentiated, its floating tangents depend on ``z``'s (times zero).
 
     ``lax.scan``'s linearisation finds which carries have a nonzero tangent by a fixed point,
     linearising the whole step once per round (0.7 s for the tuning step's scan). The state and
     the running metrics start with none, as the initial state does not depend on the gains, and
     have one after the first step. Tied to the gains they start with one, the first round is
-    the fixed point, and the scan's program is the same. Batching, whose fixed point is of the
-    same kind, then finds them batched from the start too.
+    the fixed point, and the scan's program is the same. Under a ``vmap`` of the differentiated
+    rollout the tangents are batched wherever the gains are, so batching's fixed point, of the
+    same kind, takes one round too (a rollout that is not differentiated is not affected).
+    The transpose adds ``0 * cotangent`` to the gains' cotangent: nothing, for a finite one.
     """
     return x
 
