@@ -96,7 +96,7 @@ def quick_compile_options() -> dict[str, Any]:
     On the CPU these select XLA's older fusion emitters. The newer ones (MLIR, one context per
     fused kernel) took 8.7 s to compile the tuning step, the older ones 5.0 s, and the step ran
     as fast or faster with the older ones (16 to 256 scenarios); ``dobjax reproduce`` went from
-    44.1 to 31.5 s (README, Performance). They round a few results differently in the last bit.
+    44.1 to 32.0 s (README, Performance). They round a few results differently in the last bit.
     The batched forward rollouts keep XLA's defaults, under which they run 16 to 22% faster.
     """
     import jax
