@@ -226,13 +226,13 @@ def _scan(
 ):
     """The shared scan: integrates, flags divergence and folds ``emit`` over the samples.
 
-    ``emit(acc, k, t, x, sample) -> (acc, out)`` sees the sample at the start of each step (and,
-    after the scan, the final one); ``out`` is stacked over the steps. With ``samples=False``
-    no sample is built (``emit`` gets ``None``, and is not called after the scan: the final
-    output is ``None``), for a rollout that wants only its end state. ``checkpoint`` (see
-    :data:`CHECKPOINTS`) rematerialises every step in reverse mode and, unless it is
-    ``"steps"``, nests the scan in segments of about sqrt(n) steps recomputed in reverse mode
-    too, so the gradient stores O(sqrt(n)) carries instead of O(n).
+    ``emit(acc, k, t, x, sample) -> (acc, out)`` sees the sample at the start of each step and
+    the final one, at t = N dt; ``out`` is stacked over the steps (the final one apart). With
+    ``samples=False`` no sample is built (``emit`` gets ``None``, and is not called for a final
+    one: the final output is ``None``), for a rollout that wants only its end state.
+    ``checkpoint`` (see :data:`CHECKPOINTS`) rematerialises every step in reverse mode and,
+    unless it is ``"steps"``, nests the scan in segments of about sqrt(n) steps recomputed in
+    reverse mode too, so the gradient stores O(sqrt(n)) carries instead of O(n).
     """
     tableau = integrate.TABLEAUS[integrator]
     x0 = initial_state(scenario)
@@ -261,22 +261,32 @@ def _scan(
             t, y, dt,
         ), nodes[1.0] if 1.0 in nodes else _advance(ts, sig, 1.0)  # fmt: skip
 
+    # With one carry per step (or none), the sample at t = N dt is the scan's own last
+    # iteration, N + 1: its step is integrated and dropped. One copy of the step to trace and
+    # compile instead of the step and a separate final evaluation (the tuning step's cold
+    # compile: 0.8 s less), for 1/N more work. Nested segments keep the separate evaluation,
+    # as N + 1 steps have no segment length that divides them.
+    fold = samples and checkpoint in (False, "steps")
+
     def body(carry, k):
         y, sig, diverged, diverged_at, acc = carry
         t = k * jnp.asarray(dt, dtype)
         (y_new, sample), sig_next = step(y, sig, t, k)
         acc, out = emit(acc, k, t, y[0], sample)
         bad = is_bad(y_new)
+        if fold:
+            bad = bad & (k < n)
         diverged_at = jnp.where(bad & ~diverged, t + dt, diverged_at)
         diverged = diverged | bad
-        y_next = jax.tree.map(lambda a, b: jnp.where(diverged, a, b), y, y_new)
+        keep = (diverged | (k >= n)) if fold else diverged
+        y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y, y_new)
         return (y_next, sig_next, diverged, diverged_at, acc), out
 
     # An initial state outside the valid region has diverged at t = 0 (it is frozen there).
     bad0 = is_bad(y0)
     at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
     init = (_tie(y0, gains), sig0, bad0, at0, _tie(emit_init(dtype), gains))
-    steps = jnp.arange(n, dtype=dtype)
+    steps = jnp.arange(n + 1 if fold else n, dtype=dtype)
     if checkpoint == "steps":
         carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
     elif checkpoint:
@@ -286,7 +296,11 @@ def _scan(
     y_final, sig_final, diverged, diverged_at, acc = carry
     if not samples:
         return acc, outs, None, diverged, diverged_at, y_final
-    t_final = jnp.asarray(n * dt, dtype)
+    if fold:
+        out_final = jax.tree.map(lambda o: o[n], outs)
+        outs = jax.tree.map(lambda o: o[:n], outs)
+        return acc, outs, out_final, diverged, diverged_at, y_final
+    t_final = jnp.asarray(n, dtype) * jnp.asarray(dt, dtype)  # as the scan's k * dt
     _, sample_final = dynamics(
         t_final, y_final, _inputs(scenario, ts, sig_final), jnp.asarray(n, dtype), True
     )
@@ -573,6 +587,6 @@ def _settle_span(n, dt, settle_time, horizon, dtype):
     scan's fixed points need not find out that it depends on nothing)."""
     dtype = np.dtype(dtype)
     h = np.asarray(dt, dtype)
-    t = np.append(np.arange(1, n, dtype=dtype) * h, np.asarray(n * dt, dtype))
+    t = np.arange(1, n + 1, dtype=dtype) * h
     after = (t - h >= np.asarray(settle_time - 1e-9 * horizon, dtype)).astype(dtype)
     return jnp.asarray(np.cumsum(after * h, dtype=dtype)[-1] if n else 0.0, dtype)
