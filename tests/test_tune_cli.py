@@ -96,6 +96,8 @@ RESUME = textwrap.dedent(
     """
     import json, sys
     from pathlib import Path
+    from tuning import cli
+    cli._cpu_devices()  # the devices of the uninterrupted run, which went through the CLI
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np

@@ -18,8 +18,9 @@ class UsageError(Exception):
 def _cpu_devices() -> None:
     """One JAX CPU device per core (before JAX is imported), so batches shard over every core.
 
-    XLA runs one program on one core; ``dobjax evaluate`` and ``dobjax bench`` split their batch
-    over ``jax.local_devices()``, which on a CPU-only machine then means every core.
+    XLA runs one program on one core; ``dobjax evaluate``, ``dobjax bench`` and the tuning step
+    (``tuning.objective.spread_batch``) split their batch over ``jax.local_devices()``, which on
+    a CPU-only machine then means every core.
     ``DOBJAX_CPU_DEVICES`` overrides the count; an ``XLA_FLAGS`` that already sets it wins.
     """
     import os

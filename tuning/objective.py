@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from dobjax import paper
@@ -57,6 +58,25 @@ def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
         k = max(1, math.ceil(round((1.0 - alpha) * J.shape[0], 9)))
         return jnp.mean(jax.lax.top_k(J, k)[0])
     raise ValueError(f"unknown aggregate {how!r}")
+
+
+def spread_batch(tree):
+    """``tree`` (leading batch axis on every leaf) constrained to lie spread over every local
+    device, inside a jitted function, when the batch divides evenly; otherwise ``tree``.
+
+    The command line exposes one CPU device per core (``tuning.cli``). A batch handed in from
+    outside carries its own sharding (``dobjax evaluate``, ``dobjax bench``), but the tuner's
+    training batch is a constant of its step, which XLA would run on one device: spread, the
+    rollouts of the default tuning step (16 scenarios, 5 s) take 0.153 s instead of 0.267 s.
+    """
+    devices = jax.local_devices()
+    n = jax.tree.leaves(tree)[0].shape[0]
+    if len(devices) < 2 or n % len(devices):
+        return tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    batch = NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec("batch"))
+    return jax.lax.with_sharding_constraint(tree, jax.tree.map(lambda _: batch, tree))
 
 
 def controller_for(name: str) -> base.Controller:
@@ -117,6 +137,7 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
         )  # fmt: skip
 
     def batch_loss(z, scenarios):
+        scenarios = spread_batch(scenarios)
         gains = param.to_gains(z)
         # One copy of the gains per scenario: in reverse mode each scenario then carries its
         # own gain cotangent through the scan, and the batch is summed once at the end instead

@@ -104,6 +104,26 @@ def quick_compile_options() -> dict[str, Any]:
     return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else {}
 
 
+def _placements(exported, count: int) -> list:
+    """Where each argument of a program exported for several devices goes (replicated over the
+    first devices where it was exported replicated or unspecified, else its exported sharding);
+    ``None`` each for a one-device program. Such a program may only be called with its
+    arguments on as many devices as it was exported for (``tuning.objective.spread_batch``
+    spreads the tuning step over every core)."""
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    if exported.nr_devices <= 1:
+        return [None] * count
+    mesh = Mesh(np.asarray(jax.local_devices()[: exported.nr_devices]), ("devices",))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    hlo = exported.in_shardings_hlo
+    if all(s is None or s.is_replicated() for s in hlo):
+        return [replicated] * count
+    return [replicated if s is None else s for s in exported.in_shardings_jax(mesh)]
+
+
 def cached_jit(
     fn: Callable,
     args: tuple,
@@ -147,18 +167,22 @@ def cached_jit(
         except OSError:
             pass  # a read-only cache: this process still runs, the next one traces again
     call = jax.jit(exported.call, compiler_options=compiler_options)
+    placements = _placements(exported, len(leaves))
 
-    def commit(x):
+    def commit(x, placement):
         # The exported call returns arrays committed to their device; an uncommitted argument
         # (a fresh jnp array) is another signature to jit, so a loop that feeds the outputs
-        # back would compile the program a second time. Commit every argument where it is.
+        # back would compile the program a second time. Commit every argument where it is, or,
+        # for a program exported for several devices, where that program wants it.
         x = jax.numpy.asarray(x)
+        if placement is not None:
+            return jax.device_put(x, placement)
         return x if x.committed else jax.device_put(x, next(iter(x.devices())))
 
     def run(*a):
         xs, tree = jax.tree.flatten(a)
         if tree != in_tree:
             raise TypeError(f"arguments of structure {tree} where {in_tree} was cached")
-        return jax.tree.unflatten(out_tree, call(*map(commit, xs)))
+        return jax.tree.unflatten(out_tree, call(*map(commit, xs, placements)))
 
     return run

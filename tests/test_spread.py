@@ -1,0 +1,107 @@
+"""The tuning step on two CPU devices (``tuning.objective.spread_batch``), in a subprocess
+that forces them: its cost and gradient are those of one device, the rollouts do run on both,
+and the exported step (``tuning.programs``) loads, runs and feeds its state back without a
+second compile."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = textwrap.dedent(
+    """
+    import json, logging, sys
+    import jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    from tuning import config, objective, optimise, programs
+    from tuning import parameterisation as pz
+
+    cfg = config.load(None, {"simulation": {"horizon": 0.05, "dt": 0.001},
+                             "training": {"batch": 4}})
+    obj = objective.make_objective(cfg, config.distribution(cfg))
+    z0 = obj.param.from_gains(pz.paper_gains("dob"))
+    train = obj.sample(jax.random.PRNGKey(0))
+    out = {"devices": jax.device_count()}
+
+    def value_and_grad():
+        (v, info), g = jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True))(z0, train)
+        return float(v), np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)]), info
+
+    v2, g2, info = value_and_grad()
+    out["per_scenario_devices"] = len(info.per_scenario.sharding.device_set)
+    real = objective.spread_batch
+    objective.spread_batch = lambda tree: tree  # the same program on one device
+    v1, g1, _ = value_and_grad()
+    objective.spread_batch = real
+    out["value"] = [v2, v1]
+    out["grad_rel"] = float(np.max(np.abs(g2 - g1)) / np.max(np.abs(g1)))
+
+    optimizer = optimise.make_optimizer(cfg["optimizer"])
+    state = optimise.init_state(z0, optimizer)
+    step = optimise.make_step(obj, optimizer, train, dt=0.001, constraints=cfg["constraints"])
+    key = {"program": "spread test"}
+    compiles = []
+    handler = logging.Handler()
+    handler.emit = lambda r: "Compiling" in r.getMessage() and compiles.append(r.getMessage())
+    logging.getLogger("jax").addHandler(handler)
+    states = []
+    for _ in range(2):  # exported by the first, loaded from the file by the second
+        run = programs.cached_jit(step, (state,), key=key, folder=sys.argv[1],
+                                  compiler_options=programs.quick_compile_options())
+        s = state
+        with jax.log_compiles(True):
+            s, _ = run(s)
+            first = len(compiles)
+            for _ in range(2):
+                s, _ = run(s)
+        states.append(s)
+        out.setdefault("compiles_after_first", []).append(len(compiles) - first)
+        out.setdefault("compiles_at_first", []).append(first)
+        compiles.clear()
+    a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(s.z)]) for s in states)
+    out["loaded_equals_exported"] = bool(np.array_equal(a, b))
+    out["step_devices"] = len(jax.tree.leaves(states[0].z)[0].sharding.device_set)
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    env["JAX_PLATFORMS"] = "cpu"
+    folder = tmp_path_factory.mktemp("programs")
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(folder)],
+        capture_output=True, text=True, cwd=ROOT, env=env, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [s for s in proc.stdout.splitlines() if s.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT ") :])
+
+
+def test_the_rollouts_run_on_both_devices(result):
+    assert result["devices"] == 2
+    assert result["per_scenario_devices"] == 2
+
+
+def test_cost_and_gradient_are_those_of_one_device(result):
+    v2, v1 = result["value"]
+    np.testing.assert_allclose(v2, v1, rtol=1e-13)
+    assert result["grad_rel"] < 1e-12
+
+
+def test_the_exported_two_device_step_loads_and_compiles_once(result):
+    assert result["step_devices"] == 2
+    assert result["compiles_at_first"][0] > 0  # the log is seen
+    assert result["compiles_after_first"] == [0, 0]
+    assert result["loaded_equals_exported"]
