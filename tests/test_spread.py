@@ -68,6 +68,8 @@ SCRIPT = textwrap.dedent(
     a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(s.z)]) for s in states)
     out["loaded_equals_exported"] = bool(np.array_equal(a, b))
     out["step_devices"] = len(jax.tree.leaves(states[0].z)[0].sharding.device_set)
+    mixed = jax.jit(objective.spread_batch)({"a": np.ones((4, 3)), "s": np.ones(())})
+    out["mixed_devices"] = [len(mixed[k].sharding.device_set) for k in ("a", "s")]
     print("RESULT " + json.dumps(out))
     """
 )
@@ -92,6 +94,11 @@ def result(tmp_path_factory):
 def test_the_rollouts_run_on_both_devices(result):
     assert result["devices"] == 2
     assert result["per_scenario_devices"] == 2
+
+
+def test_a_leaf_without_the_batch_axis_is_left_alone(result):
+    assert result["mixed_devices"][0] == 2  # the (4, 3) leaf is spread
+    assert result["mixed_devices"][1] >= 1  # the scalar is accepted, wherever XLA puts it
 
 
 def test_cost_and_gradient_are_those_of_one_device(result):

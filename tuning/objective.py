@@ -61,8 +61,9 @@ def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
 
 
 def spread_batch(tree):
-    """``tree`` (leading batch axis on every leaf) constrained to lie spread over every local
-    device, inside a jitted function, when the batch divides evenly; otherwise ``tree``.
+    """``tree`` (leading batch axis on its leaves) constrained to lie spread over every local
+    device, inside a jitted function, when the batch divides evenly; otherwise ``tree``. A
+    leaf without the batch axis is left as it is.
 
     The command line exposes one CPU device per core (``tuning.cli``). A batch handed in from
     outside carries its own sharding (``dobjax evaluate``, ``dobjax bench``), but the tuner's
@@ -76,7 +77,12 @@ def spread_batch(tree):
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     batch = NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec("batch"))
-    return jax.lax.with_sharding_constraint(tree, jax.tree.map(lambda _: batch, tree))
+
+    def spread(a):
+        batched = jnp.ndim(a) >= 1 and jnp.shape(a)[0] == n
+        return jax.lax.with_sharding_constraint(a, batch) if batched else a
+
+    return jax.tree.map(spread, tree)
 
 
 def controller_for(name: str) -> base.Controller:
