@@ -138,19 +138,14 @@ def shard(tree, axis: int = 0):
     one device this is the identity.
     """
     import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    devices = jax.local_devices()
-    leaves = jax.tree.leaves(tree)
-    batch = leaves[0].shape[axis]
-    if len(devices) < 2 or batch % len(devices):
-        return tree
-    mesh = Mesh(np.array(devices), ("batch",))
+    from tuning.objective import batch_sharding
+
+    batch = jax.tree.leaves(tree)[0].shape[axis]
 
     def put(a):
-        spec = [None] * a.ndim
-        spec[axis] = "batch"
-        return jax.device_put(a, NamedSharding(mesh, PartitionSpec(*spec)))
+        sharding = batch_sharding(batch, a.ndim, axis)
+        return a if sharding is None else jax.device_put(a, sharding)
 
     return jax.tree.map(put, tree)
 

@@ -60,27 +60,36 @@ def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
     raise ValueError(f"unknown aggregate {how!r}")
 
 
-def spread_batch(tree):
-    """``tree`` (leading batch axis on its leaves) constrained to lie spread over every local
-    device, inside a jitted function, when the batch divides evenly; otherwise ``tree``. A
-    leaf without the batch axis is left as it is.
-
-    The command line exposes one CPU device per core (``tuning.cli``). A batch handed in from
-    outside carries its own sharding (``dobjax evaluate``, ``dobjax bench``), but the tuner's
-    training batch is a constant of its step, which XLA would run on one device: spread, the
-    rollouts of the default tuning step (16 scenarios, 5 s) take 0.153 s instead of 0.267 s.
-    """
-    devices = jax.local_devices()
-    n = jax.tree.leaves(tree)[0].shape[0]
-    if len(devices) < 2 or n % len(devices):
-        return tree
+def batch_sharding(n: int, ndim: int = 1, axis: int = 0):
+    """How to spread axis ``axis`` (of length ``n``) of an ``ndim``-dimensional array over every
+    local device: a ``NamedSharding``, or ``None`` with one device or when ``n`` does not divide
+    evenly. The command line exposes one CPU device per core (``tuning.cli``)."""
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    batch = NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec("batch"))
+    devices = jax.local_devices()
+    if len(devices) < 2 or n % len(devices):
+        return None
+    spec = [None] * ndim
+    spec[axis] = "batch"
+    return NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec(*spec))
+
+
+def spread_batch(tree):
+    """``tree`` (leading batch axis on its leaves) constrained, inside a jitted function, to lie
+    spread over every local device as :func:`batch_sharding` gives; a leaf without the batch
+    axis, or a batch that does not divide, is left as it is.
+
+    A batch handed in from outside carries its own sharding (``dobjax evaluate``, ``dobjax
+    bench``), but the tuner's training batch is a constant of its step, which XLA would run on
+    one device: spread, a step of the default tuning (16 scenarios, 5 s) takes 0.157 s instead
+    of 0.266 s.
+    """
+    n = jax.tree.leaves(tree)[0].shape[0]
 
     def spread(a):
         batched = jnp.ndim(a) >= 1 and jnp.shape(a)[0] == n
-        return jax.lax.with_sharding_constraint(a, batch) if batched else a
+        sharding = batch_sharding(n, jnp.ndim(a)) if batched else None
+        return a if sharding is None else jax.lax.with_sharding_constraint(a, sharding)
 
     return jax.tree.map(spread, tree)
 
