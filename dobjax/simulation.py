@@ -264,7 +264,7 @@ def _scan(
     # With one carry per step (or none), the sample at t = N dt is the scan's own last
     # iteration, N + 1: its step is integrated and dropped. One copy of the step to trace and
     # compile instead of the step and a separate final evaluation (the tuning step's cold
-    # compile: 0.8 s less), for 1/N more work. Nested segments keep the separate evaluation,
+    # compile: 0.7 s less), for 1/N more work. Nested segments keep the separate evaluation,
     # as N + 1 steps have no segment length that divides them.
     fold = samples and checkpoint in (False, "steps")
 
