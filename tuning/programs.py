@@ -105,11 +105,11 @@ def quick_compile_options() -> dict[str, Any]:
 
 
 def _placements(exported, count: int) -> list:
-    """Where each argument of a program exported for several devices goes (replicated over the
-    first devices where it was exported replicated or unspecified, else its exported sharding);
-    ``None`` each for a one-device program. Such a program may only be called with its
-    arguments on as many devices as it was exported for (``tuning.objective.spread_batch``
-    spreads the tuning step over every core)."""
+    """Where each argument of a program exported for several devices goes: replicated over the
+    first devices, as :func:`cached_jit` exports with its inputs' shardings unspecified; ``None``
+    each for a one-device program. Such a program may only be called with its arguments on as
+    many devices as it was exported for (``tuning.objective.spread_batch`` spreads the tuning
+    step over every core)."""
     import jax
     import numpy as np
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
@@ -117,11 +117,7 @@ def _placements(exported, count: int) -> list:
     if exported.nr_devices <= 1:
         return [None] * count
     mesh = Mesh(np.asarray(jax.local_devices()[: exported.nr_devices]), ("devices",))
-    replicated = NamedSharding(mesh, PartitionSpec())
-    hlo = exported.in_shardings_hlo
-    if all(s is None or s.is_replicated() for s in hlo):
-        return [replicated] * count
-    return [replicated if s is None else s for s in exported.in_shardings_jax(mesh)]
+    return [NamedSharding(mesh, PartitionSpec())] * count
 
 
 def cached_jit(
