@@ -100,6 +100,15 @@ def test_bench_out_is_a_folder_is_a_one_line_error(tmp_path, monkeypatch, capsys
     assert list(tmp_path.iterdir()) == []
 
 
+def test_grad_split_gives_the_gradient_of_value_and_grad():
+    # the forward pass and the pullback jitted apart give value_and_grad's gradient bit for bit
+    r = bench._worker_grad_split({"batch": 2, "horizon": 0.01, "dt": DT, "min_time_s": 0.0})
+    assert r["same_gradient"] and r["checkpoint_policy"] == "steps"
+    assert np.isfinite(r["value"]) and r["value"] > 0
+    for key in ("value_and_grad_s", "forward_pass_s", "backward_pass_s"):
+        assert r["ratios"][key] == r[key] / r["cost_s"] > 0
+
+
 @pytest.mark.slow
 def test_bench_quick_writes_every_key(tmp_path):
     env = dict(os.environ)

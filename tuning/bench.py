@@ -25,6 +25,11 @@ dt = 1e-3) on batches whose plant parameters are spread +-10% per scenario
 5. float32 throughput and its deviation from float64.
 
 Timings are the best of a few warm runs. Nothing here is used by tests as a timing.
+Each fresh-process case is also a command of its own, ``python -m tuning.bench KIND PARAMS``
+(JSON parameters; it prints one ``BENCH_RESULT`` line): ``memory``, ``compile_rollout``,
+``compile_tune_step``, and ``grad_split``, which is not part of the run: it times the gradient's
+forward pass (``jax.vjp``) and backward pass (the pullback) apart, beside the cost, e.g.
+``python -m tuning.bench grad_split '{"batch":1024,"horizon":1.0,"dt":0.001}'``.
 """
 
 from __future__ import annotations
@@ -788,7 +793,54 @@ def _worker_compile_tune_step(p: dict) -> dict:
     }  # fmt: skip
 
 
+def _worker_grad_split(p: dict) -> dict:
+    """``value_and_grad`` of the tuner's cost taken apart: the forward pass that keeps what the
+    backward pass needs (``jax.vjp``), and the backward pass (its pullback) alone, each jitted
+    and timed as the bench's gradient rows are, beside the cost itself."""
+    import jax
+
+    from tuning import config, objective
+    from tuning import parameterisation as pz
+
+    H, B = p["horizon"], p["batch"]
+    policy = p.get("checkpoint", "auto")
+    cfg = config.load(None, {"simulation": {"horizon": H, "dt": p["dt"], "checkpoint": policy}})
+    obj = objective.make_objective(cfg, config.distribution(cfg))
+    z0 = obj.param.from_gains(pz.paper_gains("dob"))
+    sc = make_batch(B)
+
+    def cost(z, s):
+        return obj.batch_loss(z, s)[0]
+
+    value = jax.jit(cost)
+    vg = jax.jit(jax.value_and_grad(cost))
+    forward = jax.jit(lambda z, s: jax.vjp(lambda z_: cost(z_, s), z))
+    backward = jax.jit(lambda pullback: pullback(jax.numpy.ones(())))
+    pullback = _block(forward(z0, sc))[1]
+    (v, g), g_split = vg(z0, sc), backward(pullback)
+    same = all(
+        bool(jax.numpy.array_equal(a, b))
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_split), strict=True)
+    )
+
+    def timed(fn):
+        return best_time(fn, min_time_s=p.get("min_time_s", 1.0), max_repeats=5)
+
+    t = {
+        "cost_s": timed(lambda: value(z0, sc)),
+        "value_and_grad_s": timed(lambda: vg(z0, sc)),
+        "forward_pass_s": timed(lambda: forward(z0, sc)),
+        "backward_pass_s": timed(lambda: backward(pullback)),
+    }
+    return {
+        **t, "batch": B, "horizon_s": H, "value": float(v), "same_gradient": same,
+        "checkpoint_policy": objective.checkpoint_policy(policy, B, H, p["dt"]),
+        "ratios": {k: t[k] / t["cost_s"] for k in t if k != "cost_s"},
+    }  # fmt: skip
+
+
 _WORKERS = {
+    "grad_split": _worker_grad_split,
     "memory": _worker_memory,
     "compile_rollout": _worker_compile_rollout,
     "compile_tune_step": _worker_compile_tune_step,
