@@ -232,7 +232,8 @@ def _scan(
     one: the final output is ``None``), for a rollout that wants only its end state.
     ``checkpoint`` (see :data:`CHECKPOINTS`) rematerialises every step in reverse mode and,
     unless it is ``"steps"``, nests the scan in segments of about sqrt(n) steps recomputed in
-    reverse mode too, so the gradient stores O(sqrt(n)) carries instead of O(n).
+    reverse mode too, so the gradient stores O(sqrt(n)) carries instead of O(n); ``"blocks"``
+    nests it in blocks of :data:`BLOCK_STEPS` steps, each recomputed whole in reverse mode.
     """
     tableau = integrate.TABLEAUS[integrator]
     x0 = initial_state(scenario)
@@ -289,8 +290,10 @@ def _scan(
     steps = jnp.arange(n + 1 if fold else n, dtype=dtype)
     if checkpoint == "steps":
         carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
+    elif checkpoint == "blocks":
+        carry, outs = _nested_scan(body, init, steps, _divisor_near(n, BLOCK_STEPS))
     elif checkpoint:
-        carry, outs = _nested_scan(jax.checkpoint(body), init, steps)
+        carry, outs = _nested_scan(jax.checkpoint(body), init, steps, _segment_length(n))
     else:
         carry, outs = jax.lax.scan(body, init, steps)
     y_final, sig_final, diverged, diverged_at, acc = carry
@@ -339,31 +342,41 @@ def _tie_jvp(primals, tangents):
 
 
 #: Reverse-mode policies of :func:`rollout_summary` (``True`` is ``"segments"``).
-CHECKPOINTS = (False, True, "segments", "steps")
+CHECKPOINTS = (False, True, "segments", "steps", "blocks")
+
+#: Steps per block of the ``"blocks"`` policy (a divisor of the step count where one is near).
+BLOCK_STEPS = 10
+
+
+def _divisor_near(n: int, target: float) -> int:
+    """A divisor of ``n`` in ``[target / 2, 2 target]``, the nearest to ``target``, or
+    ``int(target)`` (at most ``n``) if there is none.
+
+    A divisor leaves no remainder segment, which would be a second copy of the step for XLA
+    to compile, forward and backward: 5000 steps are 50 segments of 100, or 500 blocks of 10.
+    """
+    base = max(1, min(int(target), n))
+    divisors = [d for d in range(max(1, base // 2), 2 * base + 1) if n % d == 0]
+    return min(divisors, key=lambda d: abs(d - target)) if divisors else base
 
 
 def _segment_length(n: int) -> int:
-    """About sqrt(n) steps, a divisor of ``n`` where one is near.
-
-    A divisor leaves no remainder segment, which would be a second copy of the step for XLA
-    to compile, forward and backward: 5000 steps are 50 segments of 100.
-    """
-    root = max(1, math.isqrt(n))
-    divisors = [d for d in range(max(1, root // 2), 2 * root + 1) if n % d == 0]
-    return min(divisors, key=lambda d: abs(d - math.sqrt(n))) if divisors else root
+    """About sqrt(n) steps (:func:`_divisor_near`)."""
+    return _divisor_near(n, math.sqrt(n))
 
 
-def _nested_scan(body, init, xs):
-    """``lax.scan(body, init, xs)`` in checkpointed segments of ~sqrt(n) steps (same result).
+def _nested_scan(body, init, xs, seg):
+    """``lax.scan(body, init, xs)`` in checkpointed segments of ``seg`` steps (same result).
 
-    In reverse mode the outer scan stores one carry per segment; each segment is run again
-    storing one carry per step, and each step again for its own VJP (the body is checkpointed
-    too). That is one more forward pass than storing every step's residuals, and cheaper on the
-    CPU, where writing and reading those residuals costs more than recomputing them: the
-    gradient of a 20 s rollout at batch 1024 peaks near 0.2 GiB of XLA buffers.
+    In reverse mode the outer scan stores one carry per segment, and each segment is run again
+    for its VJP. With the body checkpointed too (``"segments"``, ``seg`` about sqrt(n)) that
+    run stores one carry per step and each step is run a third time for its own VJP: one more
+    forward pass than storing every step's residuals, and cheaper on the CPU, where writing and
+    reading those residuals costs more than recomputing them (the gradient of a 20 s rollout at
+    batch 1024 peaks near 0.2 GiB of XLA buffers). With a plain body (``"blocks"``, ``seg`` =
+    :data:`BLOCK_STEPS`) the run keeps its steps' residuals, a few blocks' worth of memory.
     """
     n = xs.shape[0]
-    seg = _segment_length(n)
     whole, rest = divmod(n, seg)
 
     @jax.checkpoint
@@ -528,7 +541,10 @@ def rollout_summary(
     ``checkpoint`` is the reverse-mode policy (same values; :data:`CHECKPOINTS`): ``False``
     stores every step's residuals; ``"steps"`` stores one carry per step and recomputes each
     step; ``True`` (or ``"segments"``) also recomputes segments of about sqrt(n) steps, so the
-    gradient's memory grows as sqrt(n) instead of n, for one more forward pass.
+    gradient's memory grows as sqrt(n) instead of n, for one more forward pass; ``"blocks"``
+    stores one carry per block of :data:`BLOCK_STEPS` steps and recomputes each block keeping
+    its steps' residuals: a tenth of the carries of ``"steps"``, and on this CPU a faster
+    gradient from a few hundred scenarios up (``tuning.objective.checkpoint_policy``).
     ``sq_control_rate`` uses the trapezoidal rule (it needs ``u''``, which is not recorded).
     """
     if checkpoint not in CHECKPOINTS:

@@ -187,15 +187,46 @@ def test_all_diverged_batch(setup):
 
 
 def test_auto_checkpoint_policy_follows_the_memory_of_the_batch():
-    from tuning.objective import STEP_CARRY_BYTES, STEPS_BUDGET_BYTES, checkpoint_policy
+    from tuning.objective import (
+        BLOCK_CARRY_BYTES,
+        BLOCKS_MIN_BATCH,
+        STEP_CARRY_BYTES,
+        STEPS_BUDGET_BYTES,
+        checkpoint_policy,
+    )
 
-    fits = STEPS_BUDGET_BYTES // STEP_CARRY_BYTES  # scenario-steps that fit
+    fits = STEPS_BUDGET_BYTES // STEP_CARRY_BYTES  # scenario-steps (or blocks) that fit
     assert checkpoint_policy("auto", 16, 5.0, 1e-3) == "steps"  # the default training batch
-    assert checkpoint_policy("auto", fits // 1000, 1.0, 1e-3) == "steps"
-    assert checkpoint_policy("auto", fits // 1000 + 1, 1.0, 1e-3) == "segments"
-    assert checkpoint_policy("auto", 1024, 20.0, 1e-3) == "segments"
-    for setting in (True, False, "steps", "segments"):
+    assert checkpoint_policy("auto", BLOCKS_MIN_BATCH - 1, 1.0, 1e-3) == "steps"
+    assert checkpoint_policy("auto", BLOCKS_MIN_BATCH, 1.0, 1e-3) == "blocks"
+    assert checkpoint_policy("auto", 200, fits // 200 * 1e-3, 1e-3) == "steps"
+    assert checkpoint_policy("auto", 200, (fits // 200 + 1) * 1e-3, 1e-3) == "segments"
+    assert checkpoint_policy("auto", 1024, 20.0, 1e-3) == "blocks"  # 2000 blocks of 10 steps
+    block_fits = STEPS_BUDGET_BYTES // BLOCK_CARRY_BYTES  # scenario-blocks that fit
+    assert checkpoint_policy("auto", block_fits // 100, 1.0, 1e-3) == "blocks"  # 100 blocks
+    assert checkpoint_policy("auto", block_fits // 100 + 1, 1.0, 1e-3) == "segments"
+    for setting in (True, False, "steps", "segments", "blocks"):
         assert checkpoint_policy(setting, 1, 1.0, 1e-3) == setting
+
+
+def test_blocks_keep_a_fraction_of_the_carries_of_steps():
+    """The "blocks" policy keeps one carry per block of BLOCK_STEPS steps, plus one block's
+    residuals while it runs backward: XLA's estimate of the gradient's temporaries over 2000
+    steps is within BLOCK_CARRY_BYTES a block, and a few times less than that of "steps"."""
+    from dobjax.simulation import BLOCK_STEPS
+    from tuning.objective import BLOCK_CARRY_BYTES
+
+    temps = {}
+    for policy in ("steps", "blocks"):
+        cfg = config.load(overrides={"simulation": {"horizon": 2.0, "checkpoint": policy}})
+        obj = make_objective(cfg, config.distribution(cfg), batch=8)
+        z0 = obj.param.from_gains(pz.paper_gains("dob"))
+        with jax.numpy_rank_promotion("allow"):
+            scenarios = obj.sample(jax.random.PRNGKey(0))
+        vg = jax.jit(jax.value_and_grad(lambda z, s, obj=obj: obj.batch_loss(z, s)[0]))
+        temps[policy] = vg.lower(z0, scenarios).compile().memory_analysis().temp_size_in_bytes
+    assert temps["blocks"] / (8 * 2000 / BLOCK_STEPS) <= BLOCK_CARRY_BYTES, temps
+    assert temps["blocks"] < temps["steps"] / 4, temps
 
 
 def test_step_carry_bytes_bounds_xla_s_estimate():

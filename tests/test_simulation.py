@@ -390,7 +390,7 @@ def test_summary_checkpoint_gives_the_same_value_and_gradient():
         )  # fmt: skip
         return jnp.sum(from_summary(s).rms_error ** 2)
 
-    policies = (False, True, "steps")
+    policies = (False, True, "steps", "blocks")
     results = {c: jax.jit(jax.value_and_grad(lambda k, c=c: cost(k, c)))(k0) for c in policies}
     v0, g0 = results[False]
     assert np.all(np.asarray(g0) != 0)
@@ -408,15 +408,25 @@ def test_an_unknown_checkpoint_policy_is_refused():
 
 
 def test_checkpoint_segments_cover_any_step_count():
-    """sqrt(n) segments plus a remainder: 0.307 s is 307 steps = 17 x 18 + 1."""
+    """sqrt(n) segments or blocks plus a remainder: 0.307 s is 307 steps = 17 x 18 + 1 = 30 x
+    10 + 7 (307 is prime)."""
     setup = SETUPS["dob"]
     sc = paper.scenario()
-    a, b = (
+    a, b, c = (
         rollout_summary(setup.controller, setup.gains, sc, horizon=0.307, checkpoint=c)
-        for c in (False, True)
+        for c in (False, True, "blocks")
     )
     for key, v in a._asdict().items():
         np.testing.assert_allclose(getattr(b, key), v, rtol=1e-14, atol=0, err_msg=key)
+        np.testing.assert_allclose(getattr(c, key), v, rtol=1e-14, atol=0, err_msg=key)
+
+
+def test_segment_and_block_lengths_divide_the_steps_where_they_can():
+    from dobjax.simulation import BLOCK_STEPS, _divisor_near, _segment_length
+
+    assert [_segment_length(n) for n in (1, 307, 1000, 5000)] == [1, 17, 25, 50]
+    blocks = [_divisor_near(n, BLOCK_STEPS) for n in (3, 307, 1000, 5000, 1001)]
+    assert blocks == [3, 10, 10, 10, 11]
 
 
 # ----------------------------------------------------------------------------- noise

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from dobjax import paper
+from dobjax import paper, simulation
 from dobjax.controllers import base
 from dobjax.sampling import ScenarioDistribution, sample_scenarios
 from dobjax.simulation import Summary, rollout_summary
@@ -110,22 +110,38 @@ def controller_for(name: str) -> base.Controller:
 #: Bytes per scenario and step that the ``"steps"`` policy keeps for the gradient: a bound on
 #: XLA's estimate, 210 B for the DOB (tests/test_objective.py measures it).
 STEP_CARRY_BYTES = 256
-#: Memory the ``"auto"`` policy lets the ``"steps"`` policy take before it nests segments: 8192
-#: scenarios of 1000 steps fit, 1024 of 20 s do not.
+#: The same for the ``"blocks"`` policy, per scenario and block of ``simulation.BLOCK_STEPS``
+#: steps (a bound on 277 to 290 B, with the residuals of the block being differentiated).
+BLOCK_CARRY_BYTES = 320
+#: Memory the ``"auto"`` policy lets the carries take before it nests sqrt(n) segments: 8192
+#: scenarios of 1000 steps fit as ``"steps"``, 1024 of 20 s as ``"blocks"``.
 STEPS_BUDGET_BYTES = 2 * 2**30
+#: The batch from which ``"auto"`` takes ``"blocks"`` over ``"steps"``: ``python -m
+#: tuning.bench grad_split`` (1 s) gave value_and_grad 0.0723 against 0.0763 s at 64 scenarios,
+#: 0.243 against 0.229 s at 256, 0.966 against 0.877 s at 1024 (README, Performance).
+BLOCKS_MIN_BATCH = 256
 
 
 def checkpoint_policy(setting, batch: int, horizon: float, dt: float):
     """The reverse-mode policy of the rollouts (:func:`dobjax.simulation.rollout_summary`).
 
-    ``"auto"`` stores one carry per step (``"steps"``: one forward pass fewer, and a simpler
-    program to compile than nested segments) while the batch's carries fit in
-    :data:`STEPS_BUDGET_BYTES`, and nests sqrt(n) segments (``"segments"``) beyond.
+    ``"auto"`` stores one carry per step (``"steps"``: the simplest program to compile, and the
+    tuner's default batch of 16 compiles in under 10 s) below :data:`BLOCKS_MIN_BATCH`
+    scenarios, one carry per block of steps from there (``"blocks"``: a faster gradient for
+    large batches), each while the batch's carries fit in :data:`STEPS_BUDGET_BYTES`, and nests
+    sqrt(n) segments (``"segments"``) beyond.
     """
     if setting != "auto":
         return setting
     steps = round(horizon / dt)
-    return "steps" if batch * steps * STEP_CARRY_BYTES <= STEPS_BUDGET_BYTES else "segments"
+    blocks = -(-steps // simulation.BLOCK_STEPS)
+    if batch < BLOCKS_MIN_BATCH:
+        per_scenario = STEP_CARRY_BYTES * steps
+    else:
+        per_scenario = BLOCK_CARRY_BYTES * blocks
+    if batch * per_scenario > STEPS_BUDGET_BYTES:
+        return "segments"
+    return "steps" if batch < BLOCKS_MIN_BATCH else "blocks"
 
 
 class Objective(NamedTuple):
