@@ -7,7 +7,8 @@ if wanted, the gains). Three entry points share one scan: :func:`rollout` return
 :func:`rollout_summary` keeps only running integrals (a :class:`Summary`, the same numbers the
 metrics of a trajectory give) so that memory does not grow with the horizon and, with
 ``checkpoint="steps"``, reverse-mode gradients store only the carry per step (with
-``checkpoint=True``, one carry per sqrt(n)-step segment).
+``checkpoint="blocks"``, one per block of 10 steps; with ``checkpoint=True``, one per
+sqrt(n)-step segment).
 
 A rollout whose state stops being finite or whose arm length falls to
 ``min_length`` has diverged (NOTES.md §7): from that step on the state is frozen at its last valid
