@@ -231,10 +231,11 @@ def _scan(
     the final one, at t = N dt; ``out`` is stacked over the steps (the final one apart). With
     ``samples=False`` no sample is built (``emit`` gets ``None``, and is not called for a final
     one: the final output is ``None``), for a rollout that wants only its end state.
-    ``checkpoint`` (see :data:`CHECKPOINTS`) rematerialises every step in reverse mode and,
-    unless it is ``"steps"``, nests the scan in segments of about sqrt(n) steps recomputed in
-    reverse mode too, so the gradient stores O(sqrt(n)) carries instead of O(n); ``"blocks"``
-    nests it in blocks of :data:`BLOCK_STEPS` steps, each recomputed whole in reverse mode.
+    ``checkpoint`` (see :data:`CHECKPOINTS`) is the reverse-mode policy: ``"steps"``
+    rematerialises every step; ``"segments"`` (``True``) does too and nests the scan in
+    segments of about sqrt(n) steps recomputed in reverse mode, so the gradient stores
+    O(sqrt(n)) carries instead of O(n); ``"blocks"`` nests it in blocks of :data:`BLOCK_STEPS`
+    steps, each recomputed whole in reverse mode with its steps' residuals.
     """
     tableau = integrate.TABLEAUS[integrator]
     x0 = initial_state(scenario)

@@ -117,8 +117,8 @@ BLOCK_CARRY_BYTES = 320
 #: scenarios of 1000 steps fit as ``"steps"``, 1024 of 20 s as ``"blocks"``.
 STEPS_BUDGET_BYTES = 2 * 2**30
 #: The batch from which ``"auto"`` takes ``"blocks"`` over ``"steps"``: ``python -m
-#: tuning.bench grad_split`` (1 s) gave value_and_grad 0.0723 against 0.0763 s at 64 scenarios,
-#: 0.243 against 0.229 s at 256, 0.966 against 0.877 s at 1024 (README, Performance).
+#: tuning.bench grad_split`` (1 s) gave value_and_grad 0.0713 against 0.0754 s at 64 scenarios,
+#: 0.240 against 0.224 s at 256, 0.980 against 0.872 s at 1024 (README, Performance).
 BLOCKS_MIN_BATCH = 256
 
 
@@ -134,14 +134,11 @@ def checkpoint_policy(setting, batch: int, horizon: float, dt: float):
     if setting != "auto":
         return setting
     steps = round(horizon / dt)
-    blocks = -(-steps // simulation.BLOCK_STEPS)
     if batch < BLOCKS_MIN_BATCH:
-        per_scenario = STEP_CARRY_BYTES * steps
+        policy, per_scenario = "steps", STEP_CARRY_BYTES * steps
     else:
-        per_scenario = BLOCK_CARRY_BYTES * blocks
-    if batch * per_scenario > STEPS_BUDGET_BYTES:
-        return "segments"
-    return "steps" if batch < BLOCKS_MIN_BATCH else "blocks"
+        policy, per_scenario = "blocks", BLOCK_CARRY_BYTES * -(-steps // simulation.BLOCK_STEPS)
+    return policy if batch * per_scenario <= STEPS_BUDGET_BYTES else "segments"
 
 
 class Objective(NamedTuple):
