@@ -1,6 +1,7 @@
 """Tests of tuning.objective: the batch aggregates, the gradient with respect to the
 unconstrained variables (against float64 central differences) and diverged scenarios."""
 
+import functools
 import math
 
 import jax
@@ -172,6 +173,25 @@ def test_diverged_scenario_gets_the_penalty_and_is_counted(setup):
     np.testing.assert_allclose(info.rms_error, info00.rms_error, rtol=1e-13)
 
 
+def test_blocks_give_a_diverged_batch_the_gradient_of_steps():
+    """The policy "auto" takes for large batches: a diverged scenario still gives no gradient,
+    not even NaN, and the mixed batch's cost and gradient are those of "steps"."""
+    results = {}
+    for policy in ("steps", "blocks"):
+        overrides = {**OVERRIDES, "simulation": {**OVERRIDES["simulation"], "checkpoint": policy}}
+        cfg = config.load(overrides=overrides)
+        obj = make_objective(cfg, config.distribution(cfg))
+        z0 = obj.param.from_gains(pz.paper_gains("dob"))
+        mixed = diverging(sample(obj, 0), 1)
+        (cost, info), g = jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True))(z0, mixed)
+        assert int(info.diverged) == 1, policy
+        results[policy] = float(cost), ravel_pytree(g)[0]
+    (c_steps, g_steps), (c_blocks, g_blocks) = results["steps"], results["blocks"]
+    assert np.all(np.isfinite(np.asarray(g_blocks)))
+    assert c_blocks == pytest.approx(c_steps, rel=1e-14)
+    np.testing.assert_allclose(g_blocks, g_steps, rtol=1e-12, atol=1e-15)
+
+
 def test_all_diverged_batch(setup):
     cfg, _, z0, scenarios, loss, _ = setup
     both = diverging(diverging(scenarios, 0), 1)
@@ -195,7 +215,7 @@ def test_auto_checkpoint_policy_follows_the_memory_of_the_batch():
         checkpoint_policy,
     )
 
-    fits = STEPS_BUDGET_BYTES // STEP_CARRY_BYTES  # scenario-steps (or blocks) that fit
+    fits = STEPS_BUDGET_BYTES // STEP_CARRY_BYTES  # scenario-steps that fit
     assert checkpoint_policy("auto", 16, 5.0, 1e-3) == "steps"  # the default training batch
     assert checkpoint_policy("auto", BLOCKS_MIN_BATCH - 1, 1.0, 1e-3) == "steps"
     assert checkpoint_policy("auto", BLOCKS_MIN_BATCH, 1.0, 1e-3) == "blocks"
@@ -209,6 +229,17 @@ def test_auto_checkpoint_policy_follows_the_memory_of_the_batch():
         assert checkpoint_policy(setting, 1, 1.0, 1e-3) == setting
 
 
+@functools.cache
+def _gradient_temp_bytes(policy: str) -> int:
+    """XLA's estimate of the temporaries of the tuner's value_and_grad under ``policy``: 8
+    scenarios of 2000 steps, where the carries dominate (compiled once per policy)."""
+    cfg = config.load(overrides={"simulation": {"horizon": 2.0, "checkpoint": policy}})
+    obj = make_objective(cfg, config.distribution(cfg), batch=8)
+    z0 = obj.param.from_gains(pz.paper_gains("dob"))
+    vg = jax.jit(jax.value_and_grad(lambda z, s: obj.batch_loss(z, s)[0]))
+    return vg.lower(z0, sample(obj, 0)).compile().memory_analysis().temp_size_in_bytes
+
+
 def test_blocks_keep_a_fraction_of_the_carries_of_steps():
     """The "blocks" policy keeps one carry per block of BLOCK_STEPS steps, plus one block's
     residuals while it runs backward: XLA's estimate of the gradient's temporaries over 2000
@@ -216,30 +247,14 @@ def test_blocks_keep_a_fraction_of_the_carries_of_steps():
     from dobjax.simulation import BLOCK_STEPS
     from tuning.objective import BLOCK_CARRY_BYTES
 
-    temps = {}
-    for policy in ("steps", "blocks"):
-        cfg = config.load(overrides={"simulation": {"horizon": 2.0, "checkpoint": policy}})
-        obj = make_objective(cfg, config.distribution(cfg), batch=8)
-        z0 = obj.param.from_gains(pz.paper_gains("dob"))
-        with jax.numpy_rank_promotion("allow"):
-            scenarios = obj.sample(jax.random.PRNGKey(0))
-        vg = jax.jit(jax.value_and_grad(lambda z, s, obj=obj: obj.batch_loss(z, s)[0]))
-        temps[policy] = vg.lower(z0, scenarios).compile().memory_analysis().temp_size_in_bytes
+    temps = {policy: _gradient_temp_bytes(policy) for policy in ("steps", "blocks")}
     assert temps["blocks"] / (8 * 2000 / BLOCK_STEPS) <= BLOCK_CARRY_BYTES, temps
     assert temps["blocks"] < temps["steps"] / 4, temps
 
 
 def test_step_carry_bytes_bounds_xla_s_estimate():
-    """The "steps" policy's memory is what STEP_CARRY_BYTES says, per scenario and step: XLA's
-    estimate of the gradient's temporaries over 2000 steps, where the carries dominate."""
+    """The "steps" policy's memory is what STEP_CARRY_BYTES says, per scenario and step."""
     from tuning.objective import STEP_CARRY_BYTES
 
-    cfg = config.load(overrides={"simulation": {"horizon": 2.0, "checkpoint": "steps"}})
-    obj = make_objective(cfg, config.distribution(cfg), batch=8)
-    z0 = obj.param.from_gains(pz.paper_gains("dob"))
-    with jax.numpy_rank_promotion("allow"):
-        scenarios = obj.sample(jax.random.PRNGKey(0))
-    vg = jax.jit(jax.value_and_grad(lambda z, s: obj.batch_loss(z, s)[0]))
-    temp = vg.lower(z0, scenarios).compile().memory_analysis().temp_size_in_bytes
-    per_step = temp / (8 * 2000)
+    per_step = _gradient_temp_bytes("steps") / (8 * 2000)
     assert 0.5 * STEP_CARRY_BYTES < per_step <= STEP_CARRY_BYTES, per_step
