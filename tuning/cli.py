@@ -103,11 +103,15 @@ def cmd_tune(args) -> int:
         overrides["controller"] = args.controller
     if args.method is not None:
         overrides.setdefault("optimizer", {})["method"] = args.method
-    if args.steps is not None:
-        overrides.setdefault("optimizer", {})["steps"] = args.steps
     if args.seed is not None:
         overrides["seed"] = args.seed
+    if args.starts is not None:
+        overrides["lbfgs"] = {"starts": args.starts}
     cfg = config.load(args.config, overrides)
+    if args.steps is not None:  # the budget of the method the config and flags chose
+        section, key = config.budget_key(cfg["optimizer"]["method"])
+        cfg = config.load(args.config, {**overrides, section: {
+            **overrides.get(section, {}), key: args.steps}})  # fmt: skip
     init_z = None
     if args.init is not None:
         _, init_z, _, _ = gainset.read(args.init, expect_controller=cfg["controller"])
@@ -115,9 +119,10 @@ def cmd_tune(args) -> int:
     if out.exists() and out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a folder, not a file")
     io.prepare_out_dir(out.parent)
-    bar = Progress(
-        cfg["optimizer"]["steps"], f"tune {cfg['controller']} ({cfg['optimizer']['method']})"
-    )
+    method = cfg["optimizer"]["method"]
+    section, key = config.budget_key(method)
+    total = cfg[section][key] * (cfg["training"]["batch"] if method == "cmaes" else 1)
+    bar = Progress(total, f"tune {cfg['controller']} ({method})")
     doc = tune.tune(
         cfg, init_z=init_z, out=out, resume=args.resume,
         progress=lambda done, total, text: bar.update(done, text),
@@ -220,11 +225,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gains", default=None, help="also run a gain-set file from dobjax tune")
     r.set_defaults(func=cmd_reproduce)
 
-    t = sub.add_parser("tune", help="tune a controller's gains by gradient descent (or CMA-ES)")
+    t = sub.add_parser(
+        "tune", help="tune a controller's gains: L-BFGS on the gradients (or Adam, or CMA-ES)"
+    )
     t.add_argument("--config", default=None, help="JSON config merged over the defaults")
     t.add_argument("--controller", choices=["dob", "sliding_mode", "adaptive", "computed_torque"])
-    t.add_argument("--method", choices=["adam", "cmaes"])
-    t.add_argument("--steps", type=int, default=None, help="optimiser steps (rollout budget)")
+    t.add_argument("--method", choices=["lbfgs", "adam", "cmaes"], help="default lbfgs")
+    t.add_argument(
+        "--steps", type=int, default=None,
+        help="L-BFGS iterations, Adam steps, or CMA-ES's budget in Adam steps x batch",
+    )  # fmt: skip
+    t.add_argument(
+        "--starts", type=int, default=None, help="L-BFGS starting points, run in one batch"
+    )
     t.add_argument("--seed", type=int, default=None)
     t.add_argument("--out", default="out/tuned.json", help="gain-set file (default out/tuned.json)")
     t.add_argument("--init", default=None, help="start from this gain-set file")

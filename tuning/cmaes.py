@@ -25,11 +25,13 @@ class MissingDependencyError(ValueError):
 
 def run_cmaes(
     objective: Objective, z0, scenarios, *, budget: int, popsize: int, sigma0: float,
-    seed: int, dt: float, constraints: dict, progress=None,
-) -> tuple[Any, list[dict[str, Any]]]:  # fmt: skip
+    seed: int, constraints: dict, progress=None,
+) -> tuple[Any, list[dict[str, Any]], float]:  # fmt: skip
     """Minimises the batch loss from ``z0`` with at most ``budget`` rollouts.
 
-    Returns the best variables found and a history with one row per generation.
+    Returns the best variables found, a history with one row per generation (``cost`` is the
+    best so far; ``wall_s`` counts from after the compile, as for every method) and the
+    seconds spent compiling.
     """
     try:
         import cma
@@ -42,7 +44,7 @@ def run_cmaes(
 
     def slack_of(x):
         return pz.slack(
-            objective.param, unravel(x), dt=dt, max_pole_dt=constraints["max_pole_dt"],
+            objective.param, unravel(x), max_pole=constraints["max_pole"],
             min_margin=constraints["min_margin"],
         )  # fmt: skip
 
@@ -66,6 +68,11 @@ def run_cmaes(
 
         return jax.lax.map(one, (X, run))
 
+    X0 = jnp.tile(jnp.asarray(x0), (popsize, 1))
+    tc = time.perf_counter()
+    slacks = slacks.lower(X0).compile()
+    evaluate = evaluate.lower(X0, jnp.zeros(popsize, bool)).compile()
+    compile_s = time.perf_counter() - tc
     es = cma.CMAEvolutionStrategy(
         np.asarray(x0), sigma0, {"popsize": popsize, "seed": seed + 1, "verbose": -9}
     )
@@ -86,11 +93,12 @@ def run_cmaes(
         if f[i] < best[0] and run[i]:
             best = (float(f[i]), X[i])
         history.append({
-            "generation": len(history), "best_cost": best[0], "rollouts": rollouts,
+            "generation": len(history), "rollouts": rollouts,
+            "cost": best[0] if np.isfinite(best[0]) else None,
             "wall_s": time.perf_counter() - t0, "diverged": int(diverged[i]),
         })  # fmt: skip
         if progress is not None:
             progress(rollouts, budget, best[0])
         if not feasible.any() and len(history) > 1000:
             break  # no feasible candidate for a long time: give up rather than loop forever
-    return unravel(jnp.asarray(best[1])), history
+    return unravel(jnp.asarray(best[1])), history, compile_s

@@ -16,10 +16,11 @@ from typing import Any
 from dobjax import paper, simulation
 from dobjax.plant import ArmParams
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
+from tuning.parameterisation import MAX_POLE_STEP
 
 CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
 AGGREGATES = ("mean", "cvar", "max")
-METHODS = ("adam", "cmaes")
+METHODS = ("lbfgs", "adam", "cmaes")
 SCHEDULES = ("constant", "cosine")
 # reverse-mode policies besides true / false: those of dobjax.simulation.rollout_summary, and
 # "auto", which lets tuning.objective pick by the memory of the batch
@@ -56,7 +57,7 @@ DEFAULTS: dict[str, Any] = {
     },
     "training": {"batch": 16, "heldout_batch": 64},
     "optimizer": {
-        "method": "adam",
+        "method": "lbfgs",
         "steps": 150,
         "learning_rate": 0.3,
         "schedule": "cosine",
@@ -64,8 +65,23 @@ DEFAULTS: dict[str, Any] = {
         "clip_norm": 1.0,
         "checkpoint_every": 10,
     },
+    # the default method (tuning.lbfgs): "iterations" is its budget, "starts" > 1 runs that many
+    # starting points (the start and seeded perturbations of it) in one batch, keeping the best
+    "lbfgs": {
+        "iterations": 60,
+        "memory": 10,
+        "linesearch_steps": 20,
+        "first_step": 0.1,
+        "grad_tol": 1e-10,
+        "stall_tol": 1e-4,
+        "stall_iterations": 5,
+        "starts": 1,
+        "start_spread": 0.3,
+    },
     "cmaes": {"popsize": 8, "sigma0": 0.3},
-    "constraints": {"max_pole_dt": 0.2, "min_margin": 0.05, "barrier": 0.01},
+    # max_pole [1/s]: no design pole faster (simulation.dt must resolve it); min_margin: of the
+    # correction gain's Eq. (5); barrier: the weight of Adam's log-barrier
+    "constraints": {"max_pole": 200.0, "min_margin": 0.05, "barrier": 0.01},
     "distribution": {
         "params": {
             "M": [1.3, 1.7],
@@ -214,8 +230,24 @@ def validate(cfg: dict) -> dict:
     if pop < 2:
         raise ConfigError(f"config key 'cmaes.popsize' must be at least 2, got {pop}")
     _number(c["sigma0"], "cmaes.sigma0", positive=True)
+    q = cfg["lbfgs"]
+    _number(q["iterations"], "lbfgs.iterations", nonneg=True, integer=True)
+    _number(q["memory"], "lbfgs.memory", positive=True, integer=True)
+    _number(q["linesearch_steps"], "lbfgs.linesearch_steps", positive=True, integer=True)
+    _number(q["first_step"], "lbfgs.first_step", positive=True)
+    _number(q["grad_tol"], "lbfgs.grad_tol", nonneg=True)
+    _number(q["stall_tol"], "lbfgs.stall_tol", nonneg=True)
+    _number(q["stall_iterations"], "lbfgs.stall_iterations", positive=True, integer=True)
+    _number(q["starts"], "lbfgs.starts", positive=True, integer=True)
+    _number(q["start_spread"], "lbfgs.start_spread", nonneg=True)
     k = cfg["constraints"]
-    _number(k["max_pole_dt"], "constraints.max_pole_dt", positive=True)
+    max_pole = _number(k["max_pole"], "constraints.max_pole", positive=True)
+    if max_pole * s["dt"] > MAX_POLE_STEP:
+        raise ConfigError(
+            f"simulation.dt = {s['dt']:g} s does not resolve constraints.max_pole = "
+            f"{max_pole:g} 1/s (|pole| dt = {max_pole * s['dt']:.3g} > {MAX_POLE_STEP}): use "
+            f"dt <= {MAX_POLE_STEP / max_pole:.3g} s or a smaller max_pole"
+        )
     _number(k["min_margin"], "constraints.min_margin", nonneg=True)
     _number(k["barrier"], "constraints.barrier", nonneg=True)
     distribution(cfg)  # validates the ranges
@@ -229,6 +261,11 @@ def validate(cfg: dict) -> dict:
         raise ConfigError("config key 'evaluation.include_paper' must be true or false")
     noise_distribution(cfg)  # validates the noise ranges
     return cfg
+
+
+def budget_key(method: str) -> tuple[str, str]:
+    """Where a method's budget lives in the config (what ``--steps`` sets)."""
+    return ("lbfgs", "iterations") if method == "lbfgs" else ("optimizer", "steps")
 
 
 def noise_distribution(cfg: dict) -> NoiseDistribution | None:

@@ -8,7 +8,7 @@ gradient on the training batch, then
   last valid point and the step scale halves, so no NaN ever reaches the gains;
 - otherwise takes the optax update, and backtracks along it (halving up to ten times) until the
   new variables satisfy the constraints of :mod:`tuning.parameterisation` (correction gain
-  margin, pole speed against the step); if no fraction does, it stays where it is.
+  margin, largest pole); if no fraction does, it stays where it is.
 
 The gradient is that of ``cost * (1 + barrier * B(z))`` with ``B`` the log-barrier of the
 constraints (:func:`tuning.parameterisation.barrier`) and the factor ``cost`` held constant:
@@ -91,13 +91,11 @@ def init_state(z0, optimizer: optax.GradientTransformation) -> TuneState:
     )  # fmt: skip
 
 
-def make_step(objective: Objective, optimizer, scenarios, *, dt: float, constraints: dict):
+def make_step(objective: Objective, optimizer, scenarios, *, constraints: dict):
     """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch."""
     param = objective.param
 
-    limits = dict(
-        dt=dt, max_pole_dt=constraints["max_pole_dt"], min_margin=constraints["min_margin"]
-    )
+    limits = dict(max_pole=constraints["max_pole"], min_margin=constraints["min_margin"])
     mu = constraints["barrier"]
 
     def slack(z):

@@ -6,15 +6,19 @@ map is a bijection onto its valid set. For the second-order per-axis observers,
 Hurwitz ``A_k``. A symmetric positive definite ``Q`` (or ``P``) is ``L L^T`` with ``L`` lower
 triangular and ``exp`` on its diagonal (Cholesky), again a bijection.
 
-Two constraints are not built in, and :func:`slack` measures them (positive = satisfied):
+Two kinds of constraint are not built in; :func:`constraints` measures each of them, one entry
+per axis and kind (positive = satisfied), and :func:`slack` is the smallest entry:
 
 - the DOB's correction gain must exist: Eq. (5) needs a real stable root, i.e. a positive margin
   ``correction_gain_margin`` (NOTES §2); the tuner keeps it above ``min_margin``;
-- no pole may be fast next to the step: every design pole (tracking error dynamics, observer,
-  estimator error system, sliding layer) has ``|lambda| dt <= max_pole_dt``, so that the tuner
-  cannot win by exploiting integration error.
+- no design pole (tracking error dynamics, observer, estimator error system, sliding layer) may
+  be faster than ``max_pole`` [1/s], a bound in physical units. The simulation step must
+  resolve it (``max_pole * dt <= MAX_POLE_STEP``, checked by the config), so the tuner cannot win
+  by exploiting integration error, and the bound does not move when the step does.
 
-The tuner keeps both by backtracking along each update until the slack is positive.
+The tuners keep them: L-BFGS (:mod:`tuning.lbfgs`) inside its line search, Adam
+(:mod:`tuning.optimise`) by backtracking along each update, CMA-ES by ranking infeasible
+candidates last.
 """
 
 from __future__ import annotations
@@ -30,16 +34,29 @@ from jax import Array
 from dobjax import controllers as ctl
 from dobjax import design, paper
 
+#: The largest ``|pole| dt`` a fixed step resolves: RK4's local error on ``y' = lambda y`` is
+#: ``(|lambda| dt)^5 / 120`` per step, 2.7e-6 at 0.2.
+MAX_POLE_STEP = 0.2
+
 
 class Parameterisation(NamedTuple):
-    """``to_gains(z)`` (differentiable), ``from_gains(gains) -> z``, and the fastest poles."""
+    """``to_gains(z)`` (differentiable), ``from_gains(gains) -> z``, and the design's poles."""
 
     name: str
     to_gains: Callable[[Any], Any]
     from_gains: Callable[[Any], Any]
-    fastest_pole: Callable[[Any], Array]  # largest |pole| of the design [1/s]
-    margin: Callable[[Any], Array]  # the correction-gain margin, +inf where there is none
+    poles: Callable[[Any], Array]  # (k,) largest |pole| of each axis and part of the design [1/s]
+    margins: Callable[[Any], Array]  # (j,) the correction-gain margin of each axis (j may be 0)
     names: Callable[[Any], dict[str, Any]]  # gains as named plain numbers, for files
+
+    def fastest_pole(self, z) -> Array:
+        """The largest ``|pole|`` of the design [1/s]."""
+        return jnp.max(self.poles(z))
+
+    def margin(self, z) -> Array:
+        """The smallest correction-gain margin; +inf for a controller without one."""
+        m = self.margins(z)
+        return jnp.min(m) if m.size else jnp.asarray(jnp.inf)
 
 
 def _chol_to_spd(v: Array) -> Array:
@@ -65,8 +82,9 @@ def _quadratic_fastest(c0: Array, c1: Array) -> Array:
     return jnp.where(real, real_root, jnp.sqrt(c0))
 
 
-def _tracking_fastest(k: Array) -> Array:
-    return jnp.max(_quadratic_fastest(jnp.stack([k[1], k[3]]), jnp.stack([k[0], k[2]])))
+def _tracking_poles(k: Array) -> Array:
+    """(2,) fastest tracking-error pole per axis, ``s^2 + k1 s + k2`` and ``s^2 + k3 s + k4``."""
+    return _quadratic_fastest(jnp.stack([k[1], k[3]]), jnp.stack([k[0], k[2]]))
 
 
 class DOBVariables(NamedTuple):
@@ -98,19 +116,20 @@ def _dob_matrices(z: DOBVariables):
     return k, c, A_k, P
 
 
-def _dob_fastest(z: DOBVariables) -> Array:
+def _dob_poles(z: DOBVariables) -> Array:
+    """(6,): tracking, observer and estimator error system, per axis."""
     k, c, A_k, P = _dob_matrices(z)
     B = jnp.asarray(_B, A_k.dtype)
     H = jax.vmap(lambda a, p: design.estimator_error_system(a, B, p))(A_k, P)
-    est = jnp.max(jnp.abs(jnp.linalg.eigvals(H)))
-    obs = jnp.max(_quadratic_fastest(c[:, 0], c[:, 1]))
-    return jnp.maximum(jnp.maximum(est, obs), _tracking_fastest(k))
+    est = jnp.max(jnp.abs(jnp.linalg.eigvals(H)), axis=-1)
+    obs = _quadratic_fastest(c[:, 0], c[:, 1])
+    return jnp.concatenate([_tracking_poles(k), obs, est])
 
 
-def _dob_margin(z: DOBVariables) -> Array:
+def _dob_margins(z: DOBVariables) -> Array:
     _, _, A_k, P = _dob_matrices(z)
     B = jnp.asarray(_B, A_k.dtype)
-    return jnp.min(jax.vmap(lambda a, p: design.correction_gain_margin(a, B, p))(A_k, P))
+    return jax.vmap(lambda a, p: design.correction_gain_margin(a, B, p))(A_k, P)
 
 
 def _dob_names(g: ctl.DOBGains) -> dict[str, Any]:
@@ -136,9 +155,10 @@ def _smc_from_gains(g):
     return SlidingModeVariables(*(jnp.log(jnp.asarray(v)) for v in g))
 
 
-def _smc_fastest(z):
+def _smc_poles(z):
+    """(4,): the sliding surface's pole and the boundary layer's, per axis."""
     g = _smc_to_gains(z)
-    return jnp.max(jnp.maximum(g.lam, g.kappa / (g.lam * g.boundary)))
+    return jnp.concatenate([g.lam, g.kappa / (g.lam * g.boundary)])
 
 
 class AdaptiveVariables(NamedTuple):
@@ -157,10 +177,11 @@ def _ad_from_gains(g):
     )
 
 
-def _ad_fastest(z):
+def _ad_poles(z):
+    """(4,): tracking and observer, per axis."""
     g = _ad_to_gains(z)
-    obs = jnp.max(_quadratic_fastest(g.observer[:, 0], g.observer[:, 1]))
-    return jnp.maximum(obs, _tracking_fastest(g.k))
+    observer = _quadratic_fastest(g.observer[:, 0], g.observer[:, 1])
+    return jnp.concatenate([_tracking_poles(g.k), observer])
 
 
 class ComputedTorqueVariables(NamedTuple):
@@ -168,7 +189,7 @@ class ComputedTorqueVariables(NamedTuple):
 
 
 def _no_margin(z):
-    return jnp.asarray(jnp.inf)
+    return jnp.zeros((0,), jax.tree.leaves(z)[0].dtype)
 
 
 def _k_names(g):
@@ -183,19 +204,19 @@ def for_controller(name: str) -> Parameterisation:
             name,
             _dob_to_gains,
             lambda g: _dob_from_design(g.k, g.observer, dob_weight(g)),
-            _dob_fastest,
-            _dob_margin,
+            _dob_poles,
+            _dob_margins,
             _dob_names,
         )
     if name == "sliding_mode":
         return Parameterisation(
-            name, _smc_to_gains, _smc_from_gains, _smc_fastest, _no_margin,
+            name, _smc_to_gains, _smc_from_gains, _smc_poles, _no_margin,
             lambda g: {"lambda": np.asarray(g.lam).tolist(), "kappa": np.asarray(g.kappa).tolist(),
                        "boundary": np.asarray(g.boundary).tolist()},
         )  # fmt: skip
     if name == "adaptive":
         return Parameterisation(
-            name, _ad_to_gains, _ad_from_gains, _ad_fastest, _no_margin,
+            name, _ad_to_gains, _ad_from_gains, _ad_poles, _no_margin,
             lambda g: {**_k_names(g), "observer_phi": np.asarray(g.observer[0]).tolist(),
                        "observer_l": np.asarray(g.observer[1]).tolist(),
                        "P_phi": np.asarray(g.P[0]).tolist(), "P_l": np.asarray(g.P[1]).tolist()},
@@ -205,7 +226,7 @@ def for_controller(name: str) -> Parameterisation:
             name,
             lambda z: ctl.ComputedTorqueGains(jnp.exp(z.log_k)),
             lambda g: ComputedTorqueVariables(jnp.log(jnp.asarray(g.k))),
-            lambda z: _tracking_fastest(jnp.exp(z.log_k)),
+            lambda z: _tracking_poles(jnp.exp(z.log_k)),
             _no_margin,
             _k_names,
         )
@@ -219,22 +240,29 @@ def dob_weight(g):
     return -(jnp.swapaxes(A_k, -1, -2) @ P + P @ A_k)
 
 
-def slack(param: Parameterisation, z, *, dt: float, max_pole_dt: float, min_margin: float):
-    """Positive when ``z`` satisfies both constraints of the module docstring; jit-safe."""
-    pole = max_pole_dt - param.fastest_pole(z) * dt
-    margin = param.margin(z) - min_margin
-    s = jnp.minimum(pole / max_pole_dt, margin)
-    return jnp.where(jnp.isfinite(s) | (s == jnp.inf), s, -jnp.inf)
+def constraints(param: Parameterisation, z, *, max_pole: float, min_margin: float) -> Array:
+    """(k + j,) the constraints of the module docstring, positive where satisfied; jit-safe.
+
+    One entry per pole group, ``1 - pole / max_pole``, then one per correction-gain margin,
+    ``margin - min_margin``; a non-finite entry (no design at ``z``) reads as ``-inf``.
+    """
+    c = jnp.concatenate([1.0 - param.poles(z) / max_pole, param.margins(z) - min_margin])
+    return jnp.where(jnp.isfinite(c), c, -jnp.inf)
 
 
-def barrier(param: Parameterisation, z, *, dt: float, max_pole_dt: float, min_margin: float):
+def slack(param: Parameterisation, z, *, max_pole: float, min_margin: float) -> Array:
+    """The smallest entry of :func:`constraints`: positive when ``z`` satisfies all of them."""
+    return jnp.min(constraints(param, z, max_pole=max_pole, min_margin=min_margin))
+
+
+def barrier(param: Parameterisation, z, *, max_pole: float, min_margin: float) -> Array:
     """``-log`` of each constraint's slack (pole speed, and the K_o margin where there is one).
 
-    The tuner adds it, weighted, to the cost so that its gradient slides along a constraint
-    instead of pushing into it; infinite where a constraint is violated.
+    Adam (:mod:`tuning.optimise`) adds it, weighted, to the cost so that its gradient slides
+    along a constraint instead of pushing into it; its backtracking keeps the constraints.
     """
     tiny = jnp.finfo(jnp.result_type(float)).tiny
-    pole = 1.0 - param.fastest_pole(z) * dt / max_pole_dt
+    pole = 1.0 - param.fastest_pole(z) / max_pole
     b = -jnp.log(jnp.maximum(pole, tiny))
     margin = param.margin(z) - min_margin
     finite = jnp.isfinite(margin)

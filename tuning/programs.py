@@ -132,7 +132,9 @@ def cached_jit(
     the program cache under ``key`` (JSON-able: what, besides the code, decides the program).
 
     The returned function takes arguments with the structure, shapes and dtypes of ``args`` and
-    returns what ``fn`` returns; with no cache folder it is ``fn`` itself. ``compiler_options``
+    returns what ``fn`` returns (with no cache folder, what ``fn`` jitted does); its
+    ``compile(*args)`` compiles it ahead of the first call, so that a caller can time the
+    compile apart from the run. ``compiler_options``
     are XLA's options for compiling the program (given here, not to ``fn``'s ``jax.jit``: options
     apply to a top-level jit only, and an exported program does not keep them).
     """
@@ -140,7 +142,7 @@ def cached_jit(
 
     folder = default_folder() if folder is None else Path(folder)
     if folder is None:
-        return jax.jit(fn, compiler_options=compiler_options) if compiler_options else fn
+        return _ahead(jax.jit(fn, compiler_options=compiler_options) if compiler_options else fn)
     leaves, in_tree = jax.tree.flatten(args)
     path = folder / f"{_digest(key, leaves, in_tree)}.jaxprog"
     loaded = _load(path) if path.exists() else None
@@ -175,10 +177,34 @@ def cached_jit(
             return jax.device_put(x, placement)
         return x if x.committed else jax.device_put(x, next(iter(x.devices())))
 
-    def run(*a):
+    compiled = {}
+
+    def committed(a):
         xs, tree = jax.tree.flatten(a)
         if tree != in_tree:
             raise TypeError(f"arguments of structure {tree} where {in_tree} was cached")
-        return jax.tree.unflatten(out_tree, call(*map(commit, xs, placements)))
+        return list(map(commit, xs, placements))
 
+    def run(*a):
+        return jax.tree.unflatten(out_tree, compiled.get("exe", call)(*committed(a)))
+
+    def ahead(*a):
+        compiled["exe"] = call.lower(*committed(a)).compile()
+
+    run.compile = ahead
+    return run
+
+
+def _ahead(jitted: Callable) -> Callable:
+    """A jitted function with a ``compile(*args)`` that compiles it ahead of its first call
+    (as :func:`cached_jit`'s functions have), so that a caller can time the compile apart."""
+    compiled = {}
+
+    def run(*a):
+        return compiled.get("exe", jitted)(*a)
+
+    def ahead(*a):
+        compiled["exe"] = jitted.lower(*a).compile()
+
+    run.compile = ahead
     return run

@@ -19,13 +19,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from dobjax import design
 from dobjax.metrics import from_summary
 from dobjax.sampling import sample_scenarios
 from dobjax.simulation import rollout_summary
 from tuning import config as cfglib
-from tuning import gainset, io, optimise, programs
+from tuning import gainset, io, lbfgs, optimise, programs
 from tuning import parameterisation as pz
 from tuning.objective import controller_for, make_objective
 
@@ -41,15 +42,14 @@ def _keys(seed: int):
 
 def check_start(param, z, cfg) -> None:
     """Raises :class:`InfeasibleStart` naming the violated constraint."""
-    dt = cfg["simulation"]["dt"]
     c = cfg["constraints"]
     if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(z)):
         raise InfeasibleStart("starting gains are not finite")
     pole = float(param.fastest_pole(z))
-    if pole * dt > c["max_pole_dt"]:
+    if not pole < c["max_pole"]:
         raise InfeasibleStart(
-            f"starting gains have a pole at {pole:.4g} 1/s: |pole| dt = {pole * dt:.3g} exceeds "
-            f"constraints.max_pole_dt = {c['max_pole_dt']}"
+            f"starting gains have a pole at {pole:.4g} 1/s, beyond constraints.max_pole = "
+            f"{c['max_pole']:g} 1/s"
         )
     margin = float(param.margin(z))
     if not margin > c["min_margin"]:
@@ -158,29 +158,13 @@ def tune(
     heldout = sample_scenarios(dist, heldout_key, cfg["training"]["heldout_batch"])
     t0 = time.perf_counter()
     method = opt_cfg["method"]
-    if method == "adam":
-        z, history, summary = _run_adam(
-            cfg, objective, z0, train, out=out, resume=resume, progress=progress,
-            stop_after=stop_after,
-        )  # fmt: skip
-        if z is None:
-            return {}
-    else:
-        from tuning import cmaes
-
-        budget = opt_cfg["steps"] * cfg["training"]["batch"]
-        z, history = cmaes.run_cmaes(
-            objective, z0, train, budget=budget, popsize=cfg["cmaes"]["popsize"],
-            sigma0=cfg["cmaes"]["sigma0"], seed=cfg["seed"], dt=sim["dt"],
-            constraints=cfg["constraints"],
-            progress=None if progress is None else lambda r, b, c: progress(r, b, f"cost {c:.4g}"),
-        )  # fmt: skip
-        summary = {
-            "method": "cmaes",
-            "generations": len(history),
-            "rollouts": history[-1]["rollouts"] if history else 0,
-            "final_cost": history[-1]["best_cost"] if history else None,
-        }
+    run = {"lbfgs": _run_lbfgs, "adam": _run_adam, "cmaes": _run_cmaes}[method]
+    z, history, summary = run(
+        cfg, objective, z0, train, out=out, resume=resume, progress=progress,
+        stop_after=stop_after,
+    )  # fmt: skip
+    if z is None:
+        return {}
     wall = time.perf_counter() - t0
     gains = param.to_gains(z)
     gains0 = param.to_gains(z0)
@@ -212,6 +196,26 @@ def tune(
     return doc
 
 
+def _run_cmaes(cfg, objective, z0, train, *, out, resume, progress, stop_after):
+    from tuning import cmaes
+
+    budget = cfg["optimizer"]["steps"] * cfg["training"]["batch"]
+    z, history, compile_s = cmaes.run_cmaes(
+        objective, z0, train, budget=budget, popsize=cfg["cmaes"]["popsize"],
+        sigma0=cfg["cmaes"]["sigma0"], seed=cfg["seed"], constraints=cfg["constraints"],
+        progress=None if progress is None else lambda r, b, c: progress(r, b, f"cost {c:.4g}"),
+    )  # fmt: skip
+    summary = {
+        "method": "cmaes",
+        "generations": len(history),
+        "rollouts": history[-1]["rollouts"] if history else 0,
+        "initial_cost": None,
+        "final_cost": history[-1]["cost"] if history else None,
+        "compile_s": compile_s,
+    }
+    return z, history, summary
+
+
 def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     opt_cfg = cfg["optimizer"]
     optimizer = optimise.make_optimizer(opt_cfg)
@@ -228,6 +232,9 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     history: list[dict[str, Any]] = []
     if resume and ckpt.exists():
         state, history = _load_checkpoint(ckpt, state, fingerprint)
+    tc = time.perf_counter()
+    step.compile(state)
+    compile_s = time.perf_counter() - tc
     total = opt_cfg["steps"]
     every = opt_cfg["checkpoint_every"]
     done = int(state.step)
@@ -261,6 +268,188 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
         "initial_cost": valid[0]["cost"] if valid else None,
         "final_cost": float(state.best_cost) if valid else None,
         "rejected_steps": sum(not r["valid"] for r in history),
+        "compile_s": compile_s,
+    }
+    return z, history, summary
+
+
+def _lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):
+    """The two compiled programs of :mod:`tuning.lbfgs` for a stack of ``starts`` points:
+    ``constraints(X) -> (C, J)`` and ``evaluate(X) -> (cost, grad, diverged, rms_error)``."""
+    param, c = objective.param, cfg["constraints"]
+
+    def con(x):
+        return pz.constraints(param, unravel(x), max_pole=c["max_pole"], min_margin=c["min_margin"])
+
+    def loss(x):
+        cost, info = objective.batch_loss(unravel(x), train)
+        return cost, info
+
+    @jax.jit
+    def constraints(X):
+        return jax.vmap(lambda x: (con(x), jax.jacfwd(con)(x)))(X)
+
+    @jax.jit
+    def evaluate(X):
+        (cost, info), g = jax.vmap(jax.value_and_grad(loss, has_aux=True))(X)
+        return cost, g, info.diverged, info.rms_error
+
+    X = jnp.zeros((starts, x0.size), x0.dtype)
+    key = {"config": cfg, "starts": starts}
+    constraints = programs.cached_jit(
+        constraints, (X,), key={"program": "lbfgs_constraints", **key}
+    )
+    evaluate = programs.cached_jit(
+        evaluate, (X,), key={"program": "lbfgs_evaluate", **key},
+        compiler_options=programs.quick_compile_options(),
+    )  # fmt: skip
+    return constraints, evaluate, X
+
+
+def _start_points(param, x0, unravel, cfg, constraints_fn) -> np.ndarray:
+    """``lbfgs.starts`` feasible starting points: ``x0``, then seeded perturbations of it by
+    ``start_spread`` standard deviations in the unconstrained variables (halved until
+    feasible)."""
+    q = cfg["lbfgs"]
+    n = q["starts"]
+    X = np.tile(np.asarray(x0), (n, 1))
+    rng = np.random.default_rng([cfg["seed"], 0x5EED])
+    for i in range(1, n):
+        spread = q["start_spread"]
+        for _ in range(30):
+            trial = np.asarray(x0) + spread * rng.standard_normal(x0.size)
+            X[i] = trial
+            C, _ = constraints_fn(jnp.asarray(X))
+            if np.all(np.asarray(C)[i] > 0):
+                break
+            spread *= 0.5
+        else:
+            X[i] = np.asarray(x0)
+    return X
+
+
+def _evaluations(raw) -> list:
+    cost, g, diverged, rms = (np.asarray(a) for a in raw)
+    return [
+        lbfgs.Evaluation(float(cost[i]), g[i], int(diverged[i]), rms[i])
+        for i in range(cost.shape[0])
+    ]
+
+
+def _save_starts(path: Path, starts, history, extra, fingerprint: str) -> None:
+    arrays = {}
+    for i, st in enumerate(starts):
+        for k, v in st._asdict().items():
+            if k != "reason":
+                arrays[f"s{i}_{k}"] = np.asarray(v)
+    meta = {"fingerprint": fingerprint, "history": history, "extra": extra,
+            "reasons": [st.reason for st in starts]}  # fmt: skip
+    import io as _io
+
+    buf = _io.BytesIO()
+    np.savez(buf, meta=np.asarray(json.dumps(meta)), **arrays)
+    io.write_bytes_atomic(path, buf.getvalue())
+
+
+def _load_starts(path: Path, count: int, fingerprint: str):
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        if meta["fingerprint"] != fingerprint or len(meta["reasons"]) != count:
+            raise ValueError(
+                f"checkpoint '{path}' belongs to another config or start: "
+                "remove it or drop --resume"
+            )
+        starts = []
+        for i, reason in enumerate(meta["reasons"]):
+            fields = {}
+            for k in lbfgs.Start._fields:
+                if k == "reason":
+                    fields[k] = reason
+                    continue
+                v = data[f"s{i}_{k}"]
+                fields[k] = v.item() if v.ndim == 0 else np.array(v)
+            starts.append(lbfgs.Start(**fields))
+    return starts, meta["history"], meta["extra"]
+
+
+def _run_lbfgs(cfg, objective, z0, train, *, out, resume, progress, stop_after):
+    q, batch = cfg["lbfgs"], cfg["training"]["batch"]
+    settings = lbfgs.Settings.from_config(q)
+    x0, unravel = ravel_pytree(z0)
+    n_starts = q["starts"]
+    constraints, evaluate, X = _lbfgs_programs(cfg, objective, train, x0, unravel, n_starts)
+    tc = time.perf_counter()
+    constraints.compile(X)
+    evaluate.compile(X)
+    compile_s = time.perf_counter() - tc
+    ckpt = checkpoint_path(out)
+    fingerprint = _fingerprint(cfg, z0)
+    t0 = time.perf_counter()
+    if resume and ckpt.exists():
+        starts, history, extra = _load_starts(ckpt, n_starts, fingerprint)
+        t0 -= extra["wall_s"]
+        rollouts, initial, last = extra["rollouts"], extra["initial"], extra["last"]
+    else:
+        X0 = _start_points(objective.param, x0, unravel, cfg, constraints)
+        C, Jc = (np.asarray(a) for a in constraints(jnp.asarray(X0)))
+        evs = _evaluations(evaluate(jnp.asarray(X0)))
+        rollouts = n_starts * batch
+        starts = [lbfgs.new_start(X0[i], evs[i], C[i], Jc[i], settings) for i in range(n_starts)]
+        history = []
+        initial = [st.f for st in starts]
+        last = [None] * n_starts  # each start's newest history row
+        bad = [i for i, ev in enumerate(evs) if not ev.finite]
+        if bad:
+            raise InfeasibleStart(f"the cost or its gradient is not finite at start {bad[0]}")
+
+    def constraint_fn(Xs):
+        return constraints(jnp.asarray(Xs))
+
+    def evaluate_fn(Xs):
+        nonlocal rollouts
+        rollouts += n_starts * batch
+        return _evaluations(evaluate(jnp.asarray(Xs)))
+
+    every = cfg["optimizer"]["checkpoint_every"]
+    total = settings.iterations
+    while any(st.reason is None for st in starts):
+        starts, rows = lbfgs.run_iteration(starts, settings, constraint_fn, evaluate_fn)
+        last = [r if r is not None else old for r, old in zip(rows, last, strict=True)]
+        best = min(range(n_starts), key=lambda i: starts[i].f)
+        done = max(st.iteration for st in starts)
+        # the row of the best start so far, as every method's rows: its cost and gradient norm
+        row = {
+            **last[best], "iteration": done, "start": best, "costs": [st.f for st in starts],
+            "reasons": [st.reason for st in starts], "rollouts": rollouts,
+            "wall_s": time.perf_counter() - t0,
+        }  # fmt: skip
+        history.append(row)
+        if progress is not None:
+            progress(done, total, f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}")
+        finished = all(st.reason is not None for st in starts)
+        if done % every == 0 or finished:
+            extra = {"wall_s": time.perf_counter() - t0, "rollouts": rollouts,
+                     "initial": initial, "last": last}  # fmt: skip
+            _save_starts(ckpt, starts, history, extra, fingerprint)
+        if stop_after is not None and done >= stop_after and not finished:
+            return None, history, {}
+    best = min(range(n_starts), key=lambda i: starts[i].f)
+    z = jax.tree.map(np.asarray, unravel(jnp.asarray(starts[best].x)))
+    summary = {
+        "method": "lbfgs",
+        "iterations": max((st.iteration for st in starts), default=0),
+        "evaluations": sum(st.evaluations for st in starts),
+        "infeasible_trials": sum(st.infeasible for st in starts),
+        "rollouts": rollouts,
+        "starts": n_starts,
+        "best_start": best,
+        "reason": starts[best].reason,
+        "reasons": [st.reason for st in starts],
+        "initial_cost": initial[0],
+        "initial_costs": initial,
+        "final_cost": starts[best].f,
+        "final_costs": [st.f for st in starts],
+        "compile_s": compile_s,
     }
     return z, history, summary
 

@@ -1,0 +1,370 @@
+"""Quasi-Newton tuning: L-BFGS with a line search that never leaves the feasible set.
+
+The default method of ``dobjax tune``. The variables are a handful of numbers (14 for the DOB),
+so the quasi-Newton algebra runs on the host in numpy, around two compiled programs:
+
+- ``slack(X)``: the constraint slack (:func:`tuning.parameterisation.slack`) of a stack of
+  points, cheap;
+- ``evaluate(X)``: the plain tracking cost, its reverse-mode gradient, the number of diverged
+  training scenarios and the per-axis RMS error of a stack of points, one rollout per
+  training scenario and point.
+
+Each iteration takes the L-BFGS direction ``d = -H g`` (two-loop recursion over the last
+``memory`` pairs ``s = x+ - x``, ``y = g+ - g``; the first iteration and every restart go along
+``-g``, scaled to the length ``first_step``) and searches along it for a step ``t`` that
+satisfies the weak Wolfe conditions
+
+    f(x + t d) <= f(x) + c1 t g.d        (sufficient decrease)
+    g(x + t d).d >= c2 g.d               (curvature)
+
+by bracketing: a trial that fails the first condition, or whose cost or gradient is not finite,
+or where more training scenarios diverge than at ``x``, or that violates a constraint, bounds
+the step from above; one that fails the second bounds it from below. A trial that violates a
+constraint is rejected from its slack alone: it is never rolled out, so the tuner never
+evaluates, accepts or returns gains outside the feasible set (no barrier is involved). A pair
+enters the memory only when ``s.y > 0``, which keeps ``H`` positive definite; a search that ends
+at a step with sufficient decrease but no curvature (typically cut short by a constraint) is
+accepted without a pair.
+
+The run ends, always with the best point evaluated and a reason, when the iterations are used
+up, the gradient norm falls below ``grad_tol``, the cost has fallen by less than a fraction
+``stall_tol`` over ``stall_iterations`` iterations, or a search along ``-g`` from a fresh
+memory finds no decrease (``"line_search_failed"``).
+
+Multi-start: ``N`` starting points run in lock step, their trial points evaluated as one
+vmapped batch (N x training batch rollouts); the best final point wins. Iterations are
+synchronised across the starts, so a checkpoint at an iteration boundary holds every start
+whole, and resuming repeats the uninterrupted run bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+#: Why a start stopped; ``None`` while it runs.
+REASONS = (
+    "iterations",
+    "grad_tol",
+    "stalled",
+    "line_search_failed",
+)
+
+C1 = 1e-4  # sufficient decrease
+C2 = 0.9  # curvature (weak Wolfe; 0.9 is the usual choice for quasi-Newton methods)
+
+
+class Evaluation(NamedTuple):
+    """What one rollout batch says of one point (host numpy)."""
+
+    cost: float
+    grad: np.ndarray  # (n,)
+    diverged: int
+    rms_error: np.ndarray  # (2,)
+
+    @property
+    def finite(self) -> bool:
+        return bool(np.isfinite(self.cost) and np.all(np.isfinite(self.grad)))
+
+
+def _push(S, Y, pairs, s, y):
+    S = np.concatenate([S[1:], s[None]])
+    Y = np.concatenate([Y[1:], y[None]])
+    return S, Y, min(pairs + 1, S.shape[0])
+
+
+class Start(NamedTuple):
+    """The state of one start at an iteration boundary (everything needed to go on)."""
+
+    x: np.ndarray  # (n,) current point (feasible, evaluated)
+    f: float  # its cost
+    g: np.ndarray  # (n,) its gradient
+    diverged: int
+    rms_error: np.ndarray  # (2,)
+    c: np.ndarray  # (m,) constraints at x (tuning.parameterisation.constraints), all > 0
+    J: np.ndarray  # (m, n) their Jacobian
+    S: np.ndarray  # (m, n) memory of steps, oldest first; rows beyond `pairs` unused
+    Y: np.ndarray  # (m, n) memory of gradient changes
+    pairs: int  # pairs held
+    iteration: int
+    evaluations: int  # rollout batches spent by this start
+    infeasible: int  # trial points rejected by their slack (never rolled out)
+    costs: np.ndarray  # (stall_iterations + 1,) the last costs, for the stall test
+    reason: str | None  # why it stopped; None while running
+
+
+class Settings(NamedTuple):
+    iterations: int = 100
+    memory: int = 10
+    linesearch_steps: int = 20
+    first_step: float = 0.1  # length of the first step along -g, in the variables
+    grad_tol: float = 1e-10
+    active: float = 1e-2  # constraints below this are kept by the direction
+    target: float = 2e-3  # ... and may come down to this, no closer to their bound
+    stall_tol: float = 1e-4
+    stall_iterations: int = 5
+
+    @classmethod
+    def from_config(cls, c: dict) -> Settings:
+        return cls(**{k: c[k] for k in cls._fields if k in c})
+
+
+def new_start(x, ev: Evaluation, c, J, settings: Settings) -> Start:
+    n = x.size
+    m = settings.memory
+    return Start(
+        x=np.asarray(x, float), f=float(ev.cost), g=np.asarray(ev.grad, float),
+        diverged=int(ev.diverged), rms_error=np.asarray(ev.rms_error, float),
+        c=np.asarray(c, float), J=np.asarray(J, float),
+        S=np.zeros((m, n)), Y=np.zeros((m, n)), pairs=0, iteration=0, evaluations=1,
+        infeasible=0, costs=np.full(settings.stall_iterations + 1, np.inf), reason=None,
+    )  # fmt: skip
+
+
+def _two_loop(v: np.ndarray, S: np.ndarray, Y: np.ndarray, pairs: int) -> np.ndarray:
+    """``H v``: the L-BFGS inverse-Hessian estimate of the ``pairs`` newest rows of ``S`` and
+    ``Y`` (oldest first) applied to ``v``, with ``H0 = (s.y / y.y) I`` of the newest pair."""
+    q = np.array(v, float)
+    if pairs == 0:
+        return q
+    S, Y = S[-pairs:], Y[-pairs:]
+    rho = 1.0 / np.einsum("ij,ij->i", S, Y)
+    alpha = np.zeros(pairs)
+    for i in range(pairs - 1, -1, -1):
+        alpha[i] = rho[i] * (S[i] @ q)
+        q -= alpha[i] * Y[i]
+    r = q * ((S[-1] @ Y[-1]) / (Y[-1] @ Y[-1]))
+    for i in range(pairs):
+        beta = rho[i] * (Y[i] @ r)
+        r += S[i] * (alpha[i] - beta)
+    return r
+
+
+def direction(
+    g: np.ndarray, H, c: np.ndarray, J: np.ndarray, *, active: float, target: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The quasi-Newton step ``d`` and the projected gradient, with the nearly active
+    constraints kept.
+
+    Minimises the model ``g.d + d.B d / 2`` (``B = H^-1``) subject to ``c_j + J_j d >= r_j``
+    for every constraint with ``c_j < active``, where ``r_j = min(c_j, target)``: a constraint
+    may come down to ``target`` but no closer to its bound, and one already closer stays where
+    it is to first order. A small active-set loop: the equality-constrained step over a working
+    set ``W`` is ``d = H (J_W^T lam - g)`` with ``(J_W H J_W^T) lam = J_W H g + (r - c)_W``;
+    a constraint with ``lam < 0`` leaves ``W``, the most violated one joins it.
+    """
+    Hg = H(g)
+    d = -Hg
+    near = np.flatnonzero(c < active)
+    if near.size == 0:
+        return d, g
+    rhs_all = np.minimum(c, target) - c  # J_j d >= rhs_j
+    W: list[int] = []
+    lam = np.zeros(0)
+    HJ = {j: H(J[j]) for j in near}
+    for _ in range(2 * near.size + 1):
+        if W:
+            JW = J[W]
+            M = JW @ np.stack([HJ[j] for j in W], axis=1)
+            lam = np.linalg.lstsq(M, JW @ Hg + rhs_all[W], rcond=None)[0]
+            if np.any(lam < 0):
+                W.pop(int(np.argmin(lam)))
+                continue
+            d = -Hg + np.stack([HJ[j] for j in W], axis=1) @ lam
+        else:
+            d = -Hg
+        gap = J[near] @ d - rhs_all[near]
+        gap[[k for k, j in enumerate(near) if j in W]] = 0.0
+        worst = int(np.argmin(gap))
+        if gap[worst] >= -1e-12 * (1.0 + np.abs(rhs_all[near]).max()):
+            break
+        W.append(int(near[worst]))
+    pg = g - (J[W].T @ lam if W else 0.0)
+    return d, pg
+
+
+class Trial(NamedTuple):
+    """What the driver says of a trial point: its constraints, their Jacobian, and its
+    evaluation, which is ``None`` when a constraint is violated (it was not rolled out)."""
+
+    c: np.ndarray
+    J: np.ndarray
+    ev: Evaluation | None
+
+
+class _Found(NamedTuple):
+    t: float
+    x: np.ndarray
+    trial: Trial
+    wolfe: bool
+
+
+def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[int]):
+    """Weak Wolfe bracketing along ``d`` from ``st`` (a generator of trial points, sent
+    :class:`Trial` back). Returns the accepted step, or ``None`` when no trial had sufficient
+    decrease. ``count`` accumulates ``[trials, infeasible trials]``.
+
+    A trial outside the feasible set bounds the step from above, and the next trial is where
+    the smallest constraint, interpolated linearly between the current point and that trial,
+    comes down to ``min(target, c / 2)``: the search lands inside the boundary, not on it.
+    """
+    gd = float(st.g @ d)
+    c0 = float(st.c.min())
+    lo, hi = 0.0, np.inf
+    bounded = False  # a trial violated a constraint: the step is limited by the feasible set
+    best: _Found | None = None  # the best trial with sufficient decrease
+    for _ in range(settings.linesearch_steps):
+        x = st.x + t * d
+        trial: Trial = yield x
+        count[0] += 1
+        ev = trial.ev
+        if ev is None:  # outside the feasible set: never rolled out
+            count[1] += 1
+            hi, bounded = t, True
+            ct = float(np.min(trial.c)) if np.all(np.isfinite(trial.c)) else -np.inf
+            aim = min(settings.target, 0.5 * c0)
+            frac = (c0 - aim) / (c0 - ct) if np.isfinite(ct) else 0.5
+            t = t * min(max(frac, 0.1), 0.9)
+            if t <= lo:
+                t = 0.5 * (lo + hi)
+            continue
+        decrease = ev.finite and ev.diverged <= st.diverged and ev.cost <= st.f + C1 * t * gd
+        if not decrease:
+            hi = t
+            if ev.finite and np.isfinite(ev.cost) and ev.diverged <= st.diverged:
+                # the minimum of the quadratic through f(0), f'(0) and f(t), safeguarded
+                q = -gd * t * t / (2.0 * (ev.cost - st.f - gd * t))
+                t = min(max(q, lo + 0.1 * (t - lo)), lo + 0.5 * (t - lo))
+            else:
+                t = 0.5 * (lo + hi)
+            continue
+        if bounded or float(ev.grad @ d) >= C2 * gd:
+            # a feasibility-limited step has sufficient decrease and is taken as it is
+            return _Found(t, x, trial, not bounded)
+        lo = t
+        if best is None or ev.cost < best.trial.ev.cost:
+            best = _Found(t, x, trial, False)
+        t = 0.5 * (lo + hi) if np.isfinite(hi) else 2.0 * lo
+    return best
+
+
+def iterate(st: Start, settings: Settings):
+    """One iteration of one start, as a generator of trial points (see :class:`Trial`).
+
+    Returns the start after the iteration and a row for the history.
+    """
+    restarted = False
+    count = [0, 0]
+    S, Y, pairs = st.S, st.Y, st.pairs
+    while True:
+
+        def H(v, S=S, Y=Y, pairs=pairs):
+            return _two_loop(v, S, Y, pairs)
+
+        d, pg = direction(st.g, H, st.c, st.J, active=settings.active, target=settings.target)
+        if not float(st.g @ d) < 0.0 and pairs:  # no descent: a poor memory, start it again
+            S, Y, pairs = np.zeros_like(S), np.zeros_like(Y), 0
+            restarted = True
+            continue
+        if not float(st.g @ d) < 0.0:
+            found = None  # the constraints leave no descent direction
+            break
+        t0 = 1.0 if pairs else settings.first_step / max(float(np.linalg.norm(d)), 1e-300)
+        found = yield from _search(st, d, t0, settings, count)
+        if found is not None or pairs == 0:
+            break
+        # the quasi-Newton direction found no decrease: once more from a fresh memory
+        S, Y, pairs = np.zeros_like(S), np.zeros_like(Y), 0
+        restarted = True
+    it = st.iteration + 1
+    spent = dict(
+        iteration=it, evaluations=st.evaluations + count[0] - count[1],
+        infeasible=st.infeasible + count[1],
+    )  # fmt: skip
+    if found is None:
+        new = st._replace(**spent, reason="line_search_failed")
+        return new, _row(new, pg, step=0.0, trials=count[0], wolfe=False, restarted=restarted)
+    ev = found.trial.ev
+    s, y = found.x - st.x, ev.grad - st.g
+    if float(s @ y) > 1e-12 * float(np.linalg.norm(s) * np.linalg.norm(y)):
+        S, Y, pairs = _push(S, Y, pairs, s, y)
+    costs = np.concatenate([st.costs[1:], [float(ev.cost)]])
+    new = Start(
+        x=found.x, f=float(ev.cost), g=np.asarray(ev.grad, float), diverged=int(ev.diverged),
+        rms_error=np.asarray(ev.rms_error, float), c=np.asarray(found.trial.c, float),
+        J=np.asarray(found.trial.J, float), S=S, Y=Y, pairs=pairs, costs=costs, reason=None,
+        **spent,
+    )  # fmt: skip
+    _, pg = direction(new.g, lambda v: v, new.c, new.J, active=settings.active, target=0.0)
+    reason = None
+    if it >= settings.iterations:
+        reason = "iterations"
+    elif float(np.linalg.norm(pg)) <= settings.grad_tol:
+        reason = "grad_tol"
+    elif np.isfinite(costs[0]) and costs[0] - costs[-1] <= settings.stall_tol * abs(costs[0]):
+        reason = "stalled"
+    new = new._replace(reason=reason)
+    return new, _row(new, pg, step=found.t, trials=count[0], wolfe=found.wolfe,
+                     restarted=restarted)  # fmt: skip
+
+
+def _row(st: Start, pg, *, step: float, trials: int, wolfe: bool, restarted: bool) -> dict:
+    return {
+        "iteration": st.iteration,
+        "cost": st.f,
+        "grad_norm": float(np.linalg.norm(st.g)),
+        "projected_grad_norm": float(np.linalg.norm(pg)),
+        "step": float(step),
+        "trials": int(trials),
+        "wolfe": bool(wolfe),
+        "restarted": bool(restarted),
+        "evaluations": st.evaluations,
+        "infeasible_trials": st.infeasible,
+        "diverged": st.diverged,
+        "slack": float(st.c.min()),
+        "rms_error": st.rms_error.tolist(),
+        "reason": st.reason,
+    }
+
+
+def run_iteration(
+    starts: list[Start],
+    settings: Settings,
+    constraint_fn: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    evaluate_fn: Callable[[np.ndarray], list[Evaluation]],
+) -> tuple[list[Start], list[dict | None]]:
+    """One iteration of every running start, their trial points batched.
+
+    ``constraint_fn(X) -> (C, J)`` and ``evaluate_fn(X)`` take a stack ``X`` of shape
+    ``(N, n)``, one row per start; a start that waits for the others, or whose trial violates
+    a constraint, is given its current point instead, so that every point rolled out is
+    feasible. Rows must be independent of each other.
+    """
+    gens = {i: iterate(st, settings) for i, st in enumerate(starts) if st.reason is None}
+    out = list(starts)
+    rows: list[dict | None] = [None] * len(starts)
+    pending = {}
+    for i, gen in gens.items():
+        try:
+            pending[i] = next(gen)
+        except StopIteration as stop:
+            out[i], rows[i] = stop.value
+    while pending:
+        X = np.stack([pending.get(i, st.x) for i, st in enumerate(out)])
+        C, Jc = (np.asarray(a, float) for a in constraint_fn(X))
+        feasible = np.array([i in pending and bool(np.all(C[i] > 0.0)) for i in range(len(out))])
+        evs: list[Evaluation | None] = [None] * len(out)
+        if feasible.any():
+            Xe = np.where(feasible[:, None], X, np.stack([st.x for st in out]))
+            rolled = evaluate_fn(Xe)
+            evs = [rolled[i] if feasible[i] else None for i in range(len(out))]
+        nxt = {}
+        for i in pending:
+            try:
+                nxt[i] = gens[i].send(Trial(C[i], Jc[i], evs[i]))
+            except StopIteration as stop:
+                out[i], rows[i] = stop.value
+        pending = nxt
+    return out, rows
