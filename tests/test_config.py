@@ -85,8 +85,20 @@ def test_range_forms():
 
 
 def test_horizon_that_is_a_whole_number_of_steps_in_floating_point_is_accepted():
-    config.load(overrides={"simulation": {"horizon": 0.3, "dt": 0.1}})  # 2.9999999999999996
+    coarse = {"simulation": {"horizon": 0.3, "dt": 0.1}, "constraints": {"max_pole": 2.0}}
+    config.load(overrides=coarse)  # 0.3 / 0.1 = 2.9999999999999996
     config.load(overrides={"simulation": {"horizon": 0.3, "dt": 1e-3}})
+
+
+def test_the_step_must_resolve_the_pole_bound():
+    """max_pole dt <= 0.2, whatever the controller: the bound is in 1/s, apart from the step."""
+    assert config.load()["constraints"]["max_pole"] == 200.0
+    config.load(overrides={"simulation": {"dt": 1e-3}})  # 200 x 1e-3 = 0.2: resolved
+    config.load(overrides={"simulation": {"dt": 5e-4}})
+    with pytest.raises(config.ConfigError, match=r"simulation.dt.*constraints.max_pole.*0.4"):
+        config.load(overrides={"simulation": {"dt": 2e-3, "horizon": 1.0}})
+    config.load(overrides={"simulation": {"dt": 2e-3, "horizon": 1.0},
+                           "constraints": {"max_pole": 100.0}})  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- errors

@@ -35,7 +35,7 @@ def tuner():
         scenarios = obj.sample(jax.random.PRNGKey(0))
     optimizer = _optimizer()
     constraints = cfg["constraints"]
-    step = optimise.make_step(obj, optimizer, scenarios, dt=DT, constraints=constraints)
+    step = optimise.make_step(obj, optimizer, scenarios, constraints=constraints)
     z0 = obj.param.from_gains(pz.paper_gains("dob"))
 
     def init(lr):
@@ -50,7 +50,7 @@ def tuner():
 
     def slack(z):
         return float(
-            pz.slack(obj.param, z, dt=DT, max_pole_dt=constraints["max_pole_dt"],
+            pz.slack(obj.param, z, max_pole=constraints["max_pole"],
                      min_margin=constraints["min_margin"])
         )  # fmt: skip
 
@@ -92,9 +92,7 @@ def test_step_keeps_the_state_types(tuner):
     """
     cfg, obj = tuner["cfg"], tuner["obj"]
     optimizer = optimise.make_optimizer(cfg["optimizer"])
-    step = optimise.make_step(
-        obj, optimizer, tuner["scenarios"], dt=DT, constraints=tuner["constraints"]
-    )
+    step = optimise.make_step(obj, optimizer, tuner["scenarios"], constraints=tuner["constraints"])
     state = optimise.init_state(tuner["z0"], optimizer)
     out, _ = jax.eval_shape(step, state)
     paths = jax.tree_util.tree_flatten_with_path(state)[0]
@@ -140,7 +138,7 @@ def test_an_invalid_evaluation_is_rejected(tuner, kind, cost_fn, diverged):
     obj, step, slack = tuner["obj"], tuner["step"], tuner["slack"]
     bad_step = optimise.make_step(
         fake_objective(obj.param, cost_fn, diverged), tuner["optimizer"], tuner["scenarios"],
-        dt=DT, constraints=tuner["constraints"],
+        constraints=tuner["constraints"],
     )  # fmt: skip
     z0 = tuner["z0"]
     s0 = tuner["init"](0.05)

@@ -13,7 +13,7 @@ from dobjax import paper
 from tuning import parameterisation as pz
 
 CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
-DT, MAX_POLE_DT, MIN_MARGIN = 1e-3, 0.2, 0.05  # the config's defaults
+DT, MAX_POLE, MIN_MARGIN = 1e-3, 200.0, 0.05  # the config's defaults
 B = np.array([[0.0], [1.0]])
 
 
@@ -36,7 +36,7 @@ def random_zs(name, count=4, noise=0.3, seed=0):
 
 
 def slack(param, z, **kw):
-    c = dict(dt=DT, max_pole_dt=MAX_POLE_DT, min_margin=MIN_MARGIN) | kw
+    c = dict(max_pole=MAX_POLE, min_margin=MIN_MARGIN) | kw
     return float(pz.slack(param, z, **c))
 
 
@@ -184,12 +184,12 @@ def _dob_with(z, observer=None, q=None):
 
 def test_slack_is_negative_for_a_fast_observer():
     param, z = paper_z("dob")
-    s = 40.0  # poles (-6, -8) -> (-240, -320): |pole| dt = 0.32 > 0.2
+    s = 40.0  # poles (-6, -8) -> (-240, -320), beyond 200 1/s
     fast = _dob_with(z, observer=[[48.0 * s * s, 14.0 * s]] * 2)
-    assert float(param.fastest_pole(fast)) * DT > MAX_POLE_DT
+    assert float(param.fastest_pole(fast)) > MAX_POLE
     assert slack(param, fast) < 0
-    # The same observer is fine with a step small enough.
-    assert slack(param, fast, dt=DT / 4) > 0
+    # The same observer is fine under a bound four times higher.
+    assert slack(param, fast, max_pole=4 * MAX_POLE) > 0
 
 
 @pytest.mark.parametrize(
@@ -206,7 +206,7 @@ def test_slack_is_negative_for_a_fast_observer():
 def test_slack_is_negative_for_fast_poles_of_other_controllers(name, replace):
     param, z = paper_z(name)
     fast = replace(z)
-    assert float(param.fastest_pole(fast)) * DT > MAX_POLE_DT
+    assert float(param.fastest_pole(fast)) > MAX_POLE
     assert slack(param, fast) < 0
 
 
@@ -312,3 +312,19 @@ def test_parameterisation_is_differentiable():
 def test_unknown_controller():
     with pytest.raises(ValueError, match="unknown controller"):
         pz.for_controller("pid")
+
+
+@pytest.mark.parametrize("name", ["dob", "sliding_mode", "adaptive", "computed_torque"])
+def test_constraints_are_one_entry_per_pole_group_and_margin(name):
+    """slack is the smallest entry of constraints; fastest_pole and margin the extremes of
+    poles and margins; each entry is 1 - pole / max_pole or margin - min_margin."""
+    param, z = paper_z(name)
+    c = np.asarray(pz.constraints(param, z, max_pole=MAX_POLE, min_margin=MIN_MARGIN))
+    poles, margins = np.asarray(param.poles(z)), np.asarray(param.margins(z))
+    assert c.shape == (poles.size + margins.size,)
+    np.testing.assert_allclose(c[: poles.size], 1.0 - poles / MAX_POLE, rtol=1e-14)
+    np.testing.assert_allclose(c[poles.size :], margins - MIN_MARGIN, rtol=1e-14)
+    assert slack(param, z) == pytest.approx(c.min(), rel=1e-14)
+    assert float(param.fastest_pole(z)) == pytest.approx(poles.max(), rel=1e-14)
+    J = jax.jacfwd(lambda v: pz.constraints(param, v, max_pole=MAX_POLE, min_margin=MIN_MARGIN))(z)
+    assert all(np.all(np.isfinite(np.asarray(j))) for j in jax.tree.leaves(J))

@@ -112,9 +112,27 @@ def test_arguments_of_another_structure_are_refused(tmp_path):
 
 
 def test_no_cache_folder_means_the_function_itself(monkeypatch):
+    """Without a cache folder nothing is exported: the function runs as it is (one trace),
+    compiled ahead by ``compile`` or at its first call."""
     monkeypatch.setattr(programs, "default_folder", lambda: None)
-    fn = make_fn([])
-    assert programs.cached_jit(fn, ARGS, key={"job": "t"}) is fn
+    traces = []
+    run = programs.cached_jit(make_fn(traces), ARGS, key={"job": "t"})
+    run.compile(*ARGS)
+    out = run(*ARGS)
+    want = make_fn([])(*ARGS)
+    for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len(traces) == 1
+
+
+def test_compile_ahead_gives_the_same_results(tmp_path):
+    traces = []
+    run = programs.cached_jit(make_fn(traces), ARGS, key={"job": "ahead"}, folder=tmp_path)
+    before = run(*ARGS)
+    run.compile(*ARGS)
+    after = run(*ARGS)
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_the_code_digest_changes_with_the_source(tmp_path, monkeypatch):

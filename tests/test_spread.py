@@ -45,7 +45,7 @@ SCRIPT = textwrap.dedent(
 
     optimizer = optimise.make_optimizer(cfg["optimizer"])
     state = optimise.init_state(z0, optimizer)
-    step = optimise.make_step(obj, optimizer, train, dt=0.001, constraints=cfg["constraints"])
+    step = optimise.make_step(obj, optimizer, train, constraints=cfg["constraints"])
     key = {"program": "spread test"}
     compiles = []
     handler = logging.Handler()

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from dobjax import paper
-from tuning import cli, config, gainset
+from tuning import cli, config, gainset, lbfgs
 from tuning import parameterisation as pz
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,6 +29,7 @@ CONFIG = {
     "simulation": {"horizon": 0.3},
     "training": {"batch": 2, "heldout_batch": 3},
     "optimizer": {"steps": 4, "checkpoint_every": 2},
+    "lbfgs": {"iterations": 4},
 }
 try:
     import cma  # noqa: F401
@@ -101,21 +102,16 @@ RESUME = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
-    from tuning import config, programs, tune
+    from tuning import config, lbfgs, tune
 
-    calls = []
-    cached_jit = programs.cached_jit
+    iterations = []
+    run_iteration = lbfgs.run_iteration
 
-    def counting_cached_jit(*args, **kw):  # tune runs its step through the program cache
-        step = cached_jit(*args, **kw)
+    def counting(starts, *args):  # the iterations each run takes
+        iterations.append([st.iteration for st in starts])
+        return run_iteration(starts, *args)
 
-        def counted(state):
-            calls.append(int(state.step))
-            return step(state)
-
-        return counted
-
-    programs.cached_jit = counting_cached_jit
+    lbfgs.run_iteration = counting
     cfg_path, out, report = sys.argv[1:]
     cfg = config.load(cfg_path)
     out = Path(out)
@@ -123,12 +119,12 @@ RESUME = textwrap.dedent(
     interrupted = tune.tune(cfg, out=out, stop_after=2)
     with np.load(ckpt) as data:
         meta = json.loads(str(data["meta"]))
-    steps_before = list(calls)
-    calls.clear()
+    before = list(iterations)
+    iterations.clear()
     doc = tune.tune(cfg, out=out, resume=True)
     Path(report).write_text(json.dumps({
         "interrupted": interrupted, "checkpoint_history": meta["history"],
-        "steps_before": steps_before, "steps_after": calls, "doc_variables": doc["variables"],
+        "before": before, "after": iterations, "doc_variables": doc["variables"],
         "per_step": doc["history"]["per_step"],
     }))
     """
@@ -146,6 +142,10 @@ BAD_CONFIGS = {
     "empty range": (
         '{"distribution": {"params": {"M": [2.0, 1.0]}}}',
         ["distribution.params.M", "empty"],
+    ),
+    "step too coarse for the pole bound": (
+        '{"simulation": {"dt": 0.002}}',
+        ["simulation.dt", "constraints.max_pole", "dt <= 0.001"],
     ),
 }
 
@@ -210,6 +210,7 @@ def wave1(work, gain_files):
         job(name, "tune", "--config", str(p))
     job("Q = 100 I", "tune", "--config", str(cfg), "--init", str(gain_files["q100"]))
     job("invalid JSON gain file", "tune", "--config", str(cfg), "--init", str(gain_files["broken"]))
+    job("adam", "tune", "--config", str(cfg), "--method", "adam", out=d / "adam.json")
     if HAVE_CMA:
         c = d / "cmaes.cfg.json"
         c.write_text(json.dumps({**CONFIG, "optimizer": {"steps": 2}, "cmaes": {"popsize": 3}}))
@@ -270,8 +271,13 @@ def test_tune_writes_a_gain_set(work, tuned):
     k = np.exp(doc["variables"]["log_k"])
     np.testing.assert_allclose([doc["gains"][f"k{i + 1}"] for i in range(4)], k, rtol=1e-12)
     rows = doc["history"]["per_step"]
-    assert [r["step"] for r in rows] == [1, 2, 3, 4]
-    assert all(np.isfinite(r["cost"]) for r in rows if r["valid"])
+    assert doc["history"]["method"] == "lbfgs"
+    assert [r["iteration"] for r in rows] == list(range(1, len(rows) + 1))
+    assert 1 <= len(rows) <= 4 and doc["history"]["reason"] in lbfgs.REASONS
+    costs = [r["cost"] for r in rows]
+    assert all(np.isfinite(costs)) and costs == sorted(costs, reverse=True)
+    assert costs[-1] == doc["history"]["final_cost"] < doc["history"]["initial_cost"]
+    assert all(r["slack"] > 0 for r in rows)
     for which in ("start", "tuned"):
         h = doc["heldout"][which]
         assert h["n"] == 3
@@ -329,10 +335,12 @@ def test_resume_is_bit_for_bit_the_uninterrupted_run(tuned, after_tune, work):
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads((d / "resume.json").read_text())
     assert r["interrupted"] == {}
-    assert r["steps_before"] == [0, 1]  # stopped after two steps ...
-    assert len(r["checkpoint_history"]) == 2  # ... with a checkpoint at step 2
-    assert r["steps_after"] == [2, 3]  # the resumed run took only the last two steps
     first = json.loads(tuned[1].read_text())
+    n = len(first["history"]["per_step"])
+    assert n > 2, "the uninterrupted run ended too soon to test a resume"
+    assert r["before"] == [[0], [1]]  # stopped after two iterations ...
+    assert len(r["checkpoint_history"]) == 2  # ... with a checkpoint at iteration 2
+    assert r["after"] == [[i] for i in range(2, n)]  # the resumed run took only the rest
     assert r["doc_variables"] == first["variables"]  # exactly: JSON floats round-trip
 
     def semantic(row):
@@ -383,7 +391,7 @@ def cli_error(capsys, tmp_path, *args, out=True):
 @pytest.mark.parametrize(
     ("case", "words"),
     [
-        ({"constraints": {"max_pole_dt": 1e-4}}, ["pole", "constraints.max_pole_dt"]),
+        ({"constraints": {"max_pole": 10.0}}, ["pole", "constraints.max_pole"]),
         ({"constraints": {"min_margin": 100.0}}, ["K_o", "constraints.min_margin"]),
     ],
 )
@@ -461,6 +469,19 @@ def test_tiny_cmaes_run(wave1):
     _, _, gains, _ = gainset.read(out, expect_controller="dob")
     assert all(np.all(np.isfinite(np.asarray(v))) for v in jax.tree.leaves(gains))
     assert doc["heldout"]["tuned"]["n"] == 3
+
+
+def test_adam_run(wave1):
+    """``--method adam`` on the same config: four steps, each row a step of the optimiser."""
+    proc, out = wave1["adam"]
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads(out.read_text())
+    assert doc["history"]["method"] == "adam"
+    rows = doc["history"]["per_step"]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert all(np.isfinite(r["cost"]) for r in rows if r["valid"])
+    assert doc["history"]["compile_s"] > 0
+    assert all(r["wall_s"] >= 0 for r in rows)
 
 
 def test_hand_made_gain_files_are_readable(gain_files):

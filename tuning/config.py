@@ -68,7 +68,7 @@ DEFAULTS: dict[str, Any] = {
     # the default method (tuning.lbfgs): "iterations" is its budget, "starts" > 1 runs that many
     # starting points (the start and seeded perturbations of it) in one batch, keeping the best
     "lbfgs": {
-        "iterations": 60,
+        "iterations": 150,
         "memory": 10,
         "linesearch_steps": 20,
         "first_step": 0.1,
@@ -244,8 +244,8 @@ def validate(cfg: dict) -> dict:
     max_pole = _number(k["max_pole"], "constraints.max_pole", positive=True)
     if max_pole * s["dt"] > MAX_POLE_STEP:
         raise ConfigError(
-            f"simulation.dt = {s['dt']:g} s does not resolve constraints.max_pole = "
-            f"{max_pole:g} 1/s (|pole| dt = {max_pole * s['dt']:.3g} > {MAX_POLE_STEP}): use "
+            f"config key 'simulation.dt' = {s['dt']:g} s does not resolve 'constraints.max_pole' "
+            f"= {max_pole:g} 1/s (|pole| dt = {max_pole * s['dt']:.3g} > {MAX_POLE_STEP}): use "
             f"dt <= {MAX_POLE_STEP / max_pole:.3g} s or a smaller max_pole"
         )
     _number(k["min_margin"], "constraints.min_margin", nonneg=True)

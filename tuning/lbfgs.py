@@ -101,7 +101,7 @@ class Settings(NamedTuple):
     linesearch_steps: int = 20
     first_step: float = 0.1  # length of the first step along -g, in the variables
     grad_tol: float = 1e-10
-    active: float = 1e-2  # constraints below this are kept by the direction
+    active: float = 0.1  # constraints below this are kept by the direction
     target: float = 2e-3  # ... and may come down to this, no closer to their bound
     stall_tol: float = 1e-4
     stall_iterations: int = 5
@@ -160,7 +160,15 @@ def direction(
     near = np.flatnonzero(c < active)
     if near.size == 0:
         return d, g
-    rhs_all = np.minimum(c, target) - c  # J_j d >= rhs_j
+    d, pg = _kept(g, Hg, H, J, near, target - c)
+    if float(g @ d) < 0.0:
+        return d, pg
+    # moving back out to the target costs more than the model gains: only stay put
+    return _kept(g, Hg, H, J, near, np.minimum(c, target) - c)
+
+
+def _kept(g, Hg, H, J, near, rhs_all):
+    """The active-set loop of :func:`direction` for ``J_j d >= rhs_j``, ``j`` in ``near``."""
     W: list[int] = []
     lam = np.zeros(0)
     HJ = {j: H(J[j]) for j in near}
@@ -230,6 +238,10 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
             if t <= lo:
                 t = 0.5 * (lo + hi)
             continue
+        if ev.finite and ev.diverged < st.diverged:
+            # fewer training scenarios diverge: a decrease of the merit (diverged, cost) taken
+            # in lexicographic order, whatever the cost of the others did
+            return _Found(t, x, trial, False)
         decrease = ev.finite and ev.diverged <= st.diverged and ev.cost <= st.f + C1 * t * gd
         if not decrease:
             hi = t
@@ -264,6 +276,9 @@ def iterate(st: Start, settings: Settings):
             return _two_loop(v, S, Y, pairs)
 
         d, pg = direction(st.g, H, st.c, st.J, active=settings.active, target=settings.target)
+        if float(np.linalg.norm(pg)) <= settings.grad_tol:
+            found = "converged"
+            break
         if not float(st.g @ d) < 0.0 and pairs:  # no descent: a poor memory, start it again
             S, Y, pairs = np.zeros_like(S), np.zeros_like(Y), 0
             restarted = True
@@ -283,14 +298,21 @@ def iterate(st: Start, settings: Settings):
         iteration=it, evaluations=st.evaluations + count[0] - count[1],
         infeasible=st.infeasible + count[1],
     )  # fmt: skip
-    if found is None:
-        new = st._replace(**spent, reason="line_search_failed")
+    if found is None or found == "converged":
+        reason = "grad_tol" if found else "line_search_failed"
+        new = st._replace(**spent, reason=reason)
         return new, _row(new, pg, step=0.0, trials=count[0], wolfe=False, restarted=restarted)
     ev = found.trial.ev
     s, y = found.x - st.x, ev.grad - st.g
-    if float(s @ y) > 1e-12 * float(np.linalg.norm(s) * np.linalg.norm(y)):
+    if ev.diverged != st.diverged:  # another function beyond the jump: forget the old curvature
+        S, Y, pairs = np.zeros_like(S), np.zeros_like(Y), 0
+    elif float(s @ y) > 1e-12 * float(np.linalg.norm(s) * np.linalg.norm(y)):
         S, Y, pairs = _push(S, Y, pairs, s, y)
-    costs = np.concatenate([st.costs[1:], [float(ev.cost)]])
+    if ev.diverged != st.diverged:  # the stall test starts again after a jump
+        costs = np.full_like(st.costs, np.inf)
+        costs[-1] = float(ev.cost)
+    else:
+        costs = np.concatenate([st.costs[1:], [float(ev.cost)]])
     new = Start(
         x=found.x, f=float(ev.cost), g=np.asarray(ev.grad, float), diverged=int(ev.diverged),
         rms_error=np.asarray(ev.rms_error, float), c=np.asarray(found.trial.c, float),
