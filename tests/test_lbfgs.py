@@ -215,5 +215,5 @@ def test_the_tuner_next_to_the_pole_bound_rolls_out_only_feasible_gains(tmp_path
     z = type(z0)(**{k: jnp.asarray(v) for k, v in doc["variables"].items()})
     assert float(param.fastest_pole(z)) < 20.05
     rows = doc["history"]["per_step"]
-    assert rows and all(0 < r["slack"] for r in rows)
+    assert rows and all(r["slack"] > 0 for r in rows)
     assert doc["history"]["final_cost"] <= doc["history"]["initial_cost"]

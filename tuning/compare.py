@@ -115,8 +115,9 @@ def table(runs: list[dict]) -> str:
             if not rs:
                 continue
             err = np.median([r["heldout_rms_error"] for r in rs], axis=0)
+            cost = _median([r["final_cost"] for r in rs])
             lines.append(
-                f"| {controller} | {method} | {len(rs)} | {_median([r['final_cost'] for r in rs]):.3g} "
+                f"| {controller} | {method} | {len(rs)} | {cost:.3g} "
                 f"| {err[0]:.3g}, {err[1]:.3g} | {sum(r['heldout_diverged'] for r in rs)} "
                 f"| {_median([r['optimise_s'] for r in rs]):.1f} "
                 f"| {_median([r['compile_s'] for r in rs]):.1f} "
