@@ -12,19 +12,27 @@ so the quasi-Newton algebra runs on the host in numpy, around two compiled progr
 Each iteration takes the L-BFGS direction ``d = -H g`` (two-loop recursion over the last
 ``memory`` pairs ``s = x+ - x``, ``y = g+ - g``; the first iteration and every restart go along
 ``-g``, scaled to the length ``first_step``) and searches along it for a step ``t`` that
-satisfies the weak Wolfe conditions
+satisfies the strong Wolfe conditions
 
     f(x + t d) <= f(x) + c1 t g.d        (sufficient decrease)
-    g(x + t d).d >= c2 g.d               (curvature)
+    |g(x + t d).d| <= c2 |g.d|           (curvature)
 
-by bracketing: a trial that fails the first condition, or whose cost or gradient is not finite,
-or where more training scenarios diverge than at ``x``, or that violates a constraint, bounds
-the step from above; one that fails the second bounds it from below. A trial that violates a
-constraint is rejected from its slack alone: it is never rolled out, so the tuner never
-evaluates, accepts or returns gains outside the feasible set (no barrier is involved). A pair
-enters the memory only when ``s.y > 0``, which keeps ``H`` positive definite; a search that ends
-at a step with sufficient decrease but no curvature (typically cut short by a constraint) is
-accepted without a pair.
+by bracketing. A trial bounds the step from above when it fails the first condition, when its
+cost or gradient is not finite, when its gradient norm grew more than ``grad_growth``-fold (the
+adaptive loop's sensitivities can blow up), when more training scenarios diverge than at ``x``,
+when its slope along ``d`` is steeply positive, or when it violates a constraint; one whose
+slope is still steeply negative bounds it from below. A trial with fewer diverged scenarios is
+taken at once, as a decrease of ``(diverged, cost)`` in lexicographic order (the cost of the
+survivors can exceed the divergence penalty), and the memory starts again beyond such a jump.
+
+Constraints. A trial that violates one is rejected from its slack alone: it is never rolled
+out, so the tuner never evaluates, accepts or returns gains outside the feasible set (no
+barrier is involved), and the next trial aims inside the boundary rather than at it. The
+direction itself keeps every constraint closer than ``active`` to its bound, to first order
+(:func:`direction`, an active-set projection of the quasi-Newton step), so that the iterates
+slide along a bound instead of stalling against it. A search cut short by a constraint takes
+its first step with sufficient decrease. A pair enters the memory only when ``s.y > 0``, which
+keeps ``H`` positive definite.
 
 The run ends, always with the best point evaluated and a reason, when the iterations are used
 up, the gradient norm falls below ``grad_tol``, the cost has fallen by less than a fraction
@@ -53,7 +61,7 @@ REASONS = (
 )
 
 C1 = 1e-4  # sufficient decrease
-C2 = 0.9  # curvature (weak Wolfe; 0.9 is the usual choice for quasi-Newton methods)
+C2 = 0.9  # curvature (0.9 is the usual choice for quasi-Newton methods)
 
 
 class Evaluation(NamedTuple):
@@ -103,6 +111,7 @@ class Settings(NamedTuple):
     grad_tol: float = 1e-10
     active: float = 0.1  # constraints below this are kept by the direction
     target: float = 2e-3  # ... and may come down to this, no closer to their bound
+    grad_growth: float = 1e6  # a trial whose gradient norm grew more than this is rejected
     stall_tol: float = 1e-4
     stall_iterations: int = 5
 
@@ -210,7 +219,7 @@ class _Found(NamedTuple):
 
 
 def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[int]):
-    """Weak Wolfe bracketing along ``d`` from ``st`` (a generator of trial points, sent
+    """Strong Wolfe bracketing along ``d`` from ``st`` (a generator of trial points, sent
     :class:`Trial` back). Returns the accepted step, or ``None`` when no trial had sufficient
     decrease. ``count`` accumulates ``[trials, infeasible trials]``.
 
@@ -238,6 +247,12 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
             if t <= lo:
                 t = 0.5 * (lo + hi)
             continue
+        if ev.finite and np.linalg.norm(ev.grad) > settings.grad_growth * np.linalg.norm(st.g):
+            # a gradient that blew up (the adaptive loop's sensitivities can grow without
+            # bound): the model of the cost is useless there, so the step is too long
+            hi = t
+            t = 0.5 * (lo + hi)
+            continue
         if ev.finite and ev.diverged < st.diverged:
             # fewer training scenarios diverge: a decrease of the merit (diverged, cost) taken
             # in lexicographic order, whatever the cost of the others did
@@ -252,7 +267,12 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
             else:
                 t = 0.5 * (lo + hi)
             continue
-        if bounded or float(ev.grad @ d) >= C2 * gd:
+        slope = float(ev.grad @ d)
+        if slope > -C2 * gd:  # past the minimum along d (or a gradient that blew up): shorter
+            hi = t
+            t = 0.5 * (lo + hi)
+            continue
+        if bounded or slope >= C2 * gd:
             # a feasibility-limited step has sufficient decrease and is taken as it is
             return _Found(t, x, trial, not bounded)
         lo = t
