@@ -220,9 +220,7 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     opt_cfg = cfg["optimizer"]
     optimizer = optimise.make_optimizer(opt_cfg)
     state = optimise.init_state(z0, optimizer)
-    step = optimise.make_step(
-        objective, optimizer, train, dt=cfg["simulation"]["dt"], constraints=cfg["constraints"]
-    )
+    step = optimise.make_step(objective, optimizer, train, constraints=cfg["constraints"])
     step = programs.cached_jit(
         step, (state,), key={"program": "tune_step", "config": cfg},
         compiler_options=programs.quick_compile_options(),
