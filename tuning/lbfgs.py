@@ -243,7 +243,10 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
             ct = float(np.min(trial.c)) if np.all(np.isfinite(trial.c)) else -np.inf
             aim = min(settings.target, 0.5 * c0)
             frac = (c0 - aim) / (c0 - ct) if np.isfinite(ct) else 0.5
-            t = t * min(max(frac, 0.1), 0.9)
+            # at least halved: a constraint can fall off a cliff (the K_o margin drops to 0
+            # where two eigenvalues of the estimator error system meet), where the linear
+            # interpolation says little
+            t = t * min(max(frac, 0.1), 0.5)
             if t <= lo:
                 t = 0.5 * (lo + hi)
             continue
