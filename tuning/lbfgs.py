@@ -218,19 +218,32 @@ class _Found(NamedTuple):
     wolfe: bool
 
 
+def _inside(c0: np.ndarray, c1: np.ndarray, target: float, outside: int) -> float:
+    """The fraction of a step that violated a constraint at which to try next: where each
+    constraint that fell below its aim ``min(target, c0 / 2)``, interpolated linearly between
+    the start (``c0``) and the trial (``c1``), comes down to that aim; at most 0.9, halved for
+    every further trial outside (a constraint can fall off a cliff: the K_o margin drops to 0
+    where two eigenvalues of the estimator error system meet), at least 0.05."""
+    aim = np.minimum(target, 0.5 * c0)
+    low = c1 < aim
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(np.isfinite(c1), (c0 - aim) / (c0 - c1), 0.5)
+    frac = float(np.min(frac[low])) if low.any() else 0.5
+    return min(max(frac, 0.05), 0.9 * 0.5 ** (outside - 1))
+
+
 def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[int]):
     """Strong Wolfe bracketing along ``d`` from ``st`` (a generator of trial points, sent
     :class:`Trial` back). Returns the accepted step, or ``None`` when no trial had sufficient
     decrease. ``count`` accumulates ``[trials, infeasible trials]``.
 
-    A trial outside the feasible set bounds the step from above, and the next trial is where
-    the smallest constraint, interpolated linearly between the current point and that trial,
-    comes down to ``min(target, c / 2)``: the search lands inside the boundary, not on it.
+    A trial outside the feasible set bounds the step from above, and the next trial aims
+    inside the boundary, not at it (:func:`_inside`).
     """
     gd = float(st.g @ d)
-    c0 = float(st.c.min())
     lo, hi = 0.0, np.inf
     bounded = False  # a trial violated a constraint: the step is limited by the feasible set
+    outside = 0  # trials outside the feasible set so far
     best: _Found | None = None  # the best trial with sufficient decrease
     for _ in range(settings.linesearch_steps):
         x = st.x + t * d
@@ -240,15 +253,9 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
         if ev is None:  # outside the feasible set: never rolled out
             count[1] += 1
             hi, bounded = t, True
-            ct = float(np.min(trial.c)) if np.all(np.isfinite(trial.c)) else -np.inf
-            aim = min(settings.target, 0.5 * c0)
-            frac = (c0 - aim) / (c0 - ct) if np.isfinite(ct) else 0.5
-            # at least halved: a constraint can fall off a cliff (the K_o margin drops to 0
-            # where two eigenvalues of the estimator error system meet), where the linear
-            # interpolation says little
-            t = t * min(max(frac, 0.1), 0.5)
-            if t <= lo:
-                t = 0.5 * (lo + hi)
+            outside += 1
+            shorter = t * _inside(st.c, trial.c, settings.target, outside)
+            t = shorter if shorter > lo else 0.5 * (lo + t)
             continue
         if ev.finite and np.linalg.norm(ev.grad) > settings.grad_growth * np.linalg.norm(st.g):
             # a gradient that blew up (the adaptive loop's sensitivities can grow without
