@@ -7,6 +7,9 @@ import sys
 import pytest
 
 from tuning import cli
+from tuning.config import ConfigError
+from tuning.errors import UsageError
+from tuning.gainset import GainSetError
 
 
 def run_cli(*args, cwd=None):
@@ -70,3 +73,38 @@ def test_bad_horizon_is_rejected(tmp_path, capsys):
     out = tmp_path / "o"
     assert cli.main(["reproduce", "--out", str(out), "--horizon", "-1"]) == 2
     assert "--horizon must be positive" in capsys.readouterr().err
+
+
+def test_a_horizon_of_no_whole_steps_is_a_one_line_error(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert cli.main(["reproduce", "--out", str(out), "--horizon", "0.0015"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "whole number of steps" in err[0], err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("error", "code"),
+    [(UsageError("bad argument"), 2), (ConfigError("bad key"), 2), (GainSetError("bad file"), 2)],
+)
+def test_a_user_error_is_one_line(monkeypatch, capsys, error, code):
+    def fail(args):
+        raise error
+
+    monkeypatch.setattr(cli, "cmd_reproduce", fail)
+    assert cli.main(["reproduce"]) == code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"dobjax reproduce: error: {error}"]
+
+
+@pytest.mark.parametrize("error", [ValueError("a bug"), KeyError("a bug"), TypeError("a bug")])
+def test_a_bug_keeps_its_traceback(monkeypatch, error):
+    """Only UserError (with DesignError and OSError) is reported in one line: a ValueError that
+    no check raised on purpose is a bug, and propagates."""
+
+    def fail(args):
+        raise error
+
+    monkeypatch.setattr(cli, "cmd_reproduce", fail)
+    with pytest.raises(type(error)):
+        cli.main(["reproduce"])

@@ -138,7 +138,7 @@ def make_batch(batch: int, *, seed: int = 0, spread: float = SPREAD, dtype=None)
 def shard(tree, axis: int = 0):
     """Spreads the batch axis (``axis`` of every leaf) over every local device when it divides.
 
-    The command line exposes one CPU device per core (``tuning.cli``), so a jitted batch then
+    The command line exposes one CPU device per core (``tuning.runtime``), so a jitted batch then
     runs on every core, as ``dobjax evaluate`` does; the diffrax baseline gets the same. With
     one device this is the identity.
     """
@@ -848,7 +848,7 @@ _WORKERS = {
 
 
 def _worker_main(argv: list[str]) -> int:
-    from tuning.cli import configure_jax
+    from tuning.runtime import configure_jax
 
     kind, params = argv[0], json.loads(argv[1])
     configure_jax()

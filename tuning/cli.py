@@ -10,50 +10,11 @@ import argparse
 import sys
 import time
 
+from tuning.errors import UsageError, UserError
+from tuning.runtime import configure_jax, cpu_devices
 
-class UsageError(Exception):
-    """A problem with what the user asked for; reported in one line, exit code 2."""
-
-
-def _cpu_devices() -> None:
-    """One JAX CPU device per core (before JAX is imported), so batches shard over every core.
-
-    XLA runs one program on one core; ``dobjax evaluate``, ``dobjax bench`` and the tuning step
-    (``tuning.objective.spread_batch``) split their batch over ``jax.local_devices()``, which on
-    a CPU-only machine then means every core.
-    ``DOBJAX_CPU_DEVICES`` overrides the count; an ``XLA_FLAGS`` that already sets it wins.
-    """
-    import os
-
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags or "jax" in sys.modules:
-        return
-    count = int(os.environ.get("DOBJAX_CPU_DEVICES") or os.cpu_count() or 1)
-    if count > 1:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
-
-
-def configure_jax() -> None:
-    """Float64, and JAX's persistent compilation cache for every command.
-
-    The cache folder is ``$DOBJAX_CACHE_DIR`` (an empty value turns the cache off), by default
-    ``.cache/jax`` in the working folder; a ``JAX_COMPILATION_CACHE_DIR`` set by the user is
-    left to JAX when ``DOBJAX_CACHE_DIR`` is unset.
-    """
-    import os
-    from pathlib import Path
-
-    _cpu_devices()
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    folder = os.environ.get("DOBJAX_CACHE_DIR")
-    if folder is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return
-    folder = ".cache/jax" if folder is None else folder
-    if folder:
-        jax.config.update("jax_compilation_cache_dir", str(Path(folder).absolute()))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+#: ``tests/test_tune_cli.py`` reaches the device setting as ``cli._cpu_devices``.
+_cpu_devices = cpu_devices
 
 
 def cmd_reproduce(args) -> int:
@@ -62,18 +23,22 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     if not args.horizon > 0:
         raise UsageError(f"--horizon must be positive, got {args.horizon}")
-    setups = None
+    from dobjax import paper, simulation
+
+    setups = paper.setups()
     if args.gains is not None:
-        from dobjax import paper
         from tuning import gainset
-        from tuning.objective import controller_for
 
         name, _, gains, _ = gainset.read(args.gains)
-        setups = paper.setups()
-        dt = setups["adaptive"].dt if name == "adaptive" else paper.DT
-        setups[f"{name}_tuned"] = paper.Setup(
-            controller_for(name), gains, f"{name} with the gains of {args.gains}", dt
+        # the paper's setup of that controller (its model and converged step), these gains
+        setups[f"{name}_tuned"] = setups[name]._replace(
+            gains=gains, description=f"{name} with the gains of {args.gains}"
         )
+    for setup in setups.values():
+        try:
+            simulation.num_steps(args.horizon, setup.dt)
+        except ValueError as e:
+            raise UsageError(f"--horizon {args.horizon}: {e}") from None
     out = io.prepare_out_dir(args.out)  # after every input has been checked
     results = reproduce.reproduce(
         setups,
@@ -95,7 +60,7 @@ def cmd_reproduce(args) -> int:
 def cmd_tune(args) -> int:
     from pathlib import Path
 
-    from tuning import config, gainset, io, tune
+    from tuning import cmaes, config, gainset, io, tune
     from tuning.progress import Progress
 
     overrides: dict = {}
@@ -118,10 +83,13 @@ def cmd_tune(args) -> int:
     bar = Progress(
         cfg["optimizer"]["steps"], f"tune {cfg['controller']} ({cfg['optimizer']['method']})"
     )
-    doc = tune.tune(
-        cfg, init_z=init_z, out=out, resume=args.resume,
-        progress=lambda done, total, text: bar.update(done, text),
-    )  # fmt: skip
+    try:
+        doc = tune.tune(
+            cfg, init_z=init_z, out=out, resume=args.resume,
+            progress=lambda done, total, text: bar.update(done, text),
+        )  # fmt: skip
+    except (tune.InfeasibleStart, cmaes.MissingDependencyError) as e:
+        raise UsageError(str(e)) from None
     bar.close()
     gainset.write(out, doc)
     tune.checkpoint_path(out).unlink(missing_ok=True)
@@ -265,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (UsageError, ValueError, DesignError, OSError) as e:
+    except (UserError, DesignError, OSError) as e:  # the user's doing; anything else is a bug
         print(f"dobjax {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -16,6 +16,7 @@ from typing import Any
 from dobjax import paper, simulation
 from dobjax.plant import ArmParams
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
+from tuning.errors import UserError
 
 CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
 AGGREGATES = ("mean", "cvar", "max")
@@ -32,7 +33,7 @@ CHECKPOINTS = ("auto", *(c for c in simulation.CHECKPOINTS if isinstance(c, str)
 DEFAULT_DT = {"dob": 1e-3, "sliding_mode": 1e-3, "computed_torque": 1e-3, "adaptive": 2.5e-4}
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """An invalid configuration; the message names the key."""
 
 

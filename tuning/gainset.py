@@ -20,11 +20,12 @@ import numpy as np
 
 from tuning import io
 from tuning import parameterisation as pz
+from tuning.errors import UserError
 
 FORMAT = "dobjax-gainset/1"
 
 
-class GainSetError(ValueError):
+class GainSetError(UserError, ValueError):
     """A gain-set file that cannot be used; the message names the file and the problem."""
 
 

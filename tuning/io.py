@@ -6,6 +6,8 @@ import os
 import tempfile
 from pathlib import Path
 
+from tuning.errors import UsageError
+
 
 def write_bytes_atomic(path: Path, data: bytes) -> Path:
     """Writes ``data`` to ``path`` through a temporary file in the same folder and a rename."""
@@ -41,9 +43,9 @@ def prepare_out_dir(out: str | os.PathLike) -> Path:
     """Creates the output folder; a clear error if the path is a file or cannot be made."""
     path = Path(out)
     if path.exists() and not path.is_dir():
-        raise ValueError(f"--out {str(path)!r} exists and is not a folder")
+        raise UsageError(f"--out {str(path)!r} exists and is not a folder")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise ValueError(f"cannot create output folder {str(path)!r}: {e.strerror}") from None
+        raise UsageError(f"cannot create output folder {str(path)!r}: {e.strerror}") from None
     return path
