@@ -144,7 +144,7 @@ def shard(tree, axis: int = 0):
     """
     import jax
 
-    from tuning.objective import batch_sharding
+    from tuning.sharding import batch_sharding
 
     batch = jax.tree.leaves(tree)[0].shape[axis]
 

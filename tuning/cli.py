@@ -171,6 +171,8 @@ def cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tuning import registry  # imports JAX: call runtime.cpu_devices() first
+
     p = argparse.ArgumentParser(
         prog="dobjax", description="Disturbance-observer-based tracking control in JAX."
     )
@@ -190,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("tune", help="tune a controller's gains by gradient descent (or CMA-ES)")
     t.add_argument("--config", default=None, help="JSON config merged over the defaults")
-    t.add_argument("--controller", choices=["dob", "sliding_mode", "adaptive", "computed_torque"])
+    t.add_argument("--controller", choices=registry.NAMES)
     t.add_argument("--method", choices=["adam", "cmaes"])
     t.add_argument("--steps", type=int, default=None, help="optimiser steps (rollout budget)")
     t.add_argument("--seed", type=int, default=None)
@@ -203,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gains", nargs="+", required=True, metavar="FILE", help="gain-set files")
     e.add_argument("--config", default=None, help="JSON config merged over the defaults")
     e.add_argument(
-        "--controller", choices=["dob", "sliding_mode", "adaptive", "computed_torque"],
+        "--controller", choices=registry.NAMES,
         help="the controller the gain files must be for (default: the config's, or without "
         "--config the first gain file's)",
     )  # fmt: skip
@@ -226,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    cpu_devices()  # before the parser, whose controller choices import JAX
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_jax()

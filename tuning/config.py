@@ -16,9 +16,10 @@ from typing import Any
 from dobjax import paper, simulation
 from dobjax.plant import ArmParams
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
+from tuning import registry
 from tuning.errors import UserError
 
-CONTROLLERS = ("dob", "sliding_mode", "adaptive", "computed_torque")
+CONTROLLERS = registry.NAMES
 AGGREGATES = ("mean", "cvar", "max")
 METHODS = ("adam", "cmaes")
 SCHEDULES = ("constant", "cosine")
@@ -27,10 +28,8 @@ SCHEDULES = ("constant", "cosine")
 CHECKPOINTS = ("auto", *(c for c in simulation.CHECKPOINTS if isinstance(c, str)))
 
 
-#: Default integration step per controller [s]. The adaptive loop is stiff (closed-loop Jacobian
-#: eigenvalues near 1e3 1/s at the paper's gains): at 2.5e-4 its held-out metrics move by well
-#: under 1% at a quarter of the step, which every tuned gain set is checked for.
-DEFAULT_DT = {"dob": 1e-3, "sliding_mode": 1e-3, "computed_torque": 1e-3, "adaptive": 2.5e-4}
+#: Default integration step per controller [s] (:data:`tuning.registry.CONTROLLERS` says why).
+DEFAULT_DT = {name: entry.dt for name, entry in registry.CONTROLLERS.items()}
 
 
 class ConfigError(UserError, ValueError):

@@ -9,8 +9,8 @@ whatever ``N``, the chunk size or the number of devices.
 
 Execution. The batch runs in chunks of a fixed size, one ``jax.vmap`` of
 :func:`dobjax.simulation.rollout_summary` per chunk, so memory is bounded whatever ``N`` is. The
-chunk axis is sharded over every device (a one-axis :class:`jax.sharding.Mesh` of
-``jax.devices()`` and a :class:`~jax.sharding.NamedSharding`); the scenarios are drawn on the
+chunk axis is sharded over every device (the one-axis mesh of :mod:`tuning.sharding`, of
+``jax.devices()``); the scenarios are drawn on the
 devices, inside the sharded program. The last chunk is padded to the chunk size (a multiple of
 the device count) with further scenario indices, whose results are dropped. The rollout is
 compiled once (ahead of time, for the chunk's shapes) and reused for every chunk and every gain
@@ -53,7 +53,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from dobjax.metrics import compute_metrics, from_summary
 from dobjax.plant import ArmParams
@@ -65,9 +64,7 @@ from dobjax.sampling import (
 )
 from dobjax.simulation import rollout, rollout_summary
 from tuning import config as cfglib
-from tuning import gainset, io
-from tuning import parameterisation as pz
-from tuning.objective import controller_for
+from tuning import gainset, io, registry, sharding
 
 FORMAT = "dobjax-evaluation/1"
 AXES = ("phi", "l")
@@ -104,7 +101,7 @@ def load_gain_sets(paths: list[str], controller: str, *, include_paper: bool) ->
     """Reads every gain file (each must be for ``controller``), the paper's gains first."""
     sets = []
     if include_paper:
-        sets.append(GainSet("paper", "paper", pz.paper_gains(controller)))
+        sets.append(GainSet("paper", "paper", registry.paper_gains(controller)))
     for p in paths:
         _, _, gains, _ = gainset.read(p, expect_controller=controller)
         label = Path(p).stem
@@ -158,15 +155,15 @@ class Engine:
         devices=None,
     ):
         self.controller_name = controller
-        self.controller = controller_for(controller)
+        self.controller = registry.controller(controller)
         self.dist, self.noise = dist, noise
         self.horizon, self.dt = horizon, dt
         self.error_weights = tuple(float(w) for w in error_weights)
         self.key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM)
         self.devices = list(jax.devices() if devices is None else devices)
-        self.mesh = Mesh(np.asarray(self.devices), ("scenarios",))
-        self.batch = NamedSharding(self.mesh, PartitionSpec("scenarios"))
-        self.replicated = NamedSharding(self.mesh, PartitionSpec())
+        self.mesh = sharding.mesh(self.devices)
+        self.batch = sharding.split(self.mesh)
+        self.replicated = sharding.replicated(self.mesh)
         self.traces = 0
         self.chunk = None
         self._sample = self._run = self._memory = None

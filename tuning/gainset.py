@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tuning import io
+from tuning import io, registry
 from tuning import parameterisation as pz
 from tuning.errors import UserError
 
@@ -91,7 +91,7 @@ def read(path, *, expect_controller: str | None = None):
         raise GainSetError(
             f"gain file '{p}' holds gains for {controller!r}, not for {expect_controller!r}"
         )
-    template = param.from_gains(pz.paper_gains(controller))
+    template = param.from_gains(registry.paper_gains(controller))
     raw = doc.get("variables")
     if not isinstance(raw, dict) or set(raw) != set(template._fields):
         raise GainSetError(f"gain file '{p}' has malformed 'variables' for {controller!r}")

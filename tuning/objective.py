@@ -21,14 +21,15 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import Array
 
-from dobjax import paper, simulation
+from dobjax import simulation
 from dobjax.controllers import base
 from dobjax.sampling import ScenarioDistribution, sample_scenarios
 from dobjax.simulation import Summary, rollout_summary
 from tuning import parameterisation as pz
+from tuning import registry
+from tuning.sharding import spread_batch
 
 
 class LossInfo(NamedTuple):
@@ -60,51 +61,9 @@ def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
     raise ValueError(f"unknown aggregate {how!r}")
 
 
-def batch_sharding(n: int, ndim: int = 1, axis: int = 0):
-    """How to spread axis ``axis`` (of length ``n``) of an ``ndim``-dimensional array over every
-    local device: a ``NamedSharding``, or ``None`` with one device or when ``n`` does not divide
-    evenly. The command line exposes one CPU device per core (``tuning.cli``)."""
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    devices = jax.local_devices()
-    if len(devices) < 2 or n % len(devices):
-        return None
-    spec = [None] * ndim
-    spec[axis] = "batch"
-    return NamedSharding(Mesh(np.asarray(devices), ("batch",)), PartitionSpec(*spec))
-
-
-def spread_batch(tree):
-    """``tree`` (leading batch axis on its leaves) constrained, inside a jitted function, to lie
-    spread over every local device as :func:`batch_sharding` gives; a leaf without the batch
-    axis, or a batch that does not divide, is left as it is.
-
-    A batch handed in from outside carries its own sharding (``dobjax evaluate``, ``dobjax
-    bench``), but the tuner's training batch is a constant of its step, which XLA would run on
-    one device: spread, a step of the default tuning (16 scenarios, 5 s) takes 0.157 s instead
-    of 0.266 s.
-    """
-    n = jax.tree.leaves(tree)[0].shape[0]
-
-    def spread(a):
-        batched = jnp.ndim(a) >= 1 and jnp.shape(a)[0] == n
-        sharding = batch_sharding(n, jnp.ndim(a)) if batched else None
-        return a if sharding is None else jax.lax.with_sharding_constraint(a, sharding)
-
-    return jax.tree.map(spread, tree)
-
-
 def controller_for(name: str) -> base.Controller:
     """The controller of that name, designed on the paper's nominal model."""
-    from dobjax import controllers as ctl
-
-    factories = {
-        "dob": ctl.dob,
-        "sliding_mode": ctl.sliding_mode,
-        "adaptive": ctl.adaptive,
-        "computed_torque": ctl.computed_torque,
-    }
-    return factories[name](paper.NOMINAL_PARAMS)
+    return registry.controller(name)
 
 
 #: Bytes per scenario and step that the ``"steps"`` policy keeps for the gradient: a bound on

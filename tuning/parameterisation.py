@@ -28,7 +28,7 @@ import numpy as np
 from jax import Array
 
 from dobjax import controllers as ctl
-from dobjax import design, paper
+from dobjax import design
 
 
 class Parameterisation(NamedTuple):
@@ -244,9 +244,6 @@ def barrier(param: Parameterisation, z, *, dt: float, max_pole_dt: float, min_ma
 
 def paper_gains(name: str):
     """The paper's gains for one controller (the tuner's default start)."""
-    return {
-        "dob": paper.dob_gains,
-        "sliding_mode": paper.sliding_mode_gains,
-        "adaptive": paper.adaptive_gains,
-        "computed_torque": paper.computed_torque_gains,
-    }[name]()
+    from tuning import registry
+
+    return registry.paper_gains(name)

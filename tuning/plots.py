@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from tuning import io
+from tuning import io, registry
 
 AXES = ("phi [rad]", "l [m]")
 STYLE = {
@@ -106,7 +106,7 @@ def control_figure(results, names, path, title):
 
 
 def reproduction_figures(out_dir: Path, results) -> list[Path]:
-    all_names = [n for n in ("computed_torque", "adaptive", "sliding_mode", "dob") if n in results]
+    all_names = [n for n in results if n in registry.CONTROLLERS]  # in the order of the runs
     return [
         tracking_figure(
             results,

@@ -108,16 +108,16 @@ def _placements(exported, count: int) -> list:
     """Where each argument of a program exported for several devices goes: replicated over the
     first devices, as :func:`cached_jit` exports with its inputs' shardings unspecified; ``None``
     each for a one-device program. Such a program may only be called with its arguments on as
-    many devices as it was exported for (``tuning.objective.spread_batch`` spreads the tuning
+    many devices as it was exported for (``tuning.sharding.spread_batch`` spreads the tuning
     step over every core)."""
     import jax
-    import numpy as np
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from tuning import sharding
 
     if exported.nr_devices <= 1:
         return [None] * count
-    mesh = Mesh(np.asarray(jax.local_devices()[: exported.nr_devices]), ("devices",))
-    return [NamedSharding(mesh, PartitionSpec())] * count
+    mesh = sharding.mesh(jax.local_devices()[: exported.nr_devices])
+    return [sharding.replicated(mesh)] * count
 
 
 def cached_jit(
