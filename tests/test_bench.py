@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from dobjax import paper
-from tuning import baselines as bl
-from tuning import bench, cli
+from tuning import cli
+from tuning.bench import agreement, cases, harness, workers
+from tuning.bench import baselines as bl
 
 ROOT = Path(__file__).resolve().parents[1]
 H, DT = 0.03, 1e-3  # 30 steps
@@ -21,18 +22,18 @@ H, DT = 0.03, 1e-3  # 30 steps
 
 @pytest.fixture(scope="module")
 def case():
-    sc = bench.make_batch(3)
-    _, gains, _ = bench.dob_setup()
-    x_ref, est_ref = bench.reference_trajectory(sc, H, DT)
+    sc = cases.make_batch(3)
+    _, gains, _ = cases.dob_setup()
+    x_ref, est_ref = agreement.reference_trajectory(sc, H, DT)
     return sc, gains, x_ref, est_ref
 
 
 def test_batch_scenarios_differ_within_the_spread():
-    sc = bench.make_batch(64)
+    sc = cases.make_batch(64)
     M = np.asarray(sc.params.M)
     true_M = float(paper.TRUE_PARAMS.M)
     assert M.shape == (64,) and np.unique(M).size == 64
-    assert np.all(np.abs(M / true_M - 1.0) <= bench.SPREAD)
+    assert np.all(np.abs(M / true_M - 1.0) <= cases.SPREAD)
     assert np.all(np.asarray(sc.params.g) == float(paper.TRUE_PARAMS.g))
     assert np.asarray(sc.disturbance.amplitude).shape == (64, 2, 2)
 
@@ -42,7 +43,7 @@ def test_numpy_baseline_agrees_with_dobjax(case):
     data = bl.loop_data(sc, gains, paper.NOMINAL_PARAMS)
     y = bl.numpy_rk4(data, horizon=H, dt=DT, record=True)
     assert y.shape == (bl.STATE_SIZE, round(H / DT) + 1, 3)
-    agree = bench.check_agreement("numpy", y, data, x_ref, est_ref, horizon=H)
+    agree = agreement.check_agreement("numpy", y, data, x_ref, est_ref, horizon=H)
     assert agree["max_scaled_state_diff"] < 1e-12
     assert agree["max_scaled_estimate_diff"] < 1e-12
     final = bl.numpy_rk4(data, horizon=H, dt=DT)
@@ -54,10 +55,10 @@ def test_solve_ivp_baseline_agrees_with_dobjax(case):
     data = bl.select(bl.loop_data(sc, gains, paper.NOMINAL_PARAMS), slice(1, 2))
     y, nfev = bl.solve_ivp_dop853(data, horizon=H, dt=DT)
     assert nfev > 0
-    agree = bench.check_agreement(
+    agree = agreement.check_agreement(
         "solve_ivp", y, data, x_ref[..., 1:2], est_ref[..., 1:2], horizon=H
     )
-    assert agree["max_scaled_state_diff"] < bench.AGREEMENT_TOL
+    assert agree["max_scaled_state_diff"] < agreement.AGREEMENT_TOL
 
 
 def test_diffrax_baseline_agrees_with_dobjax(case):
@@ -67,7 +68,7 @@ def test_diffrax_baseline_agrees_with_dobjax(case):
     import jax
 
     y = bl.diffrax_rk4(horizon=H, dt=DT, record=True)(jax.tree.map(jnp.asarray, data))
-    agree = bench.check_agreement("diffrax", y, data, x_ref, est_ref, horizon=H)
+    agree = agreement.check_agreement("diffrax", y, data, x_ref, est_ref, horizon=H)
     assert agree["max_scaled_state_diff"] < 1e-12
 
 
@@ -78,8 +79,8 @@ def test_a_wrong_baseline_is_refused(case):
     wrong = paper.NOMINAL_PARAMS._replace(M=1.01 * paper.NOMINAL_PARAMS.M)
     data = bl.loop_data(sc, gains, wrong)
     y = bl.numpy_rk4(data, horizon=H, dt=DT, record=True)
-    with pytest.raises(bench.BaselineMismatchError, match="numpy baseline disagrees"):
-        bench.check_agreement("numpy", y, data, x_ref, est_ref, horizon=H)
+    with pytest.raises(agreement.BaselineMismatchError, match="numpy baseline disagrees"):
+        agreement.check_agreement("numpy", y, data, x_ref, est_ref, horizon=H)
 
 
 def test_agreement_scales_each_component():
@@ -102,7 +103,7 @@ def test_bench_out_is_a_folder_is_a_one_line_error(tmp_path, monkeypatch, capsys
 
 def test_grad_split_gives_the_gradient_of_value_and_grad():
     # the forward pass and the pullback jitted apart give value_and_grad's gradient bit for bit
-    r = bench._worker_grad_split({"batch": 2, "horizon": 0.01, "dt": DT, "min_time_s": 0.0})
+    r = workers._worker_grad_split({"batch": 2, "horizon": 0.01, "dt": DT, "min_time_s": 0.0})
     assert r["same_gradient"] and r["checkpoint_policy"] == "steps"
     assert np.isfinite(r["value"]) and r["value"] > 0
     for key in ("value_and_grad_s", "forward_pass_s", "backward_pass_s"):
@@ -132,21 +133,22 @@ def test_bench_quick_writes_every_key(tmp_path):
         assert r["scenario_steps_per_s"] > 0 and r["batch"] >= 1
     assert {r["dtype"] for r in doc["forward"] if r["impl"] == "dobjax"} == {"float64", "float32"}
     ours = [r for r in doc["forward"] if r["impl"] == "dobjax" and r["dtype"] == "float64"]
-    for output in bench.OUTPUTS:
+    for output in cases.OUTPUTS:
         assert sorted(r["batch"] for r in ours if r["output"] == output) == sorted(
-            bench.SIZES[True]["batches"]
+            harness.SIZES[True]["batches"]
         )
     for name in ("numpy", "solve_ivp", "diffrax"):
-        assert doc["agreement"][name]["max_scaled_state_diff"] <= bench.AGREEMENT_TOL
-    assert [r["batch"] for r in doc["grad_ratio"]] == list(bench.SIZES[True]["batches"])
+        assert doc["agreement"][name]["max_scaled_state_diff"] <= agreement.AGREEMENT_TOL
+    assert [r["batch"] for r in doc["grad_ratio"]] == list(harness.SIZES[True]["batches"])
     assert all(r["ratio"] > 0 for r in doc["grad_ratio"])
     # the ratio is to the cost itself (the same function's value), the summary's beside it
     assert all(r["ratio"] == r["grad_seconds"] / r["cost_seconds"] > 0 for r in doc["grad_ratio"])
     assert all(r["ratio_to_summary"] > 0 for r in doc["grad_ratio"])
-    cases = {(r["horizon_s"], r["checkpointed"]) for r in doc["memory"]}
-    assert cases == {(h, c) for h in bench.SIZES[True]["memory_horizons"] for c in (True, False)}
+    memory_cases = {(r["horizon_s"], r["checkpointed"]) for r in doc["memory"]}
+    horizons = harness.SIZES[True]["memory_horizons"]
+    assert memory_cases == {(h, c) for h in horizons for c in (True, False)}
     for r in doc["memory"]:
-        assert r["batch"] == bench.SIZES[True]["memory_batch"]
+        assert r["batch"] == harness.SIZES[True]["memory_batch"]
         assert r["peak_bytes"] >= 0 and r["xla_estimate_bytes"] > 0
     keys = {"rollout_cold", "rollout_warm", "tune_step_cold", "tune_step_warm"}
     assert set(doc["compile_s"]) == keys and all(v >= 0 for v in doc["compile_s"].values())

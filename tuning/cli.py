@@ -103,7 +103,10 @@ def cmd_bench(args) -> int:
     import json
     from pathlib import Path
 
-    from tuning import bench, io
+    from tuning import io
+    from tuning.bench import harness, report
+    from tuning.bench.agreement import BaselineMismatchError
+    from tuning.bench.workers import WorkerError
 
     if importlib.util.find_spec("scipy") is None:
         raise UsageError("the solve_ivp baseline needs scipy: install the extra '.[bench]'")
@@ -112,14 +115,14 @@ def cmd_bench(args) -> int:
         raise UsageError(f"--out {str(out)!r} is a folder, not a file")
     io.prepare_out_dir(out.parent)  # before the measurements: a bad --out fails at once
     try:
-        doc = bench.run_bench(
+        doc = harness.run_bench(
             args.quick, progress=lambda msg: print(f"  {msg} ...", file=sys.stderr, flush=True)
         )
-    except (bench.BaselineMismatchError, bench.WorkerError) as e:  # not the user's doing: exit 1
+    except (BaselineMismatchError, WorkerError) as e:  # not the user's doing: exit 1
         print(f"dobjax bench: error: {e}", file=sys.stderr)
         return 1
     io.write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
-    print(bench.table(doc))
+    print(report.table(doc))
     print(f"wrote {out} in {doc['wall_s']:.1f} s")
     return 0
 

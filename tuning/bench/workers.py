@@ -1,0 +1,208 @@
+"""The measurements that need a fresh process, and how the benchmark runs them.
+
+:func:`run_worker` starts ``python -m tuning.bench KIND PARAMS`` (:mod:`tuning.bench.__main__`)
+with its own compilation cache folder and reads back the one ``BENCH_RESULT`` line that
+:func:`main` prints there. The kinds (:data:`WORKERS`): ``memory`` (the gradient's peak memory),
+``compile_rollout`` and ``compile_tune_step`` (cold or warm compile time, by the cache folder
+given), and ``grad_split`` (the gradient's forward and backward passes timed apart; not part of
+the bench run).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from tuning import config, objective, optimise, programs
+from tuning import parameterisation as pz
+from tuning.bench import machine
+from tuning.bench.cases import dob_objective, dob_setup, forward_fn, grad_problem, make_batch
+from tuning.bench.timing import best_time, first_and_steady
+from tuning.bench.timing import block as _block
+from tuning.objective import make_objective
+
+RESULT = "BENCH_RESULT "
+
+
+class WorkerError(RuntimeError):
+    """A measurement process failed; the message ends with its last line of stderr."""
+
+
+def _worker_memory(p: dict) -> dict:
+    H, B, ck = p["horizon"], p["batch"], p["checkpointed"]
+    vg, z0 = grad_problem(H, checkpoint=ck, dt=p["dt"])
+    sc = make_batch(B)
+    _block(jax.numpy.zeros(()) + 1.0)  # the runtime is up
+    base = machine.rss_now()
+    machine.reset_peak_rss()
+    compiled = vg.lower(z0, sc).compile()
+    compile_peak = machine.peak_rss() - base
+    ma = compiled.memory_analysis()
+    est = None
+    if ma is not None:
+        est = int(ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes)
+    row = {
+        "horizon_s": H, "batch": B, "checkpointed": ck, "peak_bytes": None,
+        "xla_estimate_bytes": est, "compile_peak_bytes": compile_peak,
+    }  # fmt: skip
+    if est is not None and est > p["limit"]:
+        row["skipped"] = (
+            f"not run: XLA estimate {est / 2**30:.3g} GiB exceeds the limit "
+            f"{p['limit'] / 2**30:.3g} GiB"
+        )
+        return row
+    before = machine.rss_now()
+    # Peak of the call alone where the kernel lets the high-water mark be reset after
+    # compiling; otherwise it includes compilation (peak_includes_compile).
+    row["peak_includes_compile"] = not machine.reset_peak_rss()
+    start = before if not row["peak_includes_compile"] else base
+    t0 = time.perf_counter()
+    with machine.RssSampler() as s:
+        _block(compiled(z0, sc))
+    row["seconds"] = time.perf_counter() - t0
+    row["peak_bytes"] = machine.peak_rss() - start
+    row["sampled_peak_bytes"] = s.peak - before
+    return row
+
+
+def _worker_compile_rollout(p: dict) -> dict:
+    _, gains, _ = dob_setup()
+    sc = make_batch(p["batch"])
+    run = forward_fn(p["horizon"], p["dt"])
+    return {
+        **first_and_steady(lambda: run(gains, sc)),
+        "batch": p["batch"],
+        "horizon_s": p["horizon"],
+    }
+
+
+def _worker_compile_tune_step(p: dict) -> dict:
+    cfg = config.load(
+        None,
+        {
+            "simulation": {"horizon": p["horizon"], "dt": p["dt"]},
+            "training": {"batch": p["batch"]},
+        },
+    )
+    objective = make_objective(cfg, config.distribution(cfg))
+    z0 = objective.param.from_gains(pz.paper_gains(cfg["controller"]))
+    train = objective.sample(jax.random.PRNGKey(cfg["seed"]))
+    optimizer = optimise.make_optimizer(cfg["optimizer"])
+    state = optimise.init_state(z0, optimizer)
+    step = optimise.make_step(
+        objective, optimizer, train, dt=cfg["simulation"]["dt"], constraints=cfg["constraints"]
+    )
+    _block(state)
+    t0 = time.perf_counter()
+    # as dobjax tune does: traced and exported once, loaded by a warm start (tuning.programs)
+    step = programs.cached_jit(
+        step, (state,), key={"program": "tune_step", "config": cfg},
+        compiler_options=programs.quick_compile_options(),
+    )  # fmt: skip
+    load_s = time.perf_counter() - t0
+    # the loop of dobjax tune: each call gets the state the last one returned, so a second
+    # compile for the returned arrays' signature (committed, say) counts here too
+    times = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        state, _ = _block(step(state))
+        times.append(time.perf_counter() - t0)
+    first, second, steady = times
+    return {
+        "first_call_s": first + load_s, "second_call_s": second, "steady_call_s": steady,
+        "compile_s": load_s + max(first - steady, 0.0) + max(second - steady, 0.0),
+        "trace_or_load_s": load_s, "batch": p["batch"], "horizon_s": p["horizon"],
+    }  # fmt: skip
+
+
+def _worker_grad_split(p: dict) -> dict:
+    """``value_and_grad`` of the tuner's cost taken apart: the forward pass that keeps what the
+    backward pass needs (``jax.vjp``), and the backward pass (its pullback) alone, each jitted
+    and timed as the bench's gradient rows are, beside the cost itself."""
+    H, B = p["horizon"], p["batch"]
+    policy = p.get("checkpoint", "auto")
+    obj, z0 = dob_objective(H, dt=p["dt"], checkpoint=policy)
+    sc = make_batch(B)
+
+    def cost(z, s):
+        return obj.batch_loss(z, s)[0]
+
+    value = jax.jit(cost)
+    vg = jax.jit(jax.value_and_grad(cost))
+    forward = jax.jit(lambda z, s: jax.vjp(lambda z_: cost(z_, s), z))
+    backward = jax.jit(lambda pullback: pullback(jax.numpy.ones(())))
+    pullback = _block(forward(z0, sc))[1]
+    (v, g), g_split = vg(z0, sc), backward(pullback)
+    same = all(
+        bool(jax.numpy.array_equal(a, b))
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_split), strict=True)
+    )
+
+    def timed(fn):
+        return best_time(fn, min_time_s=p.get("min_time_s", 1.0), max_repeats=5)
+
+    t = {
+        "cost_s": timed(lambda: value(z0, sc)),
+        "value_and_grad_s": timed(lambda: vg(z0, sc)),
+        "forward_pass_s": timed(lambda: forward(z0, sc)),
+        "backward_pass_s": timed(lambda: backward(pullback)),
+    }
+    return {
+        **t, "batch": B, "horizon_s": H, "value": float(v), "same_gradient": same,
+        "checkpoint_policy": objective.checkpoint_policy(policy, B, H, p["dt"]),
+        "ratios": {k: t[k] / t["cost_s"] for k in t if k != "cost_s"},
+    }  # fmt: skip
+
+
+WORKERS = {
+    "grad_split": _worker_grad_split,
+    "memory": _worker_memory,
+    "compile_rollout": _worker_compile_rollout,
+    "compile_tune_step": _worker_compile_tune_step,
+}
+
+
+def main(argv: list[str]) -> int:
+    """Runs one worker in this process (JAX configured already) and prints its result line."""
+    kind, params = argv[0], json.loads(argv[1])
+    result = WORKERS[kind](params)
+    print(RESULT + json.dumps(result), flush=True)
+    return 0
+
+
+def _worker_env(cache_dir: str | None) -> dict[str, str]:
+    env = dict(os.environ)
+    root = str(machine.ROOT)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    env["DOBJAX_CACHE_DIR"] = cache_dir or ""  # empty: no persistent cache
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    return env
+
+
+def run_worker(kind: str, params: dict, *, cache_dir: str | None = None) -> dict[str, Any]:
+    """Runs one measurement in a fresh ``python -m tuning.bench`` process; its JSON result."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "tuning.bench", kind, json.dumps(params)],
+        capture_output=True, text=True, env=_worker_env(cache_dir),
+    )  # fmt: skip
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT)]
+    if proc.returncode != 0 or not lines:
+        tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+        raise WorkerError(f"bench worker {kind} failed (exit {proc.returncode}): {tail}")
+    return json.loads(lines[-1][len(RESULT) :])
+
+
+def cache_dir() -> str | None:
+    """This process's compilation cache folder (a worker given it loads what was compiled here)."""
+    return jax.config.jax_compilation_cache_dir or None
+
+
+def cache_files(folder: str) -> int:
+    return sum(1 for p in Path(folder).rglob("*") if p.is_file())
