@@ -1,0 +1,196 @@
+"""``dobjax evaluate``: batched robustness evaluation of gain sets over a scenario distribution.
+
+Every gain set (gain-set files of ``dobjax tune``, and by default the paper's gains of the same
+controller) is simulated on the same ``N`` scenarios of the config's ``"distribution"`` (plant
+parameters, disturbance amplitudes, frequencies, phases and bias, initial offsets) with the
+optional measurement noise of ``"evaluation.measurement_noise"``. Scenario ``i`` is drawn from
+``fold_in(key, i)`` alone (:func:`dobjax.sampling.sample_scenarios_at`), so it is the same
+whatever ``N``, the chunk size or the number of devices.
+
+Execution. The batch runs in chunks of a fixed size, one ``jax.vmap`` of
+:func:`dobjax.simulation.rollout_summary` per chunk, so memory is bounded whatever ``N`` is. The
+chunk axis is sharded over every device (the one-axis mesh of :mod:`tuning.sharding`, of
+``jax.devices()``); the scenarios are drawn on the
+devices, inside the sharded program. The last chunk is padded to the chunk size (a multiple of
+the device count) with further scenario indices, whose results are dropped. The rollout is
+compiled once (ahead of time, for the chunk's shapes) and reused for every chunk and every gain
+set: the gains are arguments, not constants. By default the chunk is the smallest of:
+``ceil(N / 16)`` (so the progress bar moves), at least 256 scenarios per device (so each step's
+vectorised work amortises its overhead), and what the compiled program's own
+``memory_analysis()`` says fits in ``memory_budget_mib`` per device (the chunk is shrunk and
+recompiled if it does not). ``--chunk`` overrides it.
+
+Host memory holds one chunk's results and, for the exact percentiles of the summary, 33 bytes
+per scenario and gain set (per-axis RMS errors, weighted RMS error, divergence flag and time);
+the per-scenario table is streamed to disk chunk by chunk (and renamed into place at the end),
+and the influence analysis uses the first 100,000 scenarios (an i.i.d. sample of the rest).
+
+Multi-host (untested here: this project has one machine): call
+``jax.distributed.initialize()`` in every process before :func:`run` (for instance in a small
+launcher script that then calls ``tuning.cli.main([...])``). ``jax.devices()`` then lists the
+devices of every host, the mesh spans them, each process draws and simulates the scenarios of
+its own devices' shards, and the results are gathered with
+``jax.experimental.multihost_utils.process_allgather``; only process 0 writes files. With one
+process all of this reduces to the single-machine path that the tests run (one device, and two
+forced CPU devices with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``, which give the
+same summary).
+
+Diverged scenarios (``dobjax.simulation``: non-finite state, or arm length out of range) are
+counted and listed; they have no metrics (empty cells in the table) and are left out of every
+statistic, which are therefore never NaN (``null`` when every scenario diverged).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tuning import config as cfglib
+from tuning import gainset, io, registry
+from tuning.evaluate.engine import (
+    CONTROLS,
+    INFLUENCE_SAMPLE,
+    PER_AXIS,
+    Engine,
+    GainSet,
+    Results,
+    chunk_for,
+    default_chunk,
+    parameter_columns,
+    run,
+)
+from tuning.evaluate.outputs import TableWriter, comparison_table, figures, metric_columns
+from tuning.evaluate.statistics import influence, spearman, summarise, worst_index
+
+__all__ = [
+    "PER_AXIS",
+    "Engine",
+    "GainSet",
+    "Results",
+    "TableWriter",
+    "chunk_for",
+    "comparison_table",
+    "default_chunk",
+    "evaluate",
+    "infer_controller",
+    "influence",
+    "load_gain_sets",
+    "make_engine",
+    "metric_columns",
+    "parameter_columns",
+    "run",
+    "spearman",
+    "summarise",
+    "worst_index",
+]
+
+FORMAT = "dobjax-evaluation/1"
+
+
+def infer_controller(paths: list[str]) -> str:
+    """The controller of the first gain file (raises a one-line GainSetError)."""
+    return gainset.read(paths[0])[0]
+
+
+def load_gain_sets(paths: list[str], controller: str, *, include_paper: bool) -> list[GainSet]:
+    """Reads every gain file (each must be for ``controller``), the paper's gains first."""
+    sets = []
+    if include_paper:
+        sets.append(GainSet("paper", "paper", registry.paper_gains(controller)))
+    for p in paths:
+        _, _, gains, _ = gainset.read(p, expect_controller=controller)
+        label = Path(p).stem
+        taken = {s.label for s in sets}
+        k = 2
+        while label in taken:
+            label = f"{Path(p).stem} ({k})"
+            k += 1
+        sets.append(GainSet(label, str(p), gains))
+    return [s._replace(gains=_strong(s.gains)) for s in sets]
+
+
+def _strong(tree):
+    """Float64 (or the default float) arrays, never weakly typed: one compiled program fits all."""
+    return jax.tree.map(lambda v: jnp.asarray(np.asarray(v, dtype=float)), tree)
+
+
+def make_engine(cfg: dict, *, devices=None) -> Engine:
+    """The :class:`Engine` of a validated config."""
+    sim = cfg["simulation"]
+    return Engine(
+        cfg["controller"], cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
+        horizon=sim["horizon"], dt=sim["dt"], error_weights=cfg["objective"]["error_weights"],
+        seed=cfg["evaluation"]["seed"], devices=devices,
+    )  # fmt: skip
+
+
+def evaluate(
+    cfg: dict,
+    sets: list[GainSet],
+    out: Path | None,
+    *,
+    devices=None,
+    progress=None,
+    plots: bool = True,
+    engine: Engine | None = None,
+) -> dict[str, Any]:
+    """The whole job for a validated config: runs, and writes into ``out`` (if given)
+    ``scenarios.csv``, ``summary.json`` and the figures. Returns the summary document.
+
+    ``engine`` (default: :func:`make_engine` of the config) may be passed to reuse its compiled
+    programs.
+    """
+    e = cfg["evaluation"]
+    engine = make_engine(cfg, devices=devices) if engine is None else engine
+    writes = out is not None and jax.process_index() == 0
+    table = TableWriter(Path(out) / "scenarios.csv") if writes else None
+    try:
+        res = run(
+            engine, sets, e["scenarios"], chunk=e["chunk"], budget_mib=e["memory_budget_mib"],
+            table=table, progress=progress,
+        )  # fmt: skip
+        doc = _document(cfg, engine, sets, res)
+        if not writes:
+            return doc
+        out = Path(out)
+        written = figures(out, engine, sets, res, doc) if plots else []
+        summary = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+        written.append(io.write_text_atomic(out / "summary.json", summary))
+        written.insert(0, table.commit())  # the table last: no partial output if interrupted
+    except BaseException:
+        if table is not None:
+            table.abort()
+        raise
+    doc["written"] = [str(p) for p in written]
+    return doc
+
+
+def _document(cfg: dict, engine: Engine, sets, res: Results) -> dict[str, Any]:
+    e, sim = cfg["evaluation"], cfg["simulation"]
+    return {
+        "format": FORMAT,
+        "controller": cfg["controller"],
+        "scenarios": e["scenarios"],
+        "seed": e["seed"],
+        "horizon": sim["horizon"],
+        "dt": sim["dt"],
+        "measurement_noise": engine.noise is not None,
+        "axes": {"error": ["phi [rad]", "l [m]"], "control": list(CONTROLS)},
+        "execution": {
+            "devices": [str(d) for d in engine.devices],
+            "processes": jax.process_count(),
+            "chunk": res.chunk,
+            "chunks": res.n_chunks,
+            "compiled_bytes_per_device": res.memory_bytes,
+            "wall_s": res.wall_s,
+        },
+        "influence_sample": min(e["scenarios"], INFLUENCE_SAMPLE),
+        "gain_sets": summarise(res, sets),
+        "config": cfg,
+        "versions": gainset.versions(),
+    }

@@ -1,0 +1,346 @@
+"""The engine of ``dobjax evaluate``: the sharded, chunked, compiled rollouts of many scenarios.
+
+:class:`Engine` compiles, once per chunk size, the sampler (scenario ``i`` drawn from
+``fold_in(key, i)`` alone, :func:`dobjax.sampling.sample_scenarios_at`) and the rollout (one
+``jax.vmap`` of :func:`dobjax.simulation.rollout_summary`, the gains an argument), both sharded
+over the devices along the scenario axis (:mod:`tuning.sharding`). :func:`chunk_for` picks the
+chunk size; :func:`run` runs every chunk of every gain set and keeps, per scenario, what the
+statistics need (:class:`Results`), handing each chunk to the table writer if there is one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dobjax.metrics import from_summary
+from dobjax.plant import ArmParams
+from dobjax.sampling import (
+    NoiseDistribution,
+    ScenarioDistribution,
+    sample_noise_at,
+    sample_scenarios_at,
+)
+from dobjax.simulation import rollout, rollout_summary
+from tuning import config as cfglib
+from tuning import registry, sharding
+
+AXES = ("phi", "l")
+CONTROLS = ("u1", "u2")
+#: The evaluation's key is ``fold_in(PRNGKey(seed), EVAL_STREAM)``: a stream of its own, apart
+#: from the training and held-out batches that ``dobjax tune`` draws from the same seed.
+EVAL_STREAM = 2
+#: Per-axis metrics of every scenario, as in :class:`dobjax.metrics.Metrics`.
+PER_AXIS = (
+    "rms_error",
+    "rms_error_after_1s",
+    "max_abs_error",
+    "rms_control",
+    "control_variation_per_s",
+)
+#: Scenarios kept for the influence analysis (the first ones: an i.i.d. sample).
+INFLUENCE_SAMPLE = 100_000
+MIN_CHUNK_PER_DEVICE = 256
+MIN_CHUNKS = 16
+
+
+class GainSet(NamedTuple):
+    label: str  # the name in tables and plots: "paper", or the file's stem
+    source: str  # the gain file, or "paper"
+    gains: Any
+
+
+def _to_host(x) -> np.ndarray:
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def default_chunk(n: int, devices: int) -> int:
+    """``ceil(N / 16)`` scenarios, at least 256 per device, at most N; a multiple of ``devices``."""
+    per_device = math.ceil(n / devices)
+    target = max(MIN_CHUNK_PER_DEVICE, math.ceil(per_device / MIN_CHUNKS))
+    return devices * min(per_device, target)
+
+
+class Engine:
+    """The compiled sampler and rollout of one evaluation, sharded over ``devices``.
+
+    ``prepare(chunk)`` compiles both for that chunk size; :meth:`chunk_scenarios` and
+    :meth:`metrics` then run one chunk. ``traces`` counts how often the rollout was traced
+    (once per chunk size: never per chunk or per gain set).
+    """
+
+    def __init__(
+        self,
+        controller: str,
+        dist: ScenarioDistribution,
+        noise: NoiseDistribution | None,
+        *,
+        horizon: float,
+        dt: float,
+        error_weights,
+        seed: int,
+        devices=None,
+    ):
+        self.controller_name = controller
+        self.controller = registry.controller(controller)
+        self.dist, self.noise = dist, noise
+        self.horizon, self.dt = horizon, dt
+        self.error_weights = tuple(float(w) for w in error_weights)
+        self.key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM)
+        self.devices = list(jax.devices() if devices is None else devices)
+        self.mesh = sharding.mesh(self.devices)
+        self.batch = sharding.split(self.mesh)
+        self.replicated = sharding.replicated(self.mesh)
+        self.traces = 0
+        self.chunk = None
+        self._sample = self._run = self._memory = None
+        self._rollout = None
+
+    # -- the programs
+    def _noise_kw(self, noise):
+        if noise is None:
+            return {}
+        from dobjax.scenario import MeasurementNoise
+
+        return {"noise": MeasurementNoise(*noise)}
+
+    def _sample_fn(self, key, indices):
+        scenarios = sample_scenarios_at(self.dist, key, indices)
+        noise = None if self.noise is None else sample_noise_at(self.noise, key, indices)
+        return scenarios, noise
+
+    def _run_fn(self, gains, scenarios, noise):
+        self.traces += 1
+        w = jnp.asarray(self.error_weights)
+
+        def one(scenario, nz):
+            s = rollout_summary(
+                self.controller, gains, scenario, horizon=self.horizon, dt=self.dt,
+                **self._noise_kw(nz),
+            )  # fmt: skip
+            m = from_summary(s)
+            out = {k: getattr(m, k) for k in PER_AXIS}
+            out["weighted_rms_error"] = jnp.sqrt(jnp.sum(w * s.sq_error) / s.horizon)
+            out["diverged"] = s.diverged
+            out["diverged_at"] = s.diverged_at
+            return out
+
+        return jax.vmap(one)(scenarios, noise)
+
+    def _indices(self, start: int) -> jax.Array:
+        host = np.arange(start, start + self.chunk, dtype=np.int64)
+        return jax.make_array_from_callback((self.chunk,), self.batch, lambda i: host[i])
+
+    def prepare(self, chunk: int, gains) -> dict[str, int] | None:
+        """Compiles the sampler and the rollout for ``chunk`` scenarios (a multiple of the
+        device count); returns the rollout's per-device memory analysis (bytes) if known."""
+        if chunk % len(self.devices):
+            raise ValueError(f"chunk {chunk} is not a multiple of {len(self.devices)} devices")
+        if chunk == self.chunk and self._run is not None:
+            return self._memory  # compiled already (the gains are arguments)
+        self.chunk = chunk
+        key = jax.device_put(self.key, self.replicated)
+        self._key = key
+        sample = jax.jit(self._sample_fn, out_shardings=self.batch)
+        idx = self._indices(0)
+        self._sample = sample.lower(key, idx).compile()
+        scenarios, noise = self._sample(key, idx)
+        run = jax.jit(
+            self._run_fn,
+            in_shardings=(self.replicated, self.batch, self.batch),
+            out_shardings=self.batch,
+        )
+        self._run = run.lower(self.place(gains), scenarios, noise).compile()
+        try:
+            ma = self._run.memory_analysis()
+        except (NotImplementedError, AttributeError):  # not every backend reports it
+            ma = None
+        self._memory = None
+        if ma is not None:
+            self._memory = {
+                k: int(getattr(ma, f"{k}_size_in_bytes", 0))
+                for k in ("temp", "argument", "output", "alias", "generated_code")
+            }
+        return self._memory
+
+    def place(self, gains):
+        return jax.device_put(gains, self.replicated)
+
+    def chunk_scenarios(self, start: int):
+        """The scenarios ``start .. start + chunk - 1`` and their noise, on the devices."""
+        return self._sample(self._key, self._indices(start))
+
+    def metrics(self, placed_gains, scenarios, noise) -> dict[str, np.ndarray]:
+        out = self._run(placed_gains, scenarios, noise)
+        return {k: _to_host(v) for k, v in out.items()}
+
+    # -- one scenario, whole trajectory (for the worst-scenario plot)
+    def scenario(self, index: int):
+        idx = jnp.asarray([index])
+        one = jax.tree.map(lambda a: a[0], sample_scenarios_at(self.dist, self.key, idx))
+        noise = None
+        if self.noise is not None:
+            noise = jax.tree.map(lambda a: a[0], sample_noise_at(self.noise, self.key, idx))
+        return one, noise
+
+    def trajectory(self, gains, index: int):
+        if self._rollout is None:
+
+            def f(g, sc, nz):
+                return rollout(
+                    self.controller, g, sc, horizon=self.horizon, dt=self.dt,
+                    **self._noise_kw(nz),
+                )  # fmt: skip
+
+            self._rollout = jax.jit(f)
+        sc, nz = self.scenario(index)
+        return self._rollout(gains, sc, nz)
+
+
+def chunk_for(engine: Engine, n: int, gains, *, requested: int | None, budget_mib: float):
+    """Compiles ``engine`` for the chunk size of the module docstring; returns
+    ``(chunk, bytes per device or None)``."""
+    ndev = len(engine.devices)
+    if requested is not None:
+        chunk = ndev * math.ceil(min(requested, n) / ndev)
+        mem = engine.prepare(chunk, gains)
+        return chunk, _total(mem)
+    chunk = default_chunk(n, ndev)
+    budget = budget_mib * 2**20
+    for _ in range(4):
+        mem = engine.prepare(chunk, gains)
+        total = _total(mem)
+        if total is None or total <= budget or chunk == ndev:
+            return chunk, total
+        chunk = max(ndev, ndev * int(chunk * budget / total / ndev))
+    return chunk, total
+
+
+def _total(mem):
+    if mem is None:
+        return None
+    return mem["temp"] + mem["argument"] + mem["output"] - mem["alias"]
+
+
+def parameter_columns(scenarios, noise) -> dict[str, np.ndarray]:
+    """The sampled quantities of a batch of scenarios (host arrays), one named column each."""
+    cols: dict[str, np.ndarray] = {}
+    for f in ArmParams._fields:
+        cols[f] = np.asarray(getattr(scenarios.params, f))
+    d = scenarios.disturbance
+    bias = np.asarray(d.bias)
+    for a, ax in enumerate(AXES):
+        cols[f"d_bias_{ax}"] = bias[:, a]
+    for name in ("amplitude", "frequency", "phase"):
+        v = np.asarray(getattr(d, name))
+        for a, ax in enumerate(AXES):
+            for j in range(v.shape[-1]):
+                cols[f"d_{name}_{ax}_{j + 1}"] = v[:, a, j]
+    off = np.asarray(scenarios.initial_offset)
+    for k, comp in enumerate(cfglib.NOISE_COMPONENTS):
+        cols[f"offset_{comp}"] = off[:, k]
+    if noise is not None:
+        std = np.asarray(noise[0])
+        for k, comp in enumerate(cfglib.NOISE_COMPONENTS):
+            cols[f"noise_std_{comp}"] = std[:, k]
+    return cols
+
+
+class Results(NamedTuple):
+    """Per gain set: per-scenario arrays (length N) and streamed sums of the other metrics."""
+
+    labels: list[str]
+    rms_error: list[np.ndarray]  # (N, 2)
+    weighted: list[np.ndarray]  # (N,)
+    diverged: list[np.ndarray]  # (N,) bool
+    diverged_at: list[np.ndarray]  # (N,)
+    sums: list[dict[str, dict[str, np.ndarray]]]  # metric -> {"sum", "max", "count"}
+    params: dict[str, np.ndarray]  # the first INFLUENCE_SAMPLE scenarios' parameters
+    chunk: int
+    n_chunks: int
+    memory_bytes: int | None
+    wall_s: float
+
+
+def run(
+    engine: Engine,
+    sets: list[GainSet],
+    n: int,
+    *,
+    chunk: int | None = None,
+    budget_mib: float = 1024,
+    table: Any = None,  # a tuning.evaluate.outputs.TableWriter, or None
+    progress=None,
+) -> Results:
+    """Evaluates every gain set on scenarios ``0 .. n - 1``; see the module docstring.
+
+    ``progress(done, total, text)`` is called after every chunk of every gain set.
+    """
+    t0 = time.perf_counter()
+    placed = [engine.place(s.gains) for s in sets]
+    size, mem = chunk_for(engine, n, sets[0].gains, requested=chunk, budget_mib=budget_mib)
+    n_chunks = math.ceil(n / size)
+    G = len(sets)
+    rms = [np.empty((n, 2)) for _ in sets]
+    weighted = [np.empty(n) for _ in sets]
+    diverged = [np.zeros(n, bool) for _ in sets]
+    diverged_at = [np.empty(n) for _ in sets]
+    others = [k for k in PER_AXIS if k != "rms_error"]
+    sums = [
+        {k: {"sum": np.zeros(2), "max": np.full(2, -np.inf), "count": np.zeros(2)} for k in others}
+        for _ in sets
+    ]
+    kept: dict[str, list[np.ndarray]] = {}
+    done = 0
+    for c in range(n_chunks):
+        start = c * size
+        valid = min(size, n - start)
+        scenarios, noise = engine.chunk_scenarios(start)
+        per_set = []
+        for g in range(G):
+            m = {k: v[:valid] for k, v in engine.metrics(placed[g], scenarios, noise).items()}
+            sl = slice(start, start + valid)
+            rms[g][sl] = m["rms_error"]
+            weighted[g][sl] = m["weighted_rms_error"]
+            diverged[g][sl] = m["diverged"]
+            diverged_at[g][sl] = m["diverged_at"]
+            ok = ~m["diverged"]
+            for k in others:
+                v = m[k][ok]
+                fin = np.isfinite(v)
+                s = sums[g][k]
+                s["sum"] += np.where(fin, v, 0.0).sum(axis=0)
+                s["count"] += fin.sum(axis=0)
+                if v.size:
+                    s["max"] = np.maximum(s["max"], np.where(fin, v, -np.inf).max(axis=0))
+            per_set.append(m)
+            done += 1
+            if progress is not None:
+                progress(done, n_chunks * G, f"chunk {c + 1}/{n_chunks}, {sets[g].label}")
+        need_params = start < INFLUENCE_SAMPLE or table is not None
+        if need_params:
+            host_sc = jax.tree.map(lambda a, v=valid: _to_host(a)[:v], scenarios)
+            host_nz = (
+                None if noise is None else jax.tree.map(lambda a, v=valid: _to_host(a)[:v], noise)
+            )
+            cols = parameter_columns(host_sc, host_nz)
+            if start < INFLUENCE_SAMPLE:
+                take = min(valid, INFLUENCE_SAMPLE - start)
+                for k, v in cols.items():
+                    kept.setdefault(k, []).append(v[:take])
+            if table is not None:
+                table.write(start, [s.label for s in sets], cols, per_set)
+    params = {k: np.concatenate(v) for k, v in kept.items()}
+    return Results(
+        [s.label for s in sets], rms, weighted, diverged, diverged_at, sums, params, size,
+        n_chunks, mem, time.perf_counter() - t0,
+    )  # fmt: skip
