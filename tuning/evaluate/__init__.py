@@ -10,30 +10,32 @@ whatever ``N``, the chunk size or the number of devices.
 Execution. The batch runs in chunks of a fixed size, one ``jax.vmap`` of
 :func:`dobjax.simulation.rollout_summary` per chunk, so memory is bounded whatever ``N`` is. The
 chunk axis is sharded over every device (the one-axis mesh of :mod:`tuning.sharding`, of
-``jax.devices()``); the scenarios are drawn on the
-devices, inside the sharded program. The last chunk is padded to the chunk size (a multiple of
-the device count) with further scenario indices, whose results are dropped. The rollout is
-compiled once (ahead of time, for the chunk's shapes) and reused for every chunk and every gain
-set: the gains are arguments, not constants. By default the chunk is the smallest of:
-``ceil(N / 16)`` (so the progress bar moves), at least 256 scenarios per device (so each step's
-vectorised work amortises its overhead), and what the compiled program's own
-``memory_analysis()`` says fits in ``memory_budget_mib`` per device (the chunk is shrunk and
-recompiled if it does not). ``--chunk`` overrides it.
+``jax.devices()``); the scenarios are drawn on the devices, inside the sharded program. The last
+chunk is padded to the chunk size (a multiple of the device count) with further scenario
+indices, whose results are dropped. The rollout is compiled once (ahead of time, for the chunk's
+shapes) and reused for every chunk and every gain set: the gains are arguments, not constants.
+By default the chunk is the smallest of: ``ceil(N / 16)`` (so the progress bar moves), at least
+256 scenarios per device (so each step's vectorised work amortises its overhead), and what the
+compiled program's own ``memory_analysis()`` says fits in ``memory_budget_mib`` per device (the
+chunk is shrunk and recompiled if it does not). ``--chunk`` overrides it.
 
 Host memory holds one chunk's results and, for the exact percentiles of the summary, 33 bytes
 per scenario and gain set (per-axis RMS errors, weighted RMS error, divergence flag and time);
 the per-scenario table is streamed to disk chunk by chunk (and renamed into place at the end),
 and the influence analysis uses the first 100,000 scenarios (an i.i.d. sample of the rest).
 
-Multi-host (untested here: this project has one machine): call
-``jax.distributed.initialize()`` in every process before :func:`run` (for instance in a small
-launcher script that then calls ``tuning.cli.main([...])``). ``jax.devices()`` then lists the
-devices of every host, the mesh spans them, each process draws and simulates the scenarios of
-its own devices' shards, and the results are gathered with
-``jax.experimental.multihost_utils.process_allgather``; only process 0 writes files. With one
-process all of this reduces to the single-machine path that the tests run (one device, and two
-forced CPU devices with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``, which give the
-same summary).
+Multi-host: call ``jax.distributed.initialize(...)`` in every process before
+``tuning.cli.main(["evaluate", ...])`` (docs/evaluation.md has the launcher). ``jax.devices()``
+then lists the devices of every process, the mesh spans them, each process draws and simulates
+the scenarios of its own devices' shards, and the results are gathered with
+``jax.experimental.multihost_utils.process_allgather``; only process 0 writes files.
+``tests/test_multihost.py`` runs two such processes on one machine (CPU, a localhost
+coordinator) and checks their summary against one process's; ``tests/test_evaluate.py`` checks
+one device against two forced CPU devices (``XLA_FLAGS=--xla_force_host_platform_device_count=2``).
+
+This package is the job (gain sets in, the summary document out); the work is in
+:mod:`~tuning.evaluate.engine` (the compiled, sharded chunks), :mod:`~tuning.evaluate.statistics`
+and :mod:`~tuning.evaluate.outputs` (the table, the printed comparison, the figures).
 
 Diverged scenarios (``dobjax.simulation``: non-finite state, or arm length out of range) are
 counted and listed; they have no metrics (empty cells in the table) and are left out of every
