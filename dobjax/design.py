@@ -3,9 +3,10 @@
 The observer error e' = A_k e + B e_do with the update law (3), e_do' = -B^T P e, needs P solving
 A_k^T P + P A_k = -Q; the correction (4), d_hat = d_hat_o - K_o e, needs K_o solving the algebraic
 Riccati-type equation (5) = (A7), K_o A_k + K_o B K_o + B^T P = 0, at the asymptotically stable
-equilibrium of the flow (A6). NOTES.md section 2 gives the invariant-subspace method used here
-and shows that a real stable solution need not exist. Everything is pure JAX: differentiable
-(implicit differentiation), jit- and vmap-safe; inputs are validated when they are concrete.
+equilibrium of the flow (A6). docs/conventions.md#k_o-root gives the invariant-subspace method
+used here, and docs/conventions.md#existence shows that a real stable solution need not exist.
+Everything is pure JAX: differentiable (implicit differentiation), jit- and vmap-safe; inputs are
+validated when they are concrete.
 """
 
 from __future__ import annotations
@@ -259,7 +260,7 @@ def correction_gain(A_k: jax.Array, B: jax.Array, P: jax.Array) -> jax.Array:
     """Correction gain K_o of Eq. (4), the stable solution of Eq. (5) = (A7).
 
     Solves K_o A_k + K_o B K_o + B^T P = 0 for the asymptotically stable equilibrium of the flow
-    (A6), K' = -(K A_k + K B K + B^T P) (NOTES.md section 2).
+    (A6), K' = -(K A_k + K B K + B^T P) (docs/conventions.md#k_o-root).
 
     Method. With e_do = K e on the estimator error system d/dt [e; e_do] = H [e; e_do],
     H = [[A_k, B], [-B^T P, 0]], the graph {(e, K e)} is an n-dimensional invariant subspace of H.

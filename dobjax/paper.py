@@ -1,7 +1,7 @@
 """The paper's numbers (Section 5): plant parameter sets, the scenario and every controller's gains.
 
 Where the paper is silent or ambiguous the choice made here is documented beside the value
-(NOTES.md §§4-6 and the README). :func:`setups` lists the controllers that ``dobjax reproduce``
+(docs/conventions.md). :func:`setups` lists the controllers that ``dobjax reproduce``
 compares, each built on the nominal model with the paper's gains.
 """
 
@@ -27,8 +27,9 @@ TRUE_PARAMS = ArmParams(
     M=1.5, alpha_m=0.35, alpha_s=0.85, alpha_f=0.45, k_m=0.35, k_s=0.85, k_f=0.45, g=9.81
 )
 
-#: Horizon [s] and step [s] of the default scenario; not in the paper (NOTES.md §6). The step is
-#: shown converged by tests/test_simulation.py and by ``dobjax reproduce``.
+#: Horizon [s] and step [s] of the default scenario; not in the paper
+#: (docs/conventions.md#not-given). The step is shown converged by tests/test_simulation.py and
+#: by ``dobjax reproduce``.
 HORIZON = 5.0
 DT = 1e-3
 
@@ -37,7 +38,7 @@ DT = 1e-3
 K_TRACKING = (28.0, 400.0, 28.0, 400.0)
 
 #: The DOB's observer poles (-6, -8) and Lyapunov weight Q = 20 I per axis, which reproduce the
-#: paper's P and K_o exactly (NOTES.md §2).
+#: paper's P and K_o exactly (docs/conventions.md#dob-design).
 DOB_OBSERVER_POLES = (-6.0, -8.0)
 DOB_Q_SCALE = 20.0
 
@@ -75,7 +76,10 @@ def sliding_mode_gains() -> ctl.SlidingModeGains:
 
 
 def adaptive_gains() -> ctl.AdaptiveGains:
-    """K = [12 7; 12 7] (observer s^2 + 7 s + 12 per axis), P = 0.1 I per axis (NOTES.md §5)."""
+    """K = [12 7; 12 7] (observer s^2 + 7 s + 12 per axis), P = 0.1 I per axis.
+
+    The readings: docs/conventions.md#adaptive.
+    """
     return ctl.AdaptiveGains(
         k=jnp.asarray(K_TRACKING),
         observer=jnp.asarray([[12.0, 7.0], [12.0, 7.0]]),
@@ -130,12 +134,13 @@ def setups(model: ArmParams = NOMINAL_PARAMS) -> dict[str, Setup]:
         "dob_corrected_observer": Setup(
             ctl.dob(model, observer_input="corrected"),
             dob,
-            "DOB, observer driven by the corrected estimate (NOTES §3)",
+            "DOB, observer driven by the corrected estimate (docs/conventions.md#observer-input)",
         ),
         "dob_double_integrator": Setup(
             ctl.dob(model, nominal="double_integrator"),
             dob,
-            "DOB on the literal Sec. 4.4 double integrator (NOTES §4)",
+            "DOB on the literal Sec. 4.4 double integrator "
+            "(docs/conventions.md#lumped-disturbance)",
         ),
         "dob_integrated_K_o": Setup(
             ctl.dob(model, correction_gain_mode="integrated"),

@@ -1,4 +1,4 @@
-"""The telescopic robot arm of Section 4.1 (corrected equations in NOTES.md §1).
+"""The telescopic robot arm of Section 4.1 (the corrected equations: docs/conventions.md#arm-model).
 
 State ``x = [phi, phi', l, l']``, input ``u = [u1, u2]`` (actuator currents), disturbance
 ``d = [d1, d2]`` (accelerations):
@@ -32,7 +32,7 @@ class ArmParams(NamedTuple):
     k_m: ArrayLike  # arm actuator constant: force = k_m u2
     k_s: ArrayLike  # arm stiffness
     k_f: ArrayLike  # arm viscous friction
-    g: ArrayLike = 9.81  # gravity [m/s^2] (not given in the paper, NOTES.md §6)
+    g: ArrayLike = 9.81  # gravity [m/s^2] (not given in the paper, docs/conventions.md#not-given)
 
 
 def input_gain(params: ArmParams, x: Array) -> Array:

@@ -12,7 +12,7 @@ The paper's is ``d1 = 25 sin(2 pi t) + 35 sin(20 pi t)`` and
 ``d2 = 25 sin(2 pi t) + 15 sin(20 pi t)``.
 
 The initial state is the reference's ``[q_d(0), q_d'(0)]`` plus ``initial_offset`` (zero in the
-paper's scenario: NOTES.md §6, start on the reference).
+paper's scenario: docs/conventions.md#not-given, start on the reference).
 """
 
 from __future__ import annotations

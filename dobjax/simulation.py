@@ -10,11 +10,12 @@ metrics of a trajectory give) so that memory does not grow with the horizon and,
 ``checkpoint="blocks"``, one per block of 10 steps; with ``checkpoint=True``, one per
 sqrt(n)-step segment).
 
-A rollout whose state stops being finite or whose arm length falls to
-``min_length`` has diverged (NOTES.md §7): from that step on the state is frozen at its last valid
-value and ``diverged`` is set, so a batch never fills with NaN and every consumer can tell. An arm
-longer than ``max_length`` (100 m for a 1 m arm by default) counts as diverged too: the state is
-finite but has left every meaningful regime (an unstable loop growing exponentially).
+A rollout whose state stops being finite or whose arm length falls to ``min_length`` has
+diverged (docs/conventions.md#divergence): from that step on the state is frozen at its last
+valid value and ``diverged`` is set, so a batch never fills with NaN and every consumer can
+tell. An arm longer than ``max_length`` (100 m for a 1 m arm by default) counts as diverged too:
+the state is finite but has left every meaningful regime (an unstable loop growing
+exponentially).
 """
 
 from __future__ import annotations

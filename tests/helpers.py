@@ -1,8 +1,8 @@
 """Shared helpers of the test suite: an independent numpy arm model, scenarios, fixed-step loops.
 
 Nothing here reuses the code under test except where a test says so: the numpy arm model is
-written from the paper's implicit form (NOTES.md §1), and the fixed-step loop only uses the
-integrator steps and the closed-loop vector field that the tests check separately.
+written from the paper's implicit form (docs/conventions.md#arm-model), and the fixed-step loop
+only uses the integrator steps and the closed-loop vector field that the tests check separately.
 """
 
 from __future__ import annotations

@@ -97,7 +97,8 @@ def test_corrected_dob_rejects_a_constant_disturbance(constant_bias_runs):
     assert np.all(e_dob < 1e-6), e_dob
     assert np.all(e_dob < 1e-3 * e_ct), (e_dob, e_ct)
     # Without the correction, d_hat_o converges along the slow mode (eigenvalue ~ -0.0043 of the
-    # estimator error system, NOTES.md §2): after 3 s it has barely moved, as in Fig. 6.
+    # estimator error system, docs/conventions.md#k_o-root): after 3 s it has barely moved, as
+    # in Fig. 6.
     assert np.all(e_unc > 0.9 * e_ct), (e_unc, e_ct)
     # The tracking error decays over time (not just small at one instant).
     e_all = np.abs(errors(runs["dob"])[0])

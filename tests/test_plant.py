@@ -1,4 +1,7 @@
-"""Tests of dobjax.plant against the arm equations of Section 4.1 (NOTES.md §1)."""
+"""Tests of dobjax.plant against the arm equations of Section 4.1.
+
+The equations with their derivative dots restored: docs/conventions.md#arm-model.
+"""
 
 import jax
 import jax.numpy as jnp

@@ -9,7 +9,7 @@ triangular and ``exp`` on its diagonal (Cholesky), again a bijection.
 Two constraints are not built in, and :func:`slack` measures them (positive = satisfied):
 
 - the DOB's correction gain must exist: Eq. (5) needs a real stable root, i.e. a positive margin
-  ``correction_gain_margin`` (NOTES §2); the tuner keeps it above ``min_margin``;
+  ``correction_gain_margin`` (docs/conventions.md#existence), kept above ``min_margin``;
 - no pole may be fast next to the step: every design pole (tracking error dynamics, observer,
   estimator error system, sliding layer) has ``|lambda| dt <= max_pole_dt``, so that the tuner
   cannot win by exploiting integration error.

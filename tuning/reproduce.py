@@ -154,7 +154,7 @@ def assess_claims(results: dict[str, Result]) -> list[Claim]:
             "of all here, at the price of the roughest control. Its adaptation is fast "
             "(closed-loop Jacobian eigenvalues up to about 1e3 1/s along this run) and the "
             "drifting estimates absorb the disturbances. The paper's P = 0.1 is read as 0.1 I "
-            "(NOTES §5)."
+            "(docs/conventions.md#adaptive)."
             if not fails
             else "The adaptive loop does not track under the disturbances.",
         )

@@ -18,7 +18,7 @@ and the certainty-equivalence control law (Eqs. 11-12), ``e_q = q - q_d``:
     u = (q_d'' - k_v e_q' - k_p e_q - g - theta_hat_s f_s - theta_hat_f f_f) / (theta_hat_m n)
 
 with ``n = 1 / (M l^2)`` for phi and ``1 / M`` for l. Choices where the paper is loose
-(NOTES.md §5), all documented in the README:
+(docs/conventions.md#adaptive):
 
 - ``K = [12 7; 12 7]`` is the observer polynomial ``s^2 + 7 s + 12`` per axis.
 - ``P_phi = P_l = 0.1`` is read literally as ``P = 0.1 I`` (Eq. 9 then uses ``0.1 e'``).

@@ -59,7 +59,7 @@ def pd_acceleration(k: Array, q: Array, dq: Array, r: ReferenceSample) -> Array:
 
     ``k = [k1, k2, k3, k4]``: (k1, k2) are the velocity and position gains of phi, (k3, k4)
     those of l; ``e = q - q_d``. The error dynamics ``e'' + k_v e' + k_p e = 0`` are Hurwitz for
-    positive gains (NOTES.md §1 on the sign of Section 4.4).
+    positive gains (docs/conventions.md#error-sign on the sign of Section 4.4).
     """
     k1, k2, k3, k4 = unstack(k)
     kv = stack([k1, k3])

@@ -11,7 +11,8 @@ with ``A = [[0, 1], [0, 0]]``, ``B = [0; 1]``, ``K = [[0, 0], [c0, c1]]`` so tha
 ``A_k = A - K = [[0, 1], [-c0, -c1]]`` (observer polynomial ``s^2 + c1 s + c0``), ``P`` from
 ``A_k^T P + P A_k = -Q`` and ``K_o`` from Eq. (5) (A7) or integrated by (A6).
 
-Options (NOTES.md §§3-4), fixed when the controller is built:
+Options, fixed when the controller is built (docs/conventions.md#observer-input and
+#lumped-disturbance):
 
 - ``correction``: use ``d_hat = d_hat_o - K_o e`` (True, the paper's DOB) or ``d_hat_o`` alone.
 - ``observer_input``: ``"uncorrected"`` (default: ``d_obs = d_hat_o``, the reading under which
