@@ -20,3 +20,56 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+#: The tests left out of the everyday subset (``-m "not slow and not expensive"``): whole
+#: commands and the tuner's compiled programs (these files), and single tests of other files that
+#: compile long rollouts or gradients (these names, parametrised or not). Each took 5 s or more
+#: in a full run on the project's 2-core machine.
+EXPENSIVE_FILES = {
+    "test_bench.py",
+    "test_cli.py",
+    "test_evaluate.py",
+    "test_gradients.py",
+    "test_multihost.py",
+    "test_objective.py",
+    "test_optimise.py",
+    "test_spread.py",
+    "test_tune_cli.py",
+}
+EXPENSIVE_TESTS = {
+    "test_adaptive_input_gain_estimates_respect_the_floor",
+    "test_checkpoint_segments_cover_any_step_count",
+    "test_correction_gain_derivatives_match_finite_differences",
+    "test_default_step_is_converged",
+    "test_divergence_is_flagged_and_frozen",
+    "test_dob_agrees_with_solve_ivp_dop853",
+    "test_dob_variants_run_and_differ",
+    "test_end_to_end_gradient_through_lyapunov_and_gain",
+    "test_float32_rollout_stays_float32_and_matches_float64",
+    "test_integrated_K_o_stays_at_the_steady_solution",
+    "test_jit_and_vmap",
+    "test_length_limits_trigger_at_the_first_crossing",
+    "test_measurement_noise",
+    "test_no_divergence_flag_on_paper_scenario",
+    "test_nonfinite_state_is_flagged",
+    "test_only_the_bad_scenario_is_flagged_in_a_batch",
+    "test_parameterisation_is_differentiable",
+    "test_rollout_equals_python_loop_of_rk4_steps",
+    "test_rollout_final_is_the_trajectory_end",
+    "test_sampled_batch_matches_the_recorded_version",
+    "test_sliding_surface_along_a_rollout",
+    "test_summary_and_trajectory_agree_on_divergence",
+    "test_summary_checkpoint_gives_the_same_value_and_gradient",
+    "test_summary_metrics_equal_trajectory_metrics",
+    "test_vmap_over_scenarios_equals_loop",
+}
+
+
+def pytest_collection_modifyitems(config, items):
+    import pytest
+
+    for item in items:
+        name = getattr(item, "originalname", None) or item.name
+        if item.path.name in EXPENSIVE_FILES or name in EXPENSIVE_TESTS:
+            item.add_marker(pytest.mark.expensive)

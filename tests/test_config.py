@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+from dobjax import simulation
 from dobjax.sampling import Range
 from tuning import config
 from tuning.config import ConfigError
@@ -85,8 +86,10 @@ def test_range_forms():
 
 
 def test_horizon_that_is_a_whole_number_of_steps_in_floating_point_is_accepted():
-    config.load(overrides={"simulation": {"horizon": 0.3, "dt": 0.1}})  # 2.9999999999999996
-    config.load(overrides={"simulation": {"horizon": 0.3, "dt": 1e-3}})
+    for dt, steps in ((0.1, 3), (1e-3, 300)):  # 0.3 / 0.1 is 2.9999999999999996
+        cfg = config.load(overrides={"simulation": {"horizon": 0.3, "dt": dt}})
+        assert cfg["simulation"]["horizon"] == 0.3 and cfg["simulation"]["dt"] == dt
+        assert simulation.num_steps(0.3, dt) == steps
 
 
 # ----------------------------------------------------------------------------- errors
@@ -258,13 +261,8 @@ def test_a_folder_instead_of_a_file(tmp_path):
 
 
 def test_file_that_is_not_utf8(tmp_path):
-    """A binary or Latin-1 file is a ConfigError naming the file, like every other bad file.
-
-    Fails at the time of writing: tuning/config.py ``load`` catches FileNotFoundError and OSError
-    around ``p.read_text()`` but not UnicodeDecodeError, which escapes as a plain ValueError
-    without the file's name. Catch UnicodeDecodeError there (or read bytes and decode in the
-    JSON ``try``) and raise ``ConfigError(f"config file '{p}' is not UTF-8 text")``.
-    """
+    """A binary or Latin-1 file is a ConfigError naming the file, like every other bad file
+    (a UnicodeDecodeError would be a plain ValueError without the file's name)."""
     p = tmp_path / "latin1.json"
     p.write_bytes('{"controller": "döb"}'.encode("latin-1"))
     msg = error_of(path=p)

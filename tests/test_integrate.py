@@ -48,7 +48,7 @@ def fitted_order(dts, errs):
 
 
 @pytest.fixture(scope="module")
-def test_problem_errors():
+def problem_errors():
     ns = [20, 40, 80, 160, 320]
     errs = {name: [] for name in ORDERS}
     ref = exact(T_END)
@@ -60,8 +60,8 @@ def test_problem_errors():
 
 
 @pytest.mark.parametrize("name", list(ORDERS))
-def test_order_on_smooth_ode(name, test_problem_errors):
-    dts, errs = test_problem_errors
+def test_order_on_smooth_ode(name, problem_errors):
+    dts, errs = problem_errors
     errs = np.array(errs[name])
     assert np.all(errs > 1e-14), errs  # still above round-off: the slope is meaningful
     order = fitted_order(dts, errs)

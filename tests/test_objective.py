@@ -25,9 +25,7 @@ def objective():
 
 
 def sample(obj, seed):
-    # sample_scenarios needs implicit rank promotion at the time of writing (tests/test_sampling)
-    with jax.numpy_rank_promotion("allow"):
-        return obj.sample(jax.random.PRNGKey(seed))
+    return obj.sample(jax.random.PRNGKey(seed))
 
 
 @pytest.fixture(scope="module")
@@ -71,13 +69,8 @@ def test_aggregate_cvar_of_four(alpha, worst):
     ("alpha", "n", "worst"), [(0.7, 10, 3), (0.9, 10, 1), (0.8, 10, 2), (0.4, 5, 3)]
 )
 def test_aggregate_cvar_counts_the_worst_fraction_exactly(alpha, n, worst):
-    """The worst 30 % of 10 scenarios are 3 of them.
-
-    Fails at the time of writing for alpha = 0.7, B = 10: tuning/objective.py ``aggregate``
-    computes ``math.ceil((1.0 - alpha) * J.shape[0])`` and (1 - 0.7) * 10 is
-    3.0000000000000004 in floating point, so it averages the worst 4. Rounding before the
-    ceiling, e.g. ``math.ceil(round((1.0 - alpha) * B, 9))``, fixes it.
-    """
+    """The worst 30 % of 10 scenarios are 3 of them, though (1 - 0.7) * 10 is
+    3.0000000000000004 in floating point (``aggregate`` rounds before the ceiling)."""
     J = np.arange(1.0, n + 1.0)[::-1] ** 2
     expected = np.mean(np.sort(J)[::-1][:worst])
     got = float(aggregate(jnp.asarray(J), "cvar", alpha))
@@ -240,6 +233,7 @@ def _gradient_temp_bytes(policy: str) -> int:
     return vg.lower(z0, sample(obj, 0)).compile().memory_analysis().temp_size_in_bytes
 
 
+@pytest.mark.xla_memory
 def test_blocks_keep_a_fraction_of_the_carries_of_steps():
     """The "blocks" policy keeps one carry per block of BLOCK_STEPS steps, plus one block's
     residuals while it runs backward: XLA's estimate of the gradient's temporaries over 2000
@@ -252,6 +246,7 @@ def test_blocks_keep_a_fraction_of_the_carries_of_steps():
     assert temps["blocks"] < temps["steps"] / 4, temps
 
 
+@pytest.mark.xla_memory
 def test_step_carry_bytes_bounds_xla_s_estimate():
     """The "steps" policy's memory is what STEP_CARRY_BYTES says, per scenario and step."""
     from tuning.objective import STEP_CARRY_BYTES

@@ -1,9 +1,6 @@
 """Tests of dobjax.sampling: reproducible batches of scenarios, their ranges and their shapes.
 
-The suite runs with ``jax_numpy_rank_promotion="raise"``, under which ``sample_scenarios``
-currently fails (it multiplies the (2, J) centre amplitudes by (n, 2, J) draws):
-:func:`test_sampling_under_rank_promotion_raise` shows that. The other tests draw through
-:func:`sample`, which allows rank promotion, so that they check the distribution itself.
+Every draw runs under the suite's ``jax_numpy_rank_promotion="raise"`` (tests/conftest.py).
 """
 
 import math
@@ -20,12 +17,6 @@ from dobjax.sampling import Range, ScenarioDistribution, fixed, sample_scenarios
 from tuning import config
 
 N = 5
-
-
-def sample(dist, key, n):
-    """``sample_scenarios`` with implicit rank promotion allowed (see the module docstring)."""
-    with jax.numpy_rank_promotion("allow"):
-        return sample_scenarios(dist, key, n)
 
 
 @pytest.fixture(scope="module")
@@ -63,11 +54,8 @@ def custom_distribution(**over):
 
 
 def test_sampling_under_rank_promotion_raise(dist):
-    """The suite's setting (tests/conftest.py): sampling must not rely on rank promotion.
-
-    Fails at the time of writing: dobjax/sampling.py lines 72-73 multiply ``amp0`` / ``freq0``
-    of shape (2, J) by draws of shape (n, 2, J); ``amp0[None]`` (or ``jnp.broadcast_to``) fixes it.
-    """
+    """Sampling does not rely on rank promotion: the (2, J) centre amplitudes and frequencies
+    are broadcast explicitly against the (n, 2, J) draws."""
     assert jax.config.jax_numpy_rank_promotion == "raise"
     s = sample_scenarios(dist, jax.random.PRNGKey(0), 3)
     assert s.disturbance.amplitude.shape == (3, 2, 2)
@@ -76,20 +64,19 @@ def test_sampling_under_rank_promotion_raise(dist):
 
 def test_same_key_same_draws(dist):
     key = jax.random.PRNGKey(7)
-    a, b = sample(dist, key, N), sample(dist, key, N)
+    a, b = sample_scenarios(dist, key, N), sample_scenarios(dist, key, N)
     for x, y in zip(leaves(a), leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
     # Under jit too, to rounding (XLA's fused exp/log of the log-uniform draws may differ from
     # the op-by-op ones in the last bit).
-    with jax.numpy_rank_promotion("allow"):
-        c = jax.jit(lambda k: sample_scenarios(dist, k, N))(key)
+    c = jax.jit(lambda k: sample_scenarios(dist, k, N))(key)
     for x, y in zip(leaves(a), leaves(c), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-15, atol=0)
 
 
 def test_different_keys_differ(dist):
-    a = sample(dist, jax.random.PRNGKey(0), N)
-    b = sample(dist, jax.random.PRNGKey(1), N)
+    a = sample_scenarios(dist, jax.random.PRNGKey(0), N)
+    b = sample_scenarios(dist, jax.random.PRNGKey(1), N)
     for f in ("M", "alpha_m", "alpha_s", "alpha_f", "k_m", "k_s", "k_f"):
         assert np.all(getattr(a.params, f) != getattr(b.params, f)), f
     assert np.all(a.disturbance.amplitude != b.disturbance.amplitude)
@@ -103,7 +90,7 @@ def test_different_keys_differ(dist):
 def test_leaves_are_independent(dist):
     """Ranges that are equal (alpha_m and k_m, alpha_s and k_s, ...) still get their own draws,
     and so does every entry of an array-valued leaf and every scenario of the batch."""
-    s = sample(dist, jax.random.PRNGKey(3), N)
+    s = sample_scenarios(dist, jax.random.PRNGKey(3), N)
     assert np.all(s.params.alpha_m != s.params.k_m)
     assert np.all(s.params.alpha_s != s.params.k_s)
     assert np.all(s.params.alpha_f != s.params.k_f)
@@ -119,7 +106,7 @@ def test_leaves_are_independent(dist):
 
 @pytest.mark.parametrize("n", [1, 4])
 def test_every_leaf_has_leading_axis_n(dist, n):
-    s = sample(dist, jax.random.PRNGKey(0), n)
+    s = sample_scenarios(dist, jax.random.PRNGKey(0), n)
     centre = paper.scenario()
     for leaf, ref in zip(jax.tree.leaves(s), jax.tree.leaves(centre), strict=True):
         assert leaf.shape == (n, *jnp.shape(ref)), (leaf.shape, jnp.shape(ref))
@@ -133,7 +120,7 @@ def test_every_leaf_has_leading_axis_n(dist, n):
 
 def test_draws_lie_in_their_ranges():
     d = custom_distribution()
-    s = sample(d, jax.random.PRNGKey(11), 2000)
+    s = sample_scenarios(d, jax.random.PRNGKey(11), 2000)
     for f, r in zip(ArmParams._fields, d.params, strict=True):
         v = np.asarray(getattr(s.params, f))
         assert np.all(v >= r.low) and np.all(v <= r.high), f
@@ -161,7 +148,7 @@ def test_uniform_and_log_uniform_medians():
     uniform range its midpoint (a range spanning a factor 100 separates the two clearly)."""
     d = custom_distribution()
     n = 4000
-    s = sample(d, jax.random.PRNGKey(5), n)
+    s = sample_scenarios(d, jax.random.PRNGKey(5), n)
     # The sample median's relative standard error is ~ log(high/low) / (2 sqrt(n)): 3.6 % for
     # alpha_m (factor 100), 1.1 % for k_m (factor 4); tolerances are four of those.
     for f, rtol in (("alpha_m", 0.15), ("k_m", 0.045)):
@@ -183,7 +170,7 @@ def test_uniform_and_log_uniform_medians():
 
 def test_fixed_ranges_give_the_fixed_value():
     d = custom_distribution()
-    s = sample(d, jax.random.PRNGKey(2), 7)
+    s = sample_scenarios(d, jax.random.PRNGKey(2), 7)
     np.testing.assert_array_equal(s.params.g, np.full(7, 9.81))
     np.testing.assert_array_equal(s.params.alpha_f, np.full(7, 0.45))
     np.testing.assert_array_equal(np.asarray(s.initial_offset)[:, 1], np.zeros(7))
@@ -191,7 +178,7 @@ def test_fixed_ranges_give_the_fixed_value():
     # A fixed scale leaves the centre's amplitudes; a log-uniform range of zero width gives its
     # value (to rounding: exp(log(v))).
     d2 = custom_distribution(amplitude_scale=fixed(1.0), frequency_scale=Range(2.0, 2.0, True))
-    s2 = sample(d2, jax.random.PRNGKey(2), 3)
+    s2 = sample_scenarios(d2, jax.random.PRNGKey(2), 3)
     c = d2.centre.disturbance
     np.testing.assert_array_equal(s2.disturbance.amplitude, np.broadcast_to(c.amplitude, (3, 2, 2)))
     np.testing.assert_allclose(
@@ -202,7 +189,7 @@ def test_fixed_ranges_give_the_fixed_value():
 
 
 def test_default_distribution_fixed_leaves(dist):
-    s = sample(dist, jax.random.PRNGKey(0), N)
+    s = sample_scenarios(dist, jax.random.PRNGKey(0), N)
     np.testing.assert_array_equal(s.params.g, np.full(N, 9.81))
     np.testing.assert_array_equal(s.disturbance.bias, np.zeros((N, 2)))
     np.testing.assert_array_equal(s.initial_offset, np.zeros((N, 4)))
@@ -210,7 +197,7 @@ def test_default_distribution_fixed_leaves(dist):
 
 def test_vmapped_rollout_over_a_sampled_batch(dist):
     n, horizon, dt = 3, 0.2, 1e-3
-    s = sample(dist, jax.random.PRNGKey(4), n)
+    s = sample_scenarios(dist, jax.random.PRNGKey(4), n)
     setup = SETUPS["dob"]
     trajs = jax.jit(
         jax.vmap(lambda sc: rollout(setup.controller, setup.gains, sc, horizon=horizon, dt=dt))
