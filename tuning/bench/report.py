@@ -1,7 +1,14 @@
-"""The markdown tables of a bench document (what ``dobjax bench`` prints)."""
+"""The markdown tables of a bench document (what ``dobjax bench`` prints).
+
+``python -m tuning.bench.report FILE`` prints them again from a saved document (``out/bench.json``
+or a file of ``results/``).
+"""
 
 from __future__ import annotations
 
+import json
+import sys
+from pathlib import Path
 from typing import Any
 
 
@@ -117,3 +124,8 @@ def table(doc: dict[str, Any]) -> str:
         f"| tuning step | {c['tune_step_cold']:.3g} | {c['tune_step_warm']:.3g} |",
     ]
     return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    for path in sys.argv[1:]:
+        print(table(json.loads(Path(path).read_text())))
