@@ -10,50 +10,11 @@ import argparse
 import sys
 import time
 
+from tuning.errors import UsageError, UserError
+from tuning.runtime import configure_jax, cpu_devices
 
-class UsageError(Exception):
-    """A problem with what the user asked for; reported in one line, exit code 2."""
-
-
-def _cpu_devices() -> None:
-    """One JAX CPU device per core (before JAX is imported), so batches shard over every core.
-
-    XLA runs one program on one core; ``dobjax evaluate``, ``dobjax bench`` and the tuning step
-    (``tuning.objective.spread_batch``) split their batch over ``jax.local_devices()``, which on
-    a CPU-only machine then means every core.
-    ``DOBJAX_CPU_DEVICES`` overrides the count; an ``XLA_FLAGS`` that already sets it wins.
-    """
-    import os
-
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags or "jax" in sys.modules:
-        return
-    count = int(os.environ.get("DOBJAX_CPU_DEVICES") or os.cpu_count() or 1)
-    if count > 1:
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
-
-
-def configure_jax() -> None:
-    """Float64, and JAX's persistent compilation cache for every command.
-
-    The cache folder is ``$DOBJAX_CACHE_DIR`` (an empty value turns the cache off), by default
-    ``.cache/jax`` in the working folder; a ``JAX_COMPILATION_CACHE_DIR`` set by the user is
-    left to JAX when ``DOBJAX_CACHE_DIR`` is unset.
-    """
-    import os
-    from pathlib import Path
-
-    _cpu_devices()
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    folder = os.environ.get("DOBJAX_CACHE_DIR")
-    if folder is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        return
-    folder = ".cache/jax" if folder is None else folder
-    if folder:
-        jax.config.update("jax_compilation_cache_dir", str(Path(folder).absolute()))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+#: ``tests/test_tune_cli.py`` reaches the device setting as ``cli._cpu_devices``.
+_cpu_devices = cpu_devices
 
 
 def cmd_reproduce(args) -> int:
@@ -62,18 +23,22 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     if not args.horizon > 0:
         raise UsageError(f"--horizon must be positive, got {args.horizon}")
-    setups = None
+    from dobjax import paper, simulation
+
+    setups = paper.setups()
     if args.gains is not None:
-        from dobjax import paper
         from tuning import gainset
-        from tuning.objective import controller_for
 
         name, _, gains, _ = gainset.read(args.gains)
-        setups = paper.setups()
-        dt = setups["adaptive"].dt if name == "adaptive" else paper.DT
-        setups[f"{name}_tuned"] = paper.Setup(
-            controller_for(name), gains, f"{name} with the gains of {args.gains}", dt
+        # the paper's setup of that controller (its model and converged step), these gains
+        setups[f"{name}_tuned"] = setups[name]._replace(
+            gains=gains, description=f"{name} with the gains of {args.gains}"
         )
+    for setup in setups.values():
+        try:
+            simulation.num_steps(args.horizon, setup.dt)
+        except ValueError as e:
+            raise UsageError(f"--horizon {args.horizon}: {e}") from None
     out = io.prepare_out_dir(args.out)  # after every input has been checked
     results = reproduce.reproduce(
         setups,
@@ -140,7 +105,10 @@ def cmd_bench(args) -> int:
     import json
     from pathlib import Path
 
-    from tuning import bench, io
+    from tuning import io
+    from tuning.bench import harness, report
+    from tuning.bench.agreement import BaselineMismatchError
+    from tuning.bench.workers import WorkerError
 
     if importlib.util.find_spec("scipy") is None:
         raise UsageError("the solve_ivp baseline needs scipy: install the extra '.[bench]'")
@@ -149,14 +117,14 @@ def cmd_bench(args) -> int:
         raise UsageError(f"--out {str(out)!r} is a folder, not a file")
     io.prepare_out_dir(out.parent)  # before the measurements: a bad --out fails at once
     try:
-        doc = bench.run_bench(
+        doc = harness.run_bench(
             args.quick, progress=lambda msg: print(f"  {msg} ...", file=sys.stderr, flush=True)
         )
-    except (bench.BaselineMismatchError, bench.WorkerError) as e:  # not the user's doing: exit 1
+    except (BaselineMismatchError, WorkerError) as e:  # not the user's doing: exit 1
         print(f"dobjax bench: error: {e}", file=sys.stderr)
         return 1
     io.write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
-    print(bench.table(doc))
+    print(report.table(doc))
     print(f"wrote {out} in {doc['wall_s']:.1f} s")
     return 0
 
@@ -208,6 +176,8 @@ def cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tuning import config, registry  # imports JAX: call runtime.cpu_devices() first
+
     p = argparse.ArgumentParser(
         prog="dobjax", description="Disturbance-observer-based tracking control in JAX."
     )
@@ -229,8 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
         "tune", help="tune a controller's gains: L-BFGS on the gradients (or Adam, or CMA-ES)"
     )
     t.add_argument("--config", default=None, help="JSON config merged over the defaults")
-    t.add_argument("--controller", choices=["dob", "sliding_mode", "adaptive", "computed_torque"])
-    t.add_argument("--method", choices=["lbfgs", "adam", "cmaes"], help="default lbfgs")
+    t.add_argument("--controller", choices=registry.NAMES)
+    t.add_argument("--method", choices=config.METHODS, help="default lbfgs")
     t.add_argument(
         "--steps", type=int, default=None,
         help="L-BFGS iterations, Adam steps, or CMA-ES's budget in Adam steps x batch",
@@ -248,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gains", nargs="+", required=True, metavar="FILE", help="gain-set files")
     e.add_argument("--config", default=None, help="JSON config merged over the defaults")
     e.add_argument(
-        "--controller", choices=["dob", "sliding_mode", "adaptive", "computed_torque"],
+        "--controller", choices=registry.NAMES,
         help="the controller the gain files must be for (default: the config's, or without "
         "--config the first gain file's)",
     )  # fmt: skip
@@ -271,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    cpu_devices()  # before the parser, whose controller choices import JAX
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_jax()
@@ -278,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (UsageError, ValueError, DesignError, OSError) as e:
+    except (UserError, DesignError, OSError) as e:  # the user's doing; anything else is a bug
         print(f"dobjax {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

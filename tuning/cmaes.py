@@ -16,10 +16,11 @@ import numpy as np
 from jax.flatten_util import ravel_pytree
 
 from tuning import parameterisation as pz
+from tuning.errors import UserError
 from tuning.objective import Objective
 
 
-class MissingDependencyError(ValueError):
+class MissingDependencyError(UserError, ValueError):
     pass
 
 

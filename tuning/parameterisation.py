@@ -10,7 +10,7 @@ Two kinds of constraint are not built in; :func:`constraints` measures each of t
 per axis and kind (positive = satisfied), and :func:`slack` is the smallest entry:
 
 - the DOB's correction gain must exist: Eq. (5) needs a real stable root, i.e. a positive margin
-  ``correction_gain_margin`` (NOTES §2); the tuner keeps it above ``min_margin``;
+  ``correction_gain_margin`` (docs/conventions.md#existence), kept above ``min_margin``;
 - no design pole (tracking error dynamics, observer, estimator error system, sliding layer) may
   be faster than ``max_pole`` [1/s], a bound in physical units. The simulation step must
   resolve it (``max_pole * dt <= MAX_POLE_STEP``, checked by the config), so the tuner cannot win
@@ -32,7 +32,7 @@ import numpy as np
 from jax import Array
 
 from dobjax import controllers as ctl
-from dobjax import design, paper
+from dobjax import design
 
 #: The largest ``|pole| dt`` a fixed step resolves: RK4's local error on ``y' = lambda y`` is
 #: ``(|lambda| dt)^5 / 120`` per step, 2.7e-6 at 0.2.
@@ -272,9 +272,6 @@ def barrier(param: Parameterisation, z, *, max_pole: float, min_margin: float) -
 
 def paper_gains(name: str):
     """The paper's gains for one controller (the tuner's default start)."""
-    return {
-        "dob": paper.dob_gains,
-        "sliding_mode": paper.sliding_mode_gains,
-        "adaptive": paper.adaptive_gains,
-        "computed_torque": paper.computed_torque_gains,
-    }[name]()
+    from tuning import registry
+
+    return registry.paper_gains(name)

@@ -28,10 +28,11 @@ from dobjax.simulation import rollout_summary
 from tuning import config as cfglib
 from tuning import gainset, io, lbfgs, optimise, programs
 from tuning import parameterisation as pz
+from tuning.errors import UserError
 from tuning.objective import controller_for, make_objective
 
 
-class InfeasibleStart(ValueError):  # noqa: N818 - reads as the message
+class InfeasibleStart(UserError, ValueError):  # noqa: N818 - reads as the message
     """The starting gains violate a constraint (no K_o, or a pole too fast for the step)."""
 
 
@@ -119,7 +120,7 @@ def _load_checkpoint(path: Path, template, fingerprint: str):
     with np.load(path) as data:
         meta = json.loads(str(data["meta"]))
         if meta["fingerprint"] != fingerprint:
-            raise ValueError(
+            raise UserError(
                 f"checkpoint '{path}' belongs to another config or start: "
                 "remove it or drop --resume"
             )
@@ -353,7 +354,7 @@ def _load_starts(path: Path, count: int, fingerprint: str):
     with np.load(path) as data:
         meta = json.loads(str(data["meta"]))
         if meta["fingerprint"] != fingerprint or len(meta["reasons"]) != count:
-            raise ValueError(
+            raise UserError(
                 f"checkpoint '{path}' belongs to another config or start: "
                 "remove it or drop --resume"
             )
