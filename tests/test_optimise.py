@@ -7,6 +7,8 @@ compilation. The objective that returns NaN is a cheap stand-in for ``batch_loss
 with the real step on the same state, which is what a NaN on a chosen call does.
 """
 
+import logging
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,8 +33,7 @@ def _optimizer():
 def tuner():
     cfg = config.load(overrides=OVERRIDES)
     obj = make_objective(cfg, config.distribution(cfg))
-    with jax.numpy_rank_promotion("allow"):  # see tests/test_sampling.py
-        scenarios = obj.sample(jax.random.PRNGKey(0))
+    scenarios = obj.sample(jax.random.PRNGKey(0))
     optimizer = _optimizer()
     constraints = cfg["constraints"]
     step = optimise.make_step(obj, optimizer, scenarios, constraints=constraints)
@@ -85,10 +86,8 @@ def test_step_keeps_the_state_types(tuner):
     """A step returns its state with the same shapes, dtypes and weak types as it got them, so
     that the jitted step compiles once (with the project's optimiser and init_state).
 
-    Fails at the time of writing: tuning/optimise.py ``init_state`` sets
-    ``good_diverged=jnp.asarray(jnp.iinfo(jnp.int32).max)``, a weakly typed int64 under x64,
-    while the step returns it ``.astype(jnp.int32)``: every tuning run compiles the step twice
-    (and a resumed run once more). ``jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32)`` fixes it.
+    A regression test: ``init_state`` once set ``good_diverged`` as a weakly typed int64 under
+    x64, which the step returned as int32, so every tuning run compiled the step twice.
     """
     cfg, obj = tuner["cfg"], tuner["obj"]
     optimizer = optimise.make_optimizer(cfg["optimizer"])
@@ -119,8 +118,17 @@ def test_five_steps_improve_the_training_cost(tuner):
     # best_z is the point that had the best cost.
     cost, _ = jax.jit(tuner["obj"].batch_loss)(state.best_z, tuner["scenarios"])
     assert float(cost) == pytest.approx(float(state.best_cost), rel=1e-12)
-    if hasattr(step, "_cache_size"):  # private API of jax's jit: one compilation so far
-        assert step._cache_size() == 1
+    # The state the step returned is the signature it was compiled for: no second compile.
+    compiles = []
+    handler = logging.Handler()
+    handler.emit = lambda r: "Compiling" in r.getMessage() and compiles.append(r.getMessage())
+    logging.getLogger("jax").addHandler(handler)
+    try:
+        with jax.log_compiles(True):
+            jax.block_until_ready(step(state))
+    finally:
+        logging.getLogger("jax").removeHandler(handler)
+    assert compiles == []
 
 
 @pytest.mark.parametrize(

@@ -158,7 +158,8 @@ def test_dob_correction_gain_solves_eq5_whenever_the_margin_is_positive():
             K = np.asarray(g.K_o[i])[None, :]
             residual = K @ A_k + K @ B @ K + B.T @ P
             assert np.max(np.abs(residual)) < 1e-9, residual
-            # The stable root: every eigenvalue of A_k + B K lies right of -K B (docs/conventions.md#k_o-root).
+            # The stable root: every eigenvalue of A_k + B K lies right of -K B
+            # (docs/conventions.md#k_o-root).
             kept = np.linalg.eigvals(A_k + B @ K).real
             dropped = np.linalg.eigvals(-(K @ B)).real
             assert kept.min() > dropped.max()
@@ -211,7 +212,8 @@ def test_slack_is_negative_for_fast_poles_of_other_controllers(name, replace):
 
 
 def test_slack_is_negative_when_the_correction_gain_margin_is_too_small():
-    """With poles (-6, -8), Q = q I has a real stable K_o only for q below ~28.6 (docs/conventions.md#existence)."""
+    """With poles (-6, -8), Q = q I has a real stable K_o only for q below ~28.6
+    (docs/conventions.md#existence)."""
     param, z = paper_z("dob")
     assert float(param.margin(_dob_with(z, q=28.0))) > MIN_MARGIN
     assert slack(param, _dob_with(z, q=28.0)) > 0

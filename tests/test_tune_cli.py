@@ -298,12 +298,9 @@ def test_tune_writes_a_gain_set(work, tuned):
 def test_reproduce_accepts_the_gain_set(work, after_tune):
     """``dobjax reproduce --gains FILE --horizon 0.5`` runs the tuned gains beside the paper's.
 
-    Fails at the time of writing, after simulating every controller: with a horizon of at most
-    1 s the "after 1 s" metrics are None, and tuning/reproduce.py ``assess_claims`` (line ~135,
-    ``zip(ad[after], ct[after])``) iterates over None: TypeError, a traceback and exit code 1
-    (``cli.main`` catches only ValueError/OSError/DesignError/UsageError). ``metrics_table``
-    formats the same None values. Fix: report those claims as not assessable (and print n/a)
-    when the horizon does not reach past 1 s, or reject ``--horizon <= 1`` with a UsageError.
+    With a horizon of at most 1 s the "after 1 s" metrics do not exist: the claims that need
+    them are reported as not assessable and the table prints n/a (a regression test: they
+    once raised a TypeError).
     """
     d, _, _ = work
     proc = after_tune["reproduce"]

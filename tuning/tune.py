@@ -217,15 +217,22 @@ def _run_cmaes(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     return z, history, summary
 
 
-def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
-    opt_cfg = cfg["optimizer"]
-    optimizer = optimise.make_optimizer(opt_cfg)
+def adam_step(cfg, objective, train, z0):
+    """Adam's jitted step (:func:`tuning.optimise.make_step`) through the program cache, and
+    its initial state."""
+    optimizer = optimise.make_optimizer(cfg["optimizer"])
     state = optimise.init_state(z0, optimizer)
     step = optimise.make_step(objective, optimizer, train, constraints=cfg["constraints"])
     step = programs.cached_jit(
         step, (state,), key={"program": "tune_step", "config": cfg},
         compiler_options=programs.quick_compile_options(),
     )  # fmt: skip
+    return step, state
+
+
+def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
+    opt_cfg = cfg["optimizer"]
+    step, state = adam_step(cfg, objective, train, z0)
     ckpt = checkpoint_path(out)
     fingerprint = _fingerprint(cfg, z0)
     history: list[dict[str, Any]] = []
@@ -272,9 +279,11 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     return z, history, summary
 
 
-def _lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):
-    """The two compiled programs of :mod:`tuning.lbfgs` for a stack of ``starts`` points:
-    ``constraints(X) -> (C, J)`` and ``evaluate(X) -> (cost, grad, diverged, rms_error)``."""
+def lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):
+    """The two programs of :mod:`tuning.lbfgs` for a stack of ``starts`` points, through the
+    program cache: ``constraints(X) -> (C, J)`` and ``evaluate(X) -> (cost, grad, diverged,
+    rms_error)``; and a stack ``X`` of zeros of the right shape. ``dobjax bench`` times the
+    compile of ``evaluate``, the tuning step of the default method."""
     param, c = objective.param, cfg["constraints"]
 
     def con(x):
@@ -376,7 +385,7 @@ def _run_lbfgs(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     settings = lbfgs.Settings.from_config(q)
     x0, unravel = ravel_pytree(z0)
     n_starts = q["starts"]
-    constraints, evaluate, X = _lbfgs_programs(cfg, objective, train, x0, unravel, n_starts)
+    constraints, evaluate, X = lbfgs_programs(cfg, objective, train, x0, unravel, n_starts)
     tc = time.perf_counter()
     constraints.compile(X)
     evaluate.compile(X)

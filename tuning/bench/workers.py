@@ -19,8 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import jax
+from jax.flatten_util import ravel_pytree
 
-from tuning import config, objective, optimise, programs
+from tuning import config, objective, tune
 from tuning import parameterisation as pz
 from tuning.bench import machine
 from tuning.bench.cases import dob_objective, dob_setup, forward_fn, grad_problem, make_batch
@@ -84,6 +85,8 @@ def _worker_compile_rollout(p: dict) -> dict:
 
 
 def _worker_compile_tune_step(p: dict) -> dict:
+    """The compile of the default tuner's step (one L-BFGS evaluation: cost and gradient of
+    the training batch), built as ``dobjax tune`` builds it (``tuning.tune.lbfgs_programs``)."""
     cfg = config.load(
         None,
         {
@@ -94,25 +97,17 @@ def _worker_compile_tune_step(p: dict) -> dict:
     objective = make_objective(cfg, config.distribution(cfg))
     z0 = objective.param.from_gains(pz.paper_gains(cfg["controller"]))
     train = objective.sample(jax.random.PRNGKey(cfg["seed"]))
-    optimizer = optimise.make_optimizer(cfg["optimizer"])
-    state = optimise.init_state(z0, optimizer)
-    step = optimise.make_step(
-        objective, optimizer, train, dt=cfg["simulation"]["dt"], constraints=cfg["constraints"]
-    )
-    _block(state)
+    x0, unravel = ravel_pytree(z0)
+    _block(train)
     t0 = time.perf_counter()
     # as dobjax tune does: traced and exported once, loaded by a warm start (tuning.programs)
-    step = programs.cached_jit(
-        step, (state,), key={"program": "tune_step", "config": cfg},
-        compiler_options=programs.quick_compile_options(),
-    )  # fmt: skip
+    _, evaluate, X = tune.lbfgs_programs(cfg, objective, train, x0, unravel, 1)
     load_s = time.perf_counter() - t0
-    # the loop of dobjax tune: each call gets the state the last one returned, so a second
-    # compile for the returned arrays' signature (committed, say) counts here too
+    X = X + x0
     times = []
     for _ in range(3):
         t0 = time.perf_counter()
-        state, _ = _block(step(state))
+        _block(evaluate(X))
         times.append(time.perf_counter() - t0)
     first, second, steady = times
     return {
