@@ -217,3 +217,9 @@ def test_the_tuner_next_to_the_pole_bound_rolls_out_only_feasible_gains(tmp_path
     rows = doc["history"]["per_step"]
     assert rows and all(r["slack"] > 0 for r in rows)
     assert doc["history"]["final_cost"] <= doc["history"]["initial_cost"]
+
+
+def test_no_iterations_return_the_start():
+    (st,), history = run([[-1.2, 1.0]], rosenbrock, settings=SETTINGS._replace(iterations=0))
+    assert history == [] and st.reason == "iterations"
+    np.testing.assert_array_equal(st.x, [-1.2, 1.0])

@@ -128,7 +128,8 @@ def new_start(x, ev: Evaluation, c, J, settings: Settings) -> Start:
         diverged=int(ev.diverged), rms_error=np.asarray(ev.rms_error, float),
         c=np.asarray(c, float), J=np.asarray(J, float),
         S=np.zeros((m, n)), Y=np.zeros((m, n)), pairs=0, iteration=0, evaluations=1,
-        infeasible=0, costs=np.full(settings.stall_iterations + 1, np.inf), reason=None,
+        infeasible=0, costs=np.full(settings.stall_iterations + 1, np.inf),
+        reason="iterations" if settings.iterations == 0 else None,
     )  # fmt: skip
 
 
