@@ -82,7 +82,7 @@ def cmd_run(args) -> int:
     for controller in args.controllers:
         for seed in args.seeds:
             for method in args.methods:
-                label = f"{controller}-{method}-s{seed}{args.tag}"
+                label = f"{controller}-{method}-s{seed}" + (f"-{args.tag}" if args.tag else "")
                 print(f"  {label} ...", file=sys.stderr, flush=True)
                 records.append(run_one(work, controller, method, seed, args.extra, label))
     out = Path(args.out)
@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     r.add_argument("--work", default="out/compare", help="gain-set files (default out/compare)")
     r.add_argument("--out", default="results/compare.json", help="the summary")
-    r.add_argument("--tag", default="", help="suffix of the run labels (with --extra)")
+    r.add_argument("--tag", default="", help="a suffix of the run labels (with --extra)")
     r.add_argument("--extra", nargs=argparse.REMAINDER, default=[],
                    help="further arguments of dobjax tune (last)")  # fmt: skip
     r.set_defaults(func=cmd_run)
