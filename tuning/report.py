@@ -7,6 +7,7 @@ Files tuned with the same seed share one held-out batch, so their rows compare d
 
 from __future__ import annotations
 
+import json
 import sys
 
 from tuning import gainset
@@ -22,10 +23,16 @@ def heldout_table(docs: list[tuple[str, dict]]) -> str:
         "| control variation [1/s] | diverged |",
         "|---|---|---|---|---|---|",
     ]
+    seen = set()  # each controller's paper row once (files of one controller share the start)
     for _, d in docs:
         h = d["heldout"]
         method = d["config"]["optimizer"]["method"]
-        for label, m in (("paper", h["start"]), (f"tuned ({method})", h["tuned"])):
+        start = (d["controller"], json.dumps(h["start"], sort_keys=True))
+        labelled = [(f"tuned ({method})", h["tuned"])]
+        if start not in seen:
+            seen.add(start)
+            labelled.insert(0, ("paper", h["start"]))
+        for label, m in labelled:
             rows.append(
                 f"| {d['controller']} | {label} | {_fmt(m['rms_error'])} | {_fmt(m['rms_control'])}"
                 f" | {_fmt(m['control_variation_per_s'])} | {m['diverged']}/{m['n']} |"
@@ -42,9 +49,9 @@ def optimisation_table(docs: list[tuple[str, dict]]) -> str:
     for path, d in docs:
         hist = d["history"]
         per = hist.get("per_step") or []
-        first = next((r["cost"] for r in per if r.get("valid", True) and "cost" in r), None)
-        if first is None and per:
-            first = per[0].get("best_cost")
+        first = hist.get("initial_cost")
+        if first is None:  # CMA-ES: the best cost of its first generation
+            first = next((r["cost"] for r in per if r.get("valid", True) and "cost" in r), None)
         change = d["heldout"]["rms_error_change_at_quarter_step"]
         rows.append(
             f"| {path} | {d['controller']} | {hist['method']} | {hist['rollouts']} "
