@@ -105,15 +105,19 @@ def _fingerprint(cfg, z0) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _save_checkpoint(path: Path, state, history, fingerprint: str) -> None:
-    leaves = jax.tree.leaves(state)
-    arrays = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(leaves)}
-    meta = json.dumps({"fingerprint": fingerprint, "history": history})
+def _write_npz(path: Path, meta: dict, arrays: dict) -> None:
+    """A checkpoint: ``meta`` as JSON beside the arrays, written atomically."""
     import io as _io
 
     buf = _io.BytesIO()
-    np.savez(buf, meta=np.asarray(meta), **arrays)
+    np.savez(buf, meta=np.asarray(json.dumps(meta)), **arrays)
     io.write_bytes_atomic(path, buf.getvalue())
+
+
+def _save_checkpoint(path: Path, state, history, fingerprint: str) -> None:
+    leaves = jax.tree.leaves(state)
+    arrays = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(leaves)}
+    _write_npz(path, {"fingerprint": fingerprint, "history": history}, arrays)
 
 
 def _load_checkpoint(path: Path, template, fingerprint: str):
@@ -314,7 +318,7 @@ def lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):
     return constraints, evaluate, X
 
 
-def _start_points(param, x0, unravel, cfg, constraints_fn) -> np.ndarray:
+def _start_points(x0, cfg, constraints_fn) -> np.ndarray:
     """``lbfgs.starts`` feasible starting points: ``x0``, then seeded perturbations of it by
     ``start_spread`` standard deviations in the unconstrained variables (halved until
     feasible)."""
@@ -352,11 +356,7 @@ def _save_starts(path: Path, starts, history, extra, fingerprint: str) -> None:
                 arrays[f"s{i}_{k}"] = np.asarray(v)
     meta = {"fingerprint": fingerprint, "history": history, "extra": extra,
             "reasons": [st.reason for st in starts]}  # fmt: skip
-    import io as _io
-
-    buf = _io.BytesIO()
-    np.savez(buf, meta=np.asarray(json.dumps(meta)), **arrays)
-    io.write_bytes_atomic(path, buf.getvalue())
+    _write_npz(path, meta, arrays)
 
 
 def _load_starts(path: Path, count: int, fingerprint: str):
@@ -398,7 +398,7 @@ def _run_lbfgs(cfg, objective, z0, train, *, out, resume, progress, stop_after):
         t0 -= extra["wall_s"]
         rollouts, initial, last = extra["rollouts"], extra["initial"], extra["last"]
     else:
-        X0 = _start_points(objective.param, x0, unravel, cfg, constraints)
+        X0 = _start_points(x0, cfg, constraints)
         C, Jc = (np.asarray(a) for a in constraints(jnp.asarray(X0)))
         evs = _evaluations(evaluate(jnp.asarray(X0)))
         rollouts = n_starts * batch
