@@ -6,7 +6,7 @@ see :mod:`dobjax.hermite`), so the metrics converge at the integrator's order in
 low-order quadrature's. :func:`summarize` reduces a :class:`~dobjax.simulation.Trajectory` to the
 same :class:`~dobjax.simulation.Summary` that :func:`~dobjax.simulation.rollout_summary`
 accumulates online, and :func:`from_summary` turns either into :class:`Metrics`. Errors are per
-axis (phi [rad], l [m]); controls are ``[u1, u2]``.
+axis (the arm's phi [rad], l [m]); controls are ``[u1, ..., un]``.
 """
 
 from __future__ import annotations
@@ -20,20 +20,18 @@ from dobjax.simulation import Summary, Trajectory, step_summary
 
 
 class Metrics(NamedTuple):
-    rms_error: Array  # (2,) RMS tracking error over the horizon
-    rms_error_after_1s: Array  # (2,) RMS tracking error over t >= 1 s (after transients)
-    mean_error_after_1s: Array  # (2,) time average of q - q_d over t >= 1 s (steady-state part)
-    max_abs_error: Array  # (2,) largest |q - q_d|
-    rms_control: Array  # (2,) RMS of u
-    control_variation_per_s: Array  # (2,) total variation of u divided by the horizon
+    rms_error: Array  # (n,) RMS tracking error over the horizon
+    rms_error_after_1s: Array  # (n,) RMS tracking error over t >= 1 s (after transients)
+    mean_error_after_1s: Array  # (n,) time average of q - q_d over t >= 1 s (steady-state part)
+    max_abs_error: Array  # (n,) largest |q - q_d|
+    rms_control: Array  # (n,) RMS of u
+    control_variation_per_s: Array  # (n,) total variation of u divided by the horizon
     diverged: Array  # () bool
 
 
 def tracking_error(traj: Trajectory) -> tuple[Array, Array]:
-    """``e = q - q_d`` and ``e'`` per sample, each of shape (N+1, 2)."""
-    e = jnp.stack([traj.x[:, 0], traj.x[:, 2]], axis=-1) - traj.reference.q
-    de = jnp.stack([traj.x[:, 1], traj.x[:, 3]], axis=-1) - traj.reference.dq
-    return e, de
+    """``e = q - q_d`` and ``e'`` per sample, each of shape (N+1, n)."""
+    return traj.x[:, 0::2] - traj.reference.q, traj.x[:, 1::2] - traj.reference.dq
 
 
 def summarize(traj: Trajectory, *, settle_time: float = 1.0) -> Summary:

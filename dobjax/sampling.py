@@ -34,20 +34,22 @@ def fixed(value: float) -> Range:
 class ScenarioDistribution(NamedTuple):
     """Independent draws around ``centre``; disturbance amplitudes and frequencies are scaled.
 
-    - ``params``: one range per plant parameter (an :class:`ArmParams` of ranges).
+    - ``params``: one range per plant parameter (the plant's parameter NamedTuple, e.g.
+      :class:`~dobjax.plant.ArmParams`, holding ranges).
     - ``amplitude_scale`` / ``frequency_scale``: one factor per axis and harmonic multiplying the
       centre's disturbance amplitudes and frequencies.
     - ``phase``: each harmonic's phase [rad]; ``bias``: constant disturbance per axis.
-    - ``initial_offset``: per state component ``[phi, phi', l, l']``, added to the start.
+    - ``initial_offset``: per state component (the arm's ``[phi, phi', l, l']``), added to the
+      start.
     """
 
     centre: Scenario
-    params: ArmParams
+    params: ArmParams  # any NamedTuple of ranges, one per parameter of the plant
     amplitude_scale: Range
     frequency_scale: Range
     phase: Range
     bias: Range
-    initial_offset: tuple[Range, Range, Range, Range]
+    initial_offset: tuple[Range, ...]  # (2n,)
 
 
 def _draw(key: Array, r: Range, shape, dtype) -> Array:
@@ -63,18 +65,20 @@ def sample_scenarios(dist: ScenarioDistribution, key: Array, n: int) -> Scenario
     c = dist.centre
     dtype = jnp.asarray(c.disturbance.amplitude).dtype
     keys = jax.random.split(key, 6)
-    pkeys = jax.random.split(keys[0], len(ArmParams._fields))
-    params = ArmParams(*(_draw(k, r, (n,), dtype) for k, r in zip(pkeys, dist.params, strict=True)))
+    pkeys = jax.random.split(keys[0], len(dist.params))
+    params = type(dist.params)(
+        *(_draw(k, r, (n,), dtype) for k, r in zip(pkeys, dist.params, strict=True))
+    )
     amp0 = jnp.asarray(c.disturbance.amplitude, dtype)
     freq0 = jnp.asarray(c.disturbance.frequency, dtype)
     shape = (n, *amp0.shape)
     disturbance = Disturbance(
-        bias=_draw(keys[1], dist.bias, (n, 2), dtype),
+        bias=_draw(keys[1], dist.bias, (n, amp0.shape[0]), dtype),
         amplitude=amp0[None] * _draw(keys[2], dist.amplitude_scale, shape, dtype),
         frequency=freq0[None] * _draw(keys[3], dist.frequency_scale, shape, dtype),
         phase=_draw(keys[4], dist.phase, shape, dtype),
     )
-    okeys = jax.random.split(keys[5], 4)
+    okeys = jax.random.split(keys[5], len(dist.initial_offset))
     offset = jnp.stack(
         [_draw(k, r, (n,), dtype) for k, r in zip(okeys, dist.initial_offset, strict=True)],
         axis=-1,
@@ -87,10 +91,11 @@ def sample_scenarios(dist: ScenarioDistribution, key: Array, n: int) -> Scenario
 
 
 class NoiseDistribution(NamedTuple):
-    """Measurement noise: the standard deviation of each state component ``[phi, phi', l, l']``
-    seen by the controller, one :class:`Range` each (drawn once per scenario)."""
+    """Measurement noise: the standard deviation of each state component (the arm's
+    ``[phi, phi', l, l']``) seen by the controller, one :class:`Range` each (drawn once per
+    scenario)."""
 
-    std: tuple[Range, Range, Range, Range]
+    std: tuple[Range, ...]  # (2n,)
 
 
 def scenario_key(key: Array, index: ArrayLike) -> Array:
@@ -116,14 +121,14 @@ def sample_scenarios_at(dist: ScenarioDistribution, key: Array, indices: ArrayLi
 def sample_noise_at(
     noise: NoiseDistribution, key: Array, indices: ArrayLike
 ) -> tuple[Array, Array]:
-    """Measurement noise of scenarios ``indices``: its standard deviation ``(n, 4)`` and the raw
+    """Measurement noise of scenarios ``indices``: its standard deviation ``(n, 2 dof)`` and the raw
     PRNG key ``(n, 2)`` of its samples, both from :func:`scenario_key` ``(key, i)`` (independent
     of the scenario's own draws)."""
     dtype = jnp.zeros(()).dtype  # float64 under jax_enable_x64
 
     def one(i):
         k = scenario_key(key, i)
-        skeys = jax.random.split(jax.random.fold_in(k, 1), 4)
+        skeys = jax.random.split(jax.random.fold_in(k, 1), len(noise.std))
         std = jnp.stack([_draw(sk, r, (), dtype) for sk, r in zip(skeys, noise.std, strict=True)])
         return std, jax.random.fold_in(k, 2)
 

@@ -1,8 +1,8 @@
 """Scenarios: reference trajectories, external disturbances and initial offsets (Section 5).
 
 A :class:`Scenario` is a pytree of arrays, so a batch of scenarios is the same pytree with a
-leading axis and ``jax.vmap`` runs them all. Per-axis arrays have the axis order
-``(phi, l)``.
+leading axis and ``jax.vmap`` runs them all. Per-axis arrays have one entry per position of the
+plant (``dobjax.plants``), for the arm in the order ``(phi, l)``.
 
 Reference, per axis: ``q_d(t) = offset + amplitude sin(2 pi frequency t + phase)``. The paper's is
 ``phi_d = pi/2 sin(2 pi t) + pi`` and ``l_d = 0.2 sin(2 pi t) + 1``.
@@ -11,8 +11,9 @@ Disturbance, per axis: ``d(t) = bias + sum_j amplitude_j sin(2 pi frequency_j t 
 The paper's is ``d1 = 25 sin(2 pi t) + 35 sin(20 pi t)`` and
 ``d2 = 25 sin(2 pi t) + 15 sin(20 pi t)``.
 
-The initial state is the reference's ``[q_d(0), q_d'(0)]`` plus ``initial_offset`` (zero in the
-paper's scenario: docs/conventions.md#not-given, start on the reference).
+The initial state is the reference's ``[q_d1(0), q_d1'(0), ..., q_dn(0), q_dn'(0)]`` plus
+``initial_offset`` (zero in the paper's scenario: docs/conventions.md#not-given, start on the
+reference).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from dobjax.plant import ArmParams
 
 
 class Reference(NamedTuple):
-    """Sinusoidal reference per axis; every field has shape (2,)."""
+    """Sinusoidal reference per axis; every field has shape (n,)."""
 
     offset: ArrayLike
     amplitude: ArrayLike
@@ -37,7 +38,7 @@ class Reference(NamedTuple):
 
 
 class Disturbance(NamedTuple):
-    """Sum of sinusoids per axis; ``bias`` (2,), the others (2, J) for J harmonics."""
+    """Sum of sinusoids per axis; ``bias`` (n,), the others (n, J) for J harmonics."""
 
     bias: ArrayLike
     amplitude: ArrayLike
@@ -48,10 +49,10 @@ class Disturbance(NamedTuple):
 class Scenario(NamedTuple):
     """One closed-loop experiment: the true plant, what it must track, what disturbs it."""
 
-    params: ArmParams
+    params: ArmParams  # the true plant's parameters (any pytree for another plant)
     reference: Reference
     disturbance: Disturbance
-    initial_offset: ArrayLike  # (4,) added to [phi_d(0), phi_d'(0), l_d(0), l_d'(0)]
+    initial_offset: ArrayLike  # (2n,) added to [q_d1(0), q_d1'(0), ...]: the arm's phi, then l
 
 
 class MeasurementNoise(NamedTuple):
@@ -61,12 +62,12 @@ class MeasurementNoise(NamedTuple):
     is the same pytree with a leading axis, like a batch of scenarios.
     """
 
-    std: ArrayLike  # (4,) standard deviation per state component [phi, phi', l, l']
+    std: ArrayLike  # (2n,) standard deviation per state component (the arm's [phi, phi', l, l'])
     key: Array  # (2,) uint32
 
 
 class ReferenceSample(NamedTuple):
-    """The reference and its first two derivatives at one instant; each (2,)."""
+    """The reference and its first two derivatives at one instant; each (n,)."""
 
     q: Array
     dq: Array
@@ -83,13 +84,13 @@ def reference_at(reference: Reference, t: ArrayLike) -> ReferenceSample:
 
 
 def disturbance_at(disturbance: Disturbance, t: ArrayLike) -> Array:
-    """Evaluates the external disturbance ``d(t)``, shape (2,)."""
+    """Evaluates the external disturbance ``d(t)``, shape (n,)."""
     arg = 2.0 * jnp.pi * jnp.asarray(disturbance.frequency) * t + disturbance.phase
     return disturbance.bias + sum_last(disturbance.amplitude * jnp.sin(arg))
 
 
 def initial_state(scenario: Scenario) -> Array:
-    """The plant's state at t = 0: on the reference, plus the scenario's offset; shape (4,)."""
+    """The plant's state at t = 0: on the reference, plus the scenario's offset; shape (2n,)."""
     r = reference_at(scenario.reference, 0.0)
-    x = jnp.stack([r.q[0], r.dq[0], r.q[1], r.dq[1]])
+    x = jnp.stack([r.q, r.dq], axis=-1).reshape(-1)
     return x + scenario.initial_offset

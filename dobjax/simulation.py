@@ -10,12 +10,15 @@ metrics of a trajectory give) so that memory does not grow with the horizon and,
 ``checkpoint="blocks"``, one per block of 10 steps; with ``checkpoint=True``, one per
 sqrt(n)-step segment).
 
-A rollout whose state stops being finite or whose arm length falls to ``min_length`` has
-diverged (docs/conventions.md#divergence): from that step on the state is frozen at its last
-valid value and ``diverged`` is set, so a batch never fills with NaN and every consumer can
-tell. An arm longer than ``max_length`` (100 m for a 1 m arm by default) counts as diverged too:
-the state is finite but has left every meaningful regime (an unstable loop growing
-exponentially).
+The plant is an argument (``plant=``, a :class:`dobjax.plants.Plant`; the telescopic arm by
+default), so the same rollout runs any fully actuated mechanical system (docs/plants.md).
+
+A rollout whose state stops being finite or leaves the plant's valid region has diverged
+(docs/conventions.md#divergence): from that step on the state is frozen at its last valid value
+and ``diverged`` is set, so a batch never fills with NaN and every consumer can tell. The arm's
+region ends where its length falls to ``min_length`` (1 mm) or exceeds ``max_length`` (100 m
+for a 1 m arm: an unstable loop growing exponentially); :func:`dobjax.plants.arm.plant` builds
+the arm with other bounds.
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ from jax import Array
 from dobjax import hermite, integrate
 from dobjax.controllers.base import Controller, split_axes
 from dobjax.fastmath import sum_last, unstack
-from dobjax.plant import arm_dynamics
+from dobjax.plants.arm import ARM
+from dobjax.plants.base import Plant
 from dobjax.scenario import (
     MeasurementNoise,
     ReferenceSample,
@@ -46,12 +50,12 @@ class Trajectory(NamedTuple):
     """A rollout sampled at ``N + 1`` instants ``t = 0, dt, ..., N dt``."""
 
     t: Array  # (N+1,)
-    x: Array  # (N+1, 4) plant state [phi, phi', l, l']
-    reference: ReferenceSample  # fields (N+1, 2)
-    u: Array  # (N+1, 2) plant input
-    u_dot: Array  # (N+1, 2) its time derivative along the closed-loop flow
+    x: Array  # (N+1, 2n) plant state (the arm's [phi, phi', l, l'])
+    reference: ReferenceSample  # fields (N+1, n)
+    u: Array  # (N+1, n) plant input
+    u_dot: Array  # (N+1, n) its time derivative along the closed-loop flow
     estimate: Any  # controller estimates, leading axis N+1
-    diverged: Array  # () bool: the state became non-finite or l reached min_length
+    diverged: Array  # () bool: the state became non-finite or left the plant's valid region
     diverged_at: Array  # () time of divergence, +inf if it never diverged
 
 
@@ -65,7 +69,7 @@ def num_steps(horizon: float, dt: float) -> int:
     return n
 
 
-def closed_loop(controller: Controller, gains: Any, scenario: Scenario):
+def closed_loop(controller: Controller, gains: Any, scenario: Scenario, *, plant: Plant = ARM):
     """The closed-loop vector field ``f(t, (x, c)) -> ((x', c'), Sample)``, from ``t`` alone.
 
     The sample records the control, its time derivative along the closed-loop flow (one
@@ -74,7 +78,8 @@ def closed_loop(controller: Controller, gains: Any, scenario: Scenario):
     rollout integrates (:func:`_field`), fed with the reference and the disturbance evaluated
     at ``t`` instead of advanced by rotations.
     """
-    field = _field(controller, gains, scenario.params, None)
+    _check_scenario(plant, scenario)
+    field = _field(controller, gains, scenario.params, None, plant)
 
     def inputs(t):
         ref = lambda t_: reference_at(scenario.reference, t_)  # noqa: E731
@@ -88,7 +93,7 @@ def closed_loop(controller: Controller, gains: Any, scenario: Scenario):
     return f
 
 
-def _field(controller: Controller, gains: Any, params, noise: MeasurementNoise | None):
+def _field(controller: Controller, gains: Any, params, noise: MeasurementNoise | None, plant):
     """The closed-loop field at one instant from its inputs there:
     ``dynamics(t, y, (r, r_dot, d), k, with_sample) -> (y_dot, Sample or None)``, ``k`` the step
     (for the measurement noise)."""
@@ -99,12 +104,12 @@ def _field(controller: Controller, gains: Any, params, noise: MeasurementNoise |
     def dynamics(t, y, inputs, k, with_sample):
         x, c = y
         r, r_dot, d = inputs
-        # The plant and the controller get the state as its four components, split once per
-        # stage: each split is one concatenation in reverse mode (fastmath.unstack).
+        # The plant and the controller get the state as its components, split once per stage:
+        # each split is one concatenation in reverse mode (fastmath.unstack).
         xs = unstack(x)
         xm = xs if noise is None else unstack(_measurement(noise, k, x))
         out = law(t, xm, c, r)
-        x_dot = arm_dynamics(params, xs, out.u, d)
+        x_dot = plant.dynamics(params, xs, out.u, d)
         y_dot = (x_dot, out.state_dot)
         if not with_sample:
             return y_dot, None
@@ -123,26 +128,45 @@ class _Sample(NamedTuple):
     reference: ReferenceSample
 
 
-def _options(horizon, dt, integrator, min_length, max_length) -> dict:
-    """The static options both entry points pass to :func:`_scan`, checked."""
-    n = _check_options(horizon, dt, integrator)
-    return dict(n=n, dt=dt, integrator=integrator, min_length=min_length, max_length=max_length)
+class _Options(NamedTuple):
+    """The static options the three entry points pass to :func:`_scan`, checked."""
+
+    n: int  # steps
+    dt: float
+    integrator: str
+    plant: Plant
 
 
-def _check_options(horizon: float, dt: float, integrator: str) -> int:
+def _options(horizon, dt, integrator, plant, scenario) -> _Options:
     n = num_steps(horizon, dt)
     if integrator not in integrate.INTEGRATORS:
         raise ValueError(
             f"integrator must be one of {sorted(integrate.INTEGRATORS)}, got {integrator!r}"
         )
-    return n
+    if not isinstance(plant, Plant):
+        raise TypeError(f"plant must be a dobjax.plants.Plant, got {type(plant).__name__}")
+    _check_scenario(plant, scenario)
+    return _Options(n, dt, integrator, plant)
+
+
+def _check_scenario(plant: Plant, scenario: Scenario) -> None:
+    """The scenario's per-axis arrays must have one entry per degree of freedom of the plant."""
+    n = plant.dof
+    axes = jnp.shape(scenario.reference.offset)[-1:]
+    offset = jnp.shape(scenario.initial_offset)[-1:]
+    if axes != (n,) or offset != (2 * n,):
+        raise ValueError(
+            f"plant {plant.name!r} has {n} degrees of freedom, but the scenario's reference has "
+            f"{axes[0] if axes else 1} axes and its initial offset {offset[0] if offset else 1} "
+            f"components (expected {n} and {2 * n})"
+        )
 
 
 class _Signals(NamedTuple):
     """``sin`` and ``cos`` of every sinusoid's phase at the current instant."""
 
-    reference: tuple[Array, Array]  # (2,) each
-    disturbance: tuple[Array, Array]  # (2, J) each
+    reference: tuple[Array, Array]  # (n,) each
+    disturbance: tuple[Array, Array]  # (n, J) each
 
 
 def _rotation(omega, dt, dtype):
@@ -166,8 +190,8 @@ class _TimeSignals(NamedTuple):
     error grows by about one ulp per step: ~1e-12 relative after 10^4 steps).
     """
 
-    omega_ref: Array  # (2,)
-    omega_dist: Array  # (2, J)
+    omega_ref: Array  # (n,)
+    omega_dist: Array  # (n, J)
     rotations: tuple  # per node offset (0.5, 1.0): ((ref cos, sin), (dist cos, sin))
 
 
@@ -210,22 +234,29 @@ def _measurement(noise: MeasurementNoise | None, k, x):
     return x + noise.std * z
 
 
+class _ScanResult(NamedTuple):
+    """What :func:`_scan` returns."""
+
+    acc: Any  # emit's accumulator after the last sample
+    outs: Any  # emit's outputs stacked over the steps 0..N-1
+    final: Any  # emit's output for the sample at t = N dt (None without samples)
+    diverged: Array  # () bool
+    diverged_at: Array  # () time of divergence, +inf if none
+    end: Any  # the closed loop's state (x, controller state) at t = N dt
+
+
 def _scan(
     controller,
     gains,
     scenario,
+    opts: _Options,
     *,
-    n,
-    dt,
-    integrator,
-    min_length,
-    max_length,
     emit,
     emit_init,
-    checkpoint=False,
+    checkpoint: str = "none",
     noise=None,
     samples=True,
-):
+) -> _ScanResult:
     """The shared scan: integrates, flags divergence and folds ``emit`` over the samples.
 
     ``emit(acc, k, t, x, sample) -> (acc, out)`` sees the sample at the start of each step and
@@ -238,7 +269,8 @@ def _scan(
     O(sqrt(n)) carries instead of O(n); ``"blocks"`` nests it in blocks of :data:`BLOCK_STEPS`
     steps, each recomputed whole in reverse mode with its steps' residuals.
     """
-    tableau = integrate.TABLEAUS[integrator]
+    n, dt, plant = opts.n, opts.dt, opts.plant
+    tableau = integrate.TABLEAUS[opts.integrator]
     x0 = initial_state(scenario)
     dtype = x0.dtype
     ts, sig0 = _time_signals(scenario, dt, dtype)
@@ -247,11 +279,13 @@ def _scan(
     )
     y0 = (x0, c0)
 
-    dynamics = _field(controller, gains, scenario.params, noise)
+    dynamics = _field(controller, gains, scenario.params, noise, plant)
 
     def is_bad(y):
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(y)]))
-        return ~finite | (y[0][2] <= min_length) | (y[0][2] > max_length)
+        if plant.out_of_range is None:
+            return ~finite
+        return ~finite | plant.out_of_range(y[0])
 
     def step(y, sig, t, k):
         nodes = {0.0: sig}
@@ -270,7 +304,7 @@ def _scan(
     # compile instead of the step and a separate final evaluation (the tuning step's cold
     # compile: 0.7 s less), for 1/N more work. Nested segments keep the separate evaluation,
     # as N + 1 steps have no segment length that divides them.
-    fold = samples and checkpoint in (False, "steps")
+    fold = samples and checkpoint in ("none", "steps")
 
     def body(carry, k):
         y, sig, diverged, diverged_at, acc = carry
@@ -295,23 +329,23 @@ def _scan(
         carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
     elif checkpoint == "blocks":
         carry, outs = _nested_scan(body, init, steps, _divisor_near(n, BLOCK_STEPS))
-    elif checkpoint:
+    elif checkpoint == "segments":
         carry, outs = _nested_scan(jax.checkpoint(body), init, steps, _segment_length(n))
     else:
         carry, outs = jax.lax.scan(body, init, steps)
     y_final, sig_final, diverged, diverged_at, acc = carry
     if not samples:
-        return acc, outs, None, diverged, diverged_at, y_final
+        return _ScanResult(acc, outs, None, diverged, diverged_at, y_final)
     if fold:
         out_final = jax.tree.map(lambda o: o[n], outs)
         outs = jax.tree.map(lambda o: o[:n], outs)
-        return acc, outs, out_final, diverged, diverged_at, y_final
+        return _ScanResult(acc, outs, out_final, diverged, diverged_at, y_final)
     t_final = jnp.asarray(n, dtype) * jnp.asarray(dt, dtype)  # as the scan's k * dt
     _, sample_final = dynamics(
         t_final, y_final, _inputs(scenario, ts, sig_final), jnp.asarray(n, dtype), True
     )
     acc, out_final = emit(acc, jnp.asarray(n, dtype), t_final, y_final[0], sample_final)
-    return acc, outs, out_final, diverged, diverged_at, y_final
+    return _ScanResult(acc, outs, out_final, diverged, diverged_at, y_final)
 
 
 @jax.custom_jvp
@@ -344,8 +378,26 @@ def _tie_jvp(primals, tangents):
     return x, jax.tree.map(tie, dx)
 
 
-#: Reverse-mode policies of :func:`rollout_summary` (``True`` is ``"segments"``).
-CHECKPOINTS = (False, True, "segments", "steps", "blocks")
+#: Reverse-mode policies of :func:`rollout_summary` by name: ``"none"`` stores every step's
+#: residuals, ``"steps"`` one carry per step, ``"blocks"`` one per block of
+#: :data:`BLOCK_STEPS` steps, ``"segments"`` one per segment of about sqrt(n) steps.
+POLICIES = ("none", "steps", "blocks", "segments")
+
+#: Every value ``checkpoint=`` takes: the names, and ``False`` / ``True`` for ``"none"`` /
+#: ``"segments"``.
+CHECKPOINTS = (False, True, *POLICIES)
+
+
+def _policy(checkpoint) -> str:
+    """The policy's name for any value of :data:`CHECKPOINTS`."""
+    if checkpoint is False:
+        return "none"
+    if checkpoint is True:
+        return "segments"
+    if isinstance(checkpoint, str) and checkpoint in POLICIES:
+        return checkpoint
+    raise ValueError(f"checkpoint must be one of {CHECKPOINTS}, got {checkpoint!r}")
+
 
 #: Steps per block of the ``"blocks"`` policy (a divisor of the step count where one is near).
 BLOCK_STEPS = 10
@@ -402,8 +454,7 @@ def rollout(
     horizon: float = 5.0,
     dt: float = 1e-3,
     integrator: str = "rk4",
-    min_length: float = 1e-3,
-    max_length: float = 100.0,
+    plant: Plant = ARM,
     noise: MeasurementNoise | None = None,
 ) -> Trajectory:
     """Simulates one closed-loop scenario and returns its sampled trajectory.
@@ -415,8 +466,8 @@ def rollout(
       horizon: simulated time [s]; static.
       dt: integration step [s]; static.
       integrator: ``"rk4"`` (default), ``"heun"`` or ``"euler"``; static.
-      min_length: arm length [m] at or below which the rollout counts as diverged; static.
-      max_length: arm length [m] above which the rollout counts as diverged; static.
+      plant: the :class:`~dobjax.plants.Plant` (its dynamics and valid region); static. The
+        telescopic arm by default; ``scenario.params`` are its parameters.
       noise: optional measurement noise: the controller sees ``x + std * N(0, 1)``, one draw per
         step held over the step (a sampled sensor); the plant and the metrics use the true
         ``x``. ``None`` (default): noise-free.
@@ -424,16 +475,18 @@ def rollout(
     Returns:
       The :class:`Trajectory` with its divergence flag.
     """
-    opts = _options(horizon, dt, integrator, min_length, max_length)
-    n = opts["n"]
+    opts = _options(horizon, dt, integrator, plant, scenario)
+    n = opts.n
 
     def emit(acc, k, t, x, sample):
         return acc, (x, sample)
 
-    _, (xs, samples), (x_final, sample_final), diverged, diverged_at, _ = _scan(
-        controller, gains, scenario, emit=emit, emit_init=lambda dtype: (), noise=noise,
-        **opts,
-    )  # fmt: skip
+    res = _scan(
+        controller, gains, scenario, opts, emit=emit, emit_init=lambda dtype: (), noise=noise
+    )
+    xs, samples = res.outs
+    x_final, sample_final = res.final
+    diverged, diverged_at = res.diverged, res.diverged_at
 
     def append(seq, last):
         return jax.tree.map(lambda s, v: jnp.concatenate([s, v[None]], axis=0), seq, last)
@@ -449,7 +502,7 @@ def rollout(
 class FinalState(NamedTuple):
     """Where a rollout ends: the closed loop's state at ``t = N dt`` and its divergence flag."""
 
-    x: Array  # (4,) plant state [phi, phi', l, l'] (frozen at the divergence if it diverged)
+    x: Array  # (2n,) plant state (frozen at the divergence if it diverged)
     controller_state: Any  # the controller's state (observer states, estimates)
     diverged: Array  # () bool
     diverged_at: Array  # () time of divergence, +inf if it never diverged
@@ -463,8 +516,7 @@ def rollout_final(
     horizon: float = 5.0,
     dt: float = 1e-3,
     integrator: str = "rk4",
-    min_length: float = 1e-3,
-    max_length: float = 100.0,
+    plant: Plant = ARM,
     noise: MeasurementNoise | None = None,
 ) -> FinalState:
     """Integrates one closed-loop scenario to the horizon and keeps only its end state.
@@ -474,12 +526,13 @@ def rollout_final(
     solve of the closed loop, plus the divergence flags. For terminal costs and sets of end
     states; ``dobjax bench`` times it against the baselines that integrate the same loop.
     """
-    opts = _options(horizon, dt, integrator, min_length, max_length)
-    _, _, _, diverged, diverged_at, (x, c) = _scan(
-        controller, gains, scenario, emit=lambda acc, k, t, x, sample: (acc, ()),
-        emit_init=lambda dtype: (), noise=noise, samples=False, **opts,
+    opts = _options(horizon, dt, integrator, plant, scenario)
+    res = _scan(
+        controller, gains, scenario, opts, emit=lambda acc, k, t, x, sample: (acc, ()),
+        emit_init=lambda dtype: (), noise=noise, samples=False,
     )  # fmt: skip
-    return FinalState(x, c, diverged, diverged_at)
+    x, c = res.end
+    return FinalState(x, c, res.diverged, res.diverged_at)
 
 
 class Summary(NamedTuple):
@@ -490,13 +543,13 @@ class Summary(NamedTuple):
 
     horizon: Array  # () T
     settle_span: Array  # () length of the interval t >= settle_time
-    sq_error: Array  # (2,) integral of e^2 over [0, T]
-    sq_error_after: Array  # (2,) integral of e^2 over t >= settle_time
-    error_after: Array  # (2,) integral of e over t >= settle_time
-    max_abs_error: Array  # (2,)
-    sq_control: Array  # (2,) integral of u^2
-    control_variation: Array  # (2,) integral of |u'|
-    sq_control_rate: Array  # (2,) integral of u'^2
+    sq_error: Array  # (n,) integral of e^2 over [0, T]
+    sq_error_after: Array  # (n,) integral of e^2 over t >= settle_time
+    error_after: Array  # (n,) integral of e over t >= settle_time
+    max_abs_error: Array  # (n,)
+    sq_control: Array  # (n,) integral of u^2
+    control_variation: Array  # (n,) integral of |u'|
+    sq_control_rate: Array  # (n,) integral of u'^2
     diverged: Array  # () bool
     diverged_at: Array  # () time of divergence, +inf if none
 
@@ -533,8 +586,7 @@ def rollout_summary(
     dt: float = 1e-3,
     settle_time: float = 1.0,
     integrator: str = "rk4",
-    min_length: float = 1e-3,
-    max_length: float = 100.0,
+    plant: Plant = ARM,
     checkpoint: bool | str = False,
     noise: MeasurementNoise | None = None,
 ) -> Summary:
@@ -550,10 +602,9 @@ def rollout_summary(
     gradient from a few hundred scenarios up (``tuning.objective.checkpoint_policy``).
     ``sq_control_rate`` uses the trapezoidal rule (it needs ``u''``, which is not recorded).
     """
-    if checkpoint not in CHECKPOINTS:
-        raise ValueError(f"checkpoint must be one of {CHECKPOINTS}, got {checkpoint!r}")
-    opts = _options(horizon, dt, integrator, min_length, max_length)
-    n = opts["n"]
+    policy = _policy(checkpoint)
+    opts = _options(horizon, dt, integrator, plant, scenario)
+    n = opts.n
     h = dt
 
     def emit(acc, k, t, x, sample):
@@ -573,7 +624,7 @@ def rollout_summary(
         return (cur, new), ()
 
     def emit_init(dtype):
-        z2 = jnp.zeros(2, dtype)
+        z2 = jnp.zeros(plant.dof, dtype)
         sums = dict(
             sq_error=z2,
             sq_error_after=z2,
@@ -585,10 +636,12 @@ def rollout_summary(
         )
         return (z2, z2, z2, z2), sums
 
-    (_, sums), _, _, diverged, diverged_at, _ = _scan(
-        controller, gains, scenario, emit=emit, emit_init=emit_init, checkpoint=checkpoint,
-        noise=noise, **opts,
+    res = _scan(
+        controller, gains, scenario, opts, emit=emit, emit_init=emit_init, checkpoint=policy,
+        noise=noise,
     )  # fmt: skip
+    _, sums = res.acc
+    diverged, diverged_at = res.diverged, res.diverged_at
     dtype = diverged_at.dtype
     return Summary(
         horizon=jnp.asarray(n * dt, dtype),

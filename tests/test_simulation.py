@@ -14,6 +14,7 @@ from scipy.integrate import solve_ivp
 from dobjax import compute_metrics, paper, rollout
 from dobjax.integrate import rk4
 from dobjax.metrics import from_summary, summarize
+from dobjax.plants import arm
 from dobjax.scenario import initial_state, reference_at
 from dobjax.simulation import Summary, closed_loop, num_steps, rollout_final, rollout_summary
 
@@ -223,7 +224,8 @@ def test_rollout_final_flags_divergence():
 
 
 def test_length_limits_trigger_at_the_first_crossing():
-    """min_length and max_length flag at the first step whose state crosses them."""
+    """The arm's min_length and max_length (dobjax.plants.arm.plant) flag at the first step
+    whose state crosses them."""
     sc = scenario(paper.NOMINAL_PARAMS, sinusoids=False)  # l tracks 1 + 0.2 sin(2 pi t)
     dt = 1e-3
     free = run("computed_torque", sc, 1.0, dt)
@@ -233,7 +235,7 @@ def test_length_limits_trigger_at_the_first_crossing():
         ({"max_length": 1.1}, l > 1.1),
         ({"min_length": 0.9}, l <= 0.9),
     ):
-        traj = run("computed_torque", sc, 1.0, dt, **kw)
+        traj = run("computed_torque", sc, 1.0, dt, plant=arm.plant(**kw))
         k = int(np.argmax(crossed))  # first sample past the limit
         assert bool(traj.diverged), kw
         assert float(traj.diverged_at) == pytest.approx(k * dt, abs=1e-12), kw

@@ -42,6 +42,8 @@ from jax.typing import ArrayLike
 from dobjax.controllers.base import Controller, ControlOutput, pd_acceleration, split_axes
 from dobjax.fastmath import sincos, sum_last
 from dobjax.plant import ArmParams
+from dobjax.plants.arm import ARM
+from dobjax.plants.base import Plant
 
 
 class AdaptiveGains(NamedTuple):
@@ -67,8 +69,16 @@ def _nominal_theta(model: ArmParams) -> Array:
     )
 
 
-def adaptive(model: ArmParams, *, input_gain_floor: float = 0.1) -> Controller:
-    """Builds the adaptive observer controller; ``model`` gives M, g and the initial estimates."""
+def adaptive(model: ArmParams, *, plant: Plant = ARM, input_gain_floor: float = 0.1) -> Controller:
+    """Builds the adaptive observer controller; ``model`` gives M, g and the initial estimates.
+
+    Its regressor is the arm's own (Eq. 7): any other ``plant`` is refused (ValueError).
+    """
+    if plant.name != "arm":
+        raise ValueError(
+            f"the adaptive controller's regressor is the telescopic arm's (Eq. 7); it has none "
+            f"for plant {plant.name!r}"
+        )
     if not input_gain_floor > 0.0:
         raise ValueError(f"input_gain_floor must be positive, got {input_gain_floor}")
 

@@ -38,7 +38,8 @@ from jax.typing import ArrayLike
 from dobjax import design
 from dobjax.controllers.base import Controller, ControlOutput, pd_acceleration, split_axes
 from dobjax.fastmath import stack, sum_last, unstack
-from dobjax.plant import ArmParams, drift, input_gain, nominal_inverse
+from dobjax.plants.arm import ARM
+from dobjax.plants.base import Plant
 
 OBSERVER_INPUTS = ("uncorrected", "corrected")
 NOMINAL_MODELS = ("computed_torque", "double_integrator")
@@ -46,47 +47,51 @@ CORRECTION_GAIN_MODES = ("steady", "integrated")
 
 
 class DOBGains(NamedTuple):
-    """Gains of the DOB controller; axis 0 of every per-axis array is (phi, l)."""
+    """Gains of the DOB controller; axis 0 of every per-axis array is the plant's axis (the
+    arm's phi, l), n of them."""
 
-    k: ArrayLike  # (4,) [k1, k2, k3, k4] velocity and position gains of phi, then of l
-    observer: ArrayLike  # (2, 2) observer polynomial coefficients [c0, c1] per axis
-    P: ArrayLike  # (2, 2, 2) Lyapunov matrix per axis (Eq. 3)
-    K_o: ArrayLike  # (2, 2) correction gain per axis, one row each (Eq. 5)
+    k: ArrayLike  # (2n,) [k1, k2, ...] velocity and position gains of each axis in turn
+    observer: ArrayLike  # (n, 2) observer polynomial coefficients [c0, c1] per axis
+    P: ArrayLike  # (n, 2, 2) Lyapunov matrix per axis (Eq. 3)
+    K_o: ArrayLike  # (n, 2) correction gain per axis, one row each (Eq. 5)
 
 
 class DOBState(NamedTuple):
-    x_hat: Array  # (2, 2) observer state [q_hat, q_hat'] per axis
-    d_hat_o: Array  # (2,) uncorrected disturbance estimate per axis
-    K_o: Array | tuple  # (2, 2) correction gain integrated by (A6), or () for the steady one
+    x_hat: Array  # (n, 2) observer state [q_hat, q_hat'] per axis
+    d_hat_o: Array  # (n,) uncorrected disturbance estimate per axis
+    K_o: Array | tuple  # (n, 2) correction gain integrated by (A6), or () for the steady one
 
 
 def make_dob_gains(k: ArrayLike, observer: ArrayLike, Q: ArrayLike) -> DOBGains:
     """Derives ``P`` and ``K_o`` from the designer's choices, differentiably.
 
     Args:
-      k: (4,) tracking gains.
-      observer: (2, 2) observer polynomial coefficients ``[c0, c1]`` per axis.
-      Q: (2, 2, 2) symmetric positive definite Lyapunov weight per axis.
+      k: (2n,) tracking gains.
+      observer: (n, 2) observer polynomial coefficients ``[c0, c1]`` per axis.
+      Q: (n, 2, 2) symmetric positive definite Lyapunov weight per axis.
     """
     observer = jnp.asarray(observer)
     A_k = design.observer_error_matrix(observer)
     B = jnp.array([[0.0], [1.0]], dtype=A_k.dtype)
     # One call per axis, not a vmap: design checks concrete inputs (Hurwitz A_k, SPD Q, a real
     # stable solution of Eq. 5) and raises DesignError, which a vmap's tracers would skip.
-    P = jnp.stack([design.lyapunov(A_k[i], jnp.asarray(Q)[i]) for i in range(2)])
-    K_o = jnp.stack([design.correction_gain(A_k[i], B, P[i])[0] for i in range(2)])
+    n = observer.shape[0]
+    P = jnp.stack([design.lyapunov(A_k[i], jnp.asarray(Q)[i]) for i in range(n)])
+    K_o = jnp.stack([design.correction_gain(A_k[i], B, P[i])[0] for i in range(n)])
     return DOBGains(k=jnp.asarray(k), observer=observer, P=P, K_o=K_o)
 
 
 def dob(
-    model: ArmParams,
+    model,
     *,
+    plant: Plant = ARM,
     correction: bool = True,
     observer_input: str = "uncorrected",
     nominal: str = "computed_torque",
     correction_gain_mode: str = "steady",
 ) -> Controller:
-    """Builds the DOB controller; see the module docstring for the options."""
+    """Builds the DOB controller on the nominal ``model`` of ``plant`` (the arm by default); see
+    the module docstring for the options."""
     if observer_input not in OBSERVER_INPUTS:
         raise ValueError(f"observer_input must be one of {OBSERVER_INPUTS}, got {observer_input!r}")
     if nominal not in NOMINAL_MODELS:
@@ -107,11 +112,11 @@ def dob(
     def step(gains, state, t, x, r):
         del t
         q, dq = split_axes(x)
-        e = state.x_hat - stack([q, dq], axis=-1)  # observer error, (2, 2)
+        e = state.x_hat - stack([q, dq], axis=-1)  # observer error, (n, 2)
         K_o = state.K_o if integrated else gains.K_o
         d_hat = state.d_hat_o - sum_last(K_o * e) if correction else state.d_hat_o
         v = pd_acceleration(gains.k, q, dq, r) - d_hat
-        u = nominal_inverse(model, x, v) if nominal == "computed_torque" else v
+        u = plant.inverse(model, x, v) if nominal == "computed_torque" else v
         d_obs = state.d_hat_o if observer_input == "uncorrected" else d_hat
         c0, c1 = unstack(gains.observer)
         e0, e1 = unstack(e)
@@ -128,19 +133,18 @@ def dob(
 
 
 def _riccati_residual(K_o: Array, observer: Array, P: Array) -> Array:
-    """``K_o A_k + K_o B K_o + B^T P`` per axis (Eq. 5), rows of shape (2, 2)."""
-    A_k = design.observer_error_matrix(observer)  # (2, 2, 2)
+    """``K_o A_k + K_o B K_o + B^T P`` per axis (Eq. 5), rows of shape (n, 2)."""
+    A_k = design.observer_error_matrix(observer)  # (n, 2, 2)
     KA = jnp.einsum("ai,aij->aj", K_o, A_k)
     KBK = K_o[:, 1:2] * K_o
     return KA + KBK + P[:, 1, :]
 
 
-def lumped_disturbance(model: ArmParams, params: ArmParams, x: Array, u: Array, d: Array) -> Array:
+def lumped_disturbance(model, params, x: Array, u: Array, d: Array, *, plant: Plant = ARM) -> Array:
     """The true lumped disturbance ``w = q'' - v`` seen by the DOB in its default form.
 
-    ``v = b_n u + f_n`` is the acceleration the nominal model predicts for input ``u``, so
-    ``w`` holds the model mismatch and the external disturbance (Section 3.2), shape (2,).
+    ``v`` is the acceleration the nominal model predicts for input ``u`` (undisturbed), so
+    ``w`` holds the model mismatch and the external disturbance (Section 3.2), shape (n,).
     """
-    v = input_gain(model, x) * u + drift(model, x)
-    qdd = input_gain(params, x) * u + drift(params, x) - d
-    return qdd - v
+    v = plant.accelerations(model, x, u, jnp.zeros_like(u))
+    return plant.accelerations(params, x, u, d) - v

@@ -19,23 +19,24 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from dobjax.controllers.base import Controller, ControlOutput, split_axes, stateless_init
-from dobjax.plant import ArmParams, nominal_inverse
+from dobjax.plants.arm import ARM
+from dobjax.plants.base import Plant
 
 
 class SlidingModeGains(NamedTuple):
-    lam: ArrayLike  # (2,) sliding-surface slopes [lambda_1, lambda_2]
-    kappa: ArrayLike  # (2,) switching gains [kappa_1, kappa_2]
-    boundary: ArrayLike  # (2,) boundary-layer widths [phi_b, l_b]
+    lam: ArrayLike  # (n,) sliding-surface slopes [lambda_1, lambda_2]
+    kappa: ArrayLike  # (n,) switching gains [kappa_1, kappa_2]
+    boundary: ArrayLike  # (n,) boundary-layer widths [phi_b, l_b]
 
 
 def sliding_surface(gains: SlidingModeGains, x, r):
-    """``S = e' + lambda e`` per axis, shape (2,)."""
+    """``S = e' + lambda e`` per axis, shape (n,)."""
     q, dq = split_axes(x)
     return (dq - r.dq) + gains.lam * (q - r.q)
 
 
-def sliding_mode(model: ArmParams) -> Controller:
-    """Builds the boundary-layer sliding-mode controller for the nominal ``model``."""
+def sliding_mode(model, *, plant: Plant = ARM) -> Controller:
+    """Builds the boundary-layer sliding-mode controller for the nominal ``model`` of ``plant``."""
 
     def step(gains, state, t, x, r):
         del t
@@ -43,6 +44,6 @@ def sliding_mode(model: ArmParams) -> Controller:
         s = sliding_surface(gains, x, r)
         sat = jnp.clip(s / (gains.lam * gains.boundary), -1.0, 1.0)
         v = r.ddq - gains.lam * (dq - r.dq) - gains.kappa * sat
-        return ControlOutput(u=nominal_inverse(model, x, v), state_dot=state, estimate=())
+        return ControlOutput(u=plant.inverse(model, x, v), state_dot=state, estimate=())
 
     return Controller(stateless_init, step)
