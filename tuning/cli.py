@@ -64,6 +64,8 @@ def cmd_tune(args) -> int:
     from tuning.progress import Progress
 
     overrides: dict = {}
+    if args.plant is not None:
+        overrides["plant"] = args.plant
     if args.controller is not None:
         overrides["controller"] = args.controller
     if args.method is not None:
@@ -79,7 +81,9 @@ def cmd_tune(args) -> int:
             **overrides.get(section, {}), key: args.steps}})  # fmt: skip
     init_z = None
     if args.init is not None:
-        _, init_z, _, _ = gainset.read(args.init, expect_controller=cfg["controller"])
+        _, init_z, _, _ = gainset.read(
+            args.init, expect_controller=cfg["controller"], expect_plant=cfg["plant"]
+        )
     out = Path(args.out)
     if out.exists() and out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a folder, not a file")
@@ -140,6 +144,10 @@ def cmd_evaluate(args) -> int:
     if args.memory_budget is not None and not args.memory_budget > 0:
         raise UsageError(f"--memory-budget must be positive, got {args.memory_budget}")
     overrides: dict = {}
+    if args.plant is not None:
+        overrides["plant"] = args.plant
+    elif args.config is None:  # no config to say which: the gain files' plant
+        overrides["plant"] = evaluate.infer_plant(args.gains)
     if args.controller is not None:
         overrides["controller"] = args.controller
     elif args.config is None:  # no config to say which: the gain files' controller
@@ -153,8 +161,9 @@ def cmd_evaluate(args) -> int:
         overrides["evaluation"] = ev
     cfg = config.load(args.config, overrides)
     sets = evaluate.load_gain_sets(
-        args.gains, cfg["controller"], include_paper=cfg["evaluation"]["include_paper"]
-    )
+        args.gains, cfg["controller"], include_paper=cfg["evaluation"]["include_paper"],
+        plant=cfg["plant"],
+    )  # fmt: skip
     out = io.prepare_out_dir(args.out)  # after every input has been checked
     bar = Progress(1, f"evaluate {cfg['controller']}")
 
@@ -176,7 +185,7 @@ def cmd_evaluate(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from tuning import config, registry  # imports JAX: call runtime.cpu_devices() first
+    from tuning import config, plants, registry  # imports JAX: call runtime.cpu_devices() first
 
     p = argparse.ArgumentParser(
         prog="dobjax", description="Disturbance-observer-based tracking control in JAX."
@@ -199,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
         "tune", help="tune a controller's gains: L-BFGS on the gradients (or Adam, or CMA-ES)"
     )
     t.add_argument("--config", default=None, help="JSON config merged over the defaults")
+    t.add_argument("--plant", choices=plants.names(), help="default arm (or the config's)")
     t.add_argument("--controller", choices=registry.NAMES)
     t.add_argument("--method", choices=config.METHODS, help="default lbfgs")
     t.add_argument(
@@ -217,6 +227,11 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("evaluate", help="evaluate gain sets on many sampled scenarios")
     e.add_argument("--gains", nargs="+", required=True, metavar="FILE", help="gain-set files")
     e.add_argument("--config", default=None, help="JSON config merged over the defaults")
+    e.add_argument(
+        "--plant", choices=plants.names(),
+        help="the plant the gain files must be for (default: the config's, or without --config "
+        "the first gain file's)",
+    )  # fmt: skip
     e.add_argument(
         "--controller", choices=registry.NAMES,
         help="the controller the gain files must be for (default: the config's, or without "

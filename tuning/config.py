@@ -13,10 +13,9 @@ import math
 from pathlib import Path
 from typing import Any
 
-from dobjax import paper, simulation
-from dobjax.plant import ArmParams
+from dobjax import simulation
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
-from tuning import registry
+from tuning import plants, registry
 from tuning.errors import UserError
 from tuning.parameterisation import MAX_POLE_STEP
 
@@ -37,18 +36,16 @@ class ConfigError(UserError, ValueError):
     """An invalid configuration; the message names the key."""
 
 
-#: Per-axis error weights [phi, l]: the arm is about 1 m long, so an angle error of 1 rad moves
-#: the tip about 1 m, as does a length error of 1 m. Weights (1 m^2/rad^2, 1) make the tracking
-#: cost the mean squared tip displacement (for small errors) in m^2.
-_ERROR_WEIGHTS = [1.0, 1.0]
-
-DEFAULTS: dict[str, Any] = {
+#: The sections that depend on the plant ("distribution", "objective.error_weights",
+#: "evaluation.measurement_noise") come from its spec (:mod:`tuning.plants`): :func:`defaults`.
+_BASE: dict[str, Any] = {
+    "plant": "arm",
     "controller": "dob",
     "seed": 0,
     # dt None: 1e-3, or 2.5e-4 for the stiff adaptive loop (see dobjax.paper.DT_ADAPTIVE).
     "simulation": {"horizon": 5.0, "dt": None, "checkpoint": "auto"},
     "objective": {
-        "error_weights": _ERROR_WEIGHTS,
+        "error_weights": None,  # per axis, from the plant
         "control_weight": 0.0,
         "smoothness_weight": 0.0,
         "aggregate": "mean",
@@ -82,23 +79,8 @@ DEFAULTS: dict[str, Any] = {
     # max_pole [1/s]: no design pole faster (simulation.dt must resolve it); min_margin: of the
     # correction gain's Eq. (5); barrier: the weight of Adam's log-barrier
     "constraints": {"max_pole": 200.0, "min_margin": 0.05, "barrier": 0.01},
-    "distribution": {
-        "params": {
-            "M": [1.3, 1.7],
-            "alpha_m": {"low": 0.25, "high": 0.5, "log": True},
-            "alpha_s": [0.65, 1.05],
-            "alpha_f": [0.3, 0.6],
-            "k_m": {"low": 0.25, "high": 0.5, "log": True},
-            "k_s": [0.65, 1.05],
-            "k_f": [0.3, 0.6],
-            "g": 9.81,
-        },
-        "amplitude_scale": [0.75, 1.25],
-        "frequency_scale": [0.9, 1.1],
-        "phase": [0.0, 2.0 * math.pi],
-        "bias": 0.0,
-        "initial_offset": {"phi": 0.0, "dphi": 0.0, "l": 0.0, "dl": 0.0},
-    },
+    "distribution": None,  # the plant's: params, amplitude and frequency scales, phase, bias,
+    # and initial_offset per state component (the arm's phi, dphi, l, dl)
     # dobjax evaluate: the scenarios are drawn from "distribution" above (per scenario index, so
     # every gain set sees the same draws); measurement noise is evaluation only (tune ignores it).
     "evaluation": {
@@ -107,14 +89,30 @@ DEFAULTS: dict[str, Any] = {
         "chunk": None,  # scenarios per compiled batch; None: derived from memory_budget_mib
         "memory_budget_mib": 1024,
         "include_paper": True,
-        # standard deviation [rad, rad/s, m, m/s] of the noise on each measured state component
-        "measurement_noise": {"phi": 0.0, "dphi": 0.0, "l": 0.0, "dl": 0.0},
+        # standard deviation of the noise on each measured state component (the arm's phi
+        # [rad], dphi [rad/s], l [m], dl [m/s]), from the plant
+        "measurement_noise": None,
     },
 }
 
-NOISE_COMPONENTS = ("phi", "dphi", "l", "dl")
 
-_POSITIVE_PARAMS = {"M", "alpha_m", "k_m"}
+def defaults(plant: str = "arm") -> dict[str, Any]:
+    """The embedded defaults for the plant of that name (:mod:`tuning.plants`)."""
+    spec = plants.get(plant)
+    cfg = copy.deepcopy(_BASE)
+    cfg["plant"] = plant
+    cfg["objective"]["error_weights"] = list(spec.error_weights)
+    zeros = {c: 0.0 for c in spec.components}
+    cfg["distribution"] = {**copy.deepcopy(spec.distribution), "initial_offset": dict(zeros)}
+    cfg["evaluation"]["measurement_noise"] = dict(zeros)
+    return cfg
+
+
+#: The defaults of the default plant, the telescopic arm.
+DEFAULTS: dict[str, Any] = defaults("arm")
+
+#: The arm's state components, as the config names them.
+NOISE_COMPONENTS = plants.get("arm").components
 
 
 def _merge(base: dict, over: dict, path: str) -> dict:
@@ -185,7 +183,16 @@ def parse_range(v, key: str, *, positive=False, nonneg=False) -> Range:
 
 def validate(cfg: dict) -> dict:
     """Checks every value of a merged config; returns it unchanged or raises ConfigError."""
+    _choice(cfg["plant"], "plant", plants.names())
+    spec = plants.get(cfg["plant"])
     _choice(cfg["controller"], "controller", CONTROLLERS)
+    try:
+        registry.paper_gains(cfg["controller"], cfg["plant"])
+    except ValueError:
+        raise ConfigError(
+            f"config key 'controller': {cfg['controller']!r} is not available for plant "
+            f"{cfg['plant']!r} (the adaptive controller's regressor is the arm's, Eq. 7)"
+        ) from None
     _number(cfg["seed"], "seed", nonneg=True, integer=True)
     s = cfg["simulation"]
     _number(s["horizon"], "simulation.horizon", positive=True)
@@ -203,8 +210,11 @@ def validate(cfg: dict) -> dict:
         raise ConfigError("config key 'simulation.horizon' is not a whole number of steps dt")
     o = cfg["objective"]
     w = o["error_weights"]
-    if not isinstance(w, list) or len(w) != 2:
-        raise ConfigError("config key 'objective.error_weights' must be [w_phi, w_l]")
+    if not isinstance(w, list) or len(w) != spec.plant.dof:
+        raise ConfigError(
+            "config key 'objective.error_weights' must be one weight per axis ["
+            + ", ".join(f"w_{a}" for a in spec.axes) + "]"
+        )  # fmt: skip
     for i, wi in enumerate(w):
         _number(wi, f"objective.error_weights[{i}]", nonneg=True)
     _number(o["control_weight"], "objective.control_weight", nonneg=True)
@@ -274,7 +284,7 @@ def noise_distribution(cfg: dict) -> NoiseDistribution | None:
     n = cfg["evaluation"]["measurement_noise"]
     std = tuple(
         parse_range(n[k], f"evaluation.measurement_noise.{k}", nonneg=True)
-        for k in NOISE_COMPONENTS
+        for k in plants.get(cfg["plant"]).components
     )
     if all(r.low == 0.0 and r.high == 0.0 for r in std):
         return None
@@ -282,25 +292,28 @@ def noise_distribution(cfg: dict) -> NoiseDistribution | None:
 
 
 def distribution(cfg: dict) -> ScenarioDistribution:
-    """The scenario distribution of a config, centred on the paper's scenario."""
+    """The scenario distribution of a config, centred on the plant's default scenario (the
+    paper's, for the arm)."""
+    spec = plants.get(cfg["plant"])
     d = cfg["distribution"]
-    params = ArmParams(
+    fields = type(spec.nominal)._fields
+    params = type(spec.nominal)(
         *(
             parse_range(
                 d["params"][f],
                 f"distribution.params.{f}",
-                positive=f in _POSITIVE_PARAMS,
-                nonneg=f not in _POSITIVE_PARAMS,
+                positive=f in spec.positive,
+                nonneg=f not in spec.positive,
             )
-            for f in ArmParams._fields
+            for f in fields
         )
     )
     offsets = tuple(
         parse_range(d["initial_offset"][k], f"distribution.initial_offset.{k}")
-        for k in ("phi", "dphi", "l", "dl")
+        for k in spec.components
     )
     return ScenarioDistribution(
-        centre=paper.scenario(),
+        centre=spec.scenario(),
         params=params,
         amplitude_scale=parse_range(
             d["amplitude_scale"], "distribution.amplitude_scale", nonneg=True
@@ -315,8 +328,12 @@ def distribution(cfg: dict) -> ScenarioDistribution:
 
 
 def load(path: str | Path | None = None, overrides: dict | None = None) -> dict:
-    """Defaults, merged with the JSON file at ``path`` and then ``overrides``; validated."""
-    cfg = copy.deepcopy(DEFAULTS)
+    """Defaults, merged with the JSON file at ``path`` and then ``overrides``; validated.
+
+    The defaults are those of the plant the file or the overrides name (``"plant"``; the arm
+    if neither does), so that ``{"plant": "two_link"}`` alone is a complete config.
+    """
+    user = None
     if path is not None:
         p = Path(path)
         try:
@@ -335,6 +352,10 @@ def load(path: str | Path | None = None, overrides: dict | None = None) -> dict:
             ) from None
         if not isinstance(user, dict):
             raise ConfigError(f"config file '{p}' must hold a JSON object")
+    plant = (overrides or {}).get("plant", (user or {}).get("plant", "arm"))
+    _choice(plant, "plant", plants.names())
+    cfg = defaults(plant)
+    if user is not None:
         cfg = _merge(cfg, user, "")
     if overrides:
         cfg = _merge(cfg, overrides, "")

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tuning import io, registry
+from tuning import io, plants, registry
 from tuning import parameterisation as pz
 from tuning.errors import UserError
 
@@ -47,15 +47,15 @@ def variables_to_json(z) -> dict[str, Any]:
     return {k: np.asarray(v).tolist() for k, v in z._asdict().items()}
 
 
-def describe_gains(controller: str, gains) -> dict[str, Any]:
+def describe_gains(controller: str, gains, plant: str = "arm") -> dict[str, Any]:
     """Named plain numbers for a gains pytree; for the DOB also the derived P and K_o."""
-    param = pz.for_controller(controller)
+    param = pz.for_controller(controller, plant)
     named = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in param.names(gains).items()}
     out: dict[str, Any] = {"gains": named}
     if controller == "dob":
         Q = pz.dob_weight(gains)
-        out["gains"]["Q_phi"] = np.asarray(Q[0]).tolist()
-        out["gains"]["Q_l"] = np.asarray(Q[1]).tolist()
+        for i, a in enumerate(plants.get(plant).axes):
+            out["gains"][f"Q_{a}"] = np.asarray(Q[i]).tolist()
         out["derived"] = {"P": _plain(gains.P), "K_o": _plain(gains.K_o)}
     return out
 
@@ -65,8 +65,11 @@ def write(path, document: dict[str, Any]) -> Path:
     return io.write_text_atomic(Path(path), json.dumps(document, indent=2) + "\n")
 
 
-def read(path, *, expect_controller: str | None = None):
-    """Reads a gain-set file; returns ``(controller, variables, gains, document)``."""
+def read(path, *, expect_controller: str | None = None, expect_plant: str | None = None):
+    """Reads a gain-set file; returns ``(controller, variables, gains, document)``.
+
+    The file's plant is its ``"plant"`` (the arm where there is none, as in files written
+    before plants were an argument); ``expect_plant`` refuses another."""
     p = Path(path)
     try:
         doc = json.loads(p.read_text())
@@ -83,15 +86,27 @@ def read(path, *, expect_controller: str | None = None):
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise GainSetError(f"gain file '{p}' is not a dobjax gain set (format {FORMAT})")
     controller = doc.get("controller")
+    plant = doc.get("plant", "arm")
     try:
-        param = pz.for_controller(controller)
+        plants.get(plant)
+    except ValueError:
+        raise GainSetError(f"gain file '{p}' names an unknown plant {plant!r}") from None
+    if expect_plant is not None and plant != expect_plant:
+        raise GainSetError(f"gain file '{p}' holds gains for plant {plant!r}, not {expect_plant!r}")
+    try:
+        param = pz.for_controller(controller, plant)
     except ValueError:
         raise GainSetError(f"gain file '{p}' names an unknown controller {controller!r}") from None
     if expect_controller is not None and controller != expect_controller:
         raise GainSetError(
             f"gain file '{p}' holds gains for {controller!r}, not for {expect_controller!r}"
         )
-    template = param.from_gains(registry.paper_gains(controller))
+    try:
+        template = param.from_gains(registry.paper_gains(controller, plant))
+    except ValueError:
+        raise GainSetError(
+            f"gain file '{p}': controller {controller!r} is not available for plant {plant!r}"
+        ) from None
     raw = doc.get("variables")
     if not isinstance(raw, dict) or set(raw) != set(template._fields):
         raise GainSetError(f"gain file '{p}' has malformed 'variables' for {controller!r}")

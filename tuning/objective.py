@@ -28,7 +28,7 @@ from dobjax.controllers import base
 from dobjax.sampling import ScenarioDistribution, sample_scenarios
 from dobjax.simulation import Summary, rollout_summary
 from tuning import parameterisation as pz
-from tuning import registry
+from tuning import plants, registry
 from tuning.sharding import spread_batch
 
 
@@ -61,9 +61,10 @@ def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
     raise ValueError(f"unknown aggregate {how!r}")
 
 
-def controller_for(name: str) -> base.Controller:
-    """The controller of that name, designed on the paper's nominal model."""
-    return registry.controller(name)
+def controller_for(name: str, plant: str = "arm") -> base.Controller:
+    """The controller of that name on the plant of that name, designed on its nominal model
+    (the paper's, for the arm)."""
+    return registry.controller(name, plant=plant)
 
 
 #: Bytes per scenario and step that the ``"steps"`` policy keeps for the gradient: a bound on
@@ -111,16 +112,17 @@ class Objective(NamedTuple):
 
 def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None = None):
     """The objective of a validated config (see :mod:`tuning.config`)."""
-    name = cfg["controller"]
-    controller = controller_for(name)
-    param = pz.for_controller(name)
+    name, plant = cfg["controller"], cfg["plant"]
+    controller = controller_for(name, plant)
+    param = pz.for_controller(name, plant)
+    plant_value = plants.get(plant).plant
     sim, obj = cfg["simulation"], cfg["objective"]
     batch = cfg["training"]["batch"] if batch is None else batch
 
     def summary(gains, scenario, checkpoint):
         return rollout_summary(
             controller, gains, scenario, horizon=sim["horizon"], dt=sim["dt"],
-            checkpoint=checkpoint,
+            checkpoint=checkpoint, plant=plant_value,
         )  # fmt: skip
 
     def batch_loss(z, scenarios):

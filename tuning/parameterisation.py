@@ -33,6 +33,7 @@ from jax import Array
 
 from dobjax import controllers as ctl
 from dobjax import design
+from tuning import plants
 
 #: The largest ``|pole| dt`` a fixed step resolves: RK4's local error on ``y' = lambda y`` is
 #: ``(|lambda| dt)^5 / 120`` per step, 2.7e-6 at 0.2.
@@ -83,14 +84,14 @@ def _quadratic_fastest(c0: Array, c1: Array) -> Array:
 
 
 def _tracking_poles(k: Array) -> Array:
-    """(2,) fastest tracking-error pole per axis, ``s^2 + k1 s + k2`` and ``s^2 + k3 s + k4``."""
-    return _quadratic_fastest(jnp.stack([k[1], k[3]]), jnp.stack([k[0], k[2]]))
+    """(n,) fastest tracking-error pole per axis, ``s^2 + k1 s + k2``, ``s^2 + k3 s + k4``, ..."""
+    return _quadratic_fastest(k[1::2], k[0::2])
 
 
 class DOBVariables(NamedTuple):
-    log_k: Array  # (4,)
-    log_observer: Array  # (2, 2) log [c0, c1] per axis
-    chol_Q: Array  # (2, 3) Cholesky factor of Q per axis
+    log_k: Array  # (2n,)
+    log_observer: Array  # (n, 2) log [c0, c1] per axis
+    chol_Q: Array  # (n, 3) Cholesky factor of Q per axis
 
 
 def _dob_design(z: DOBVariables):
@@ -117,7 +118,7 @@ def _dob_matrices(z: DOBVariables):
 
 
 def _dob_poles(z: DOBVariables) -> Array:
-    """(6,): tracking, observer and estimator error system, per axis."""
+    """(3n,): tracking, observer and estimator error system, per axis."""
     k, c, A_k, P = _dob_matrices(z)
     B = jnp.asarray(_B, A_k.dtype)
     H = jax.vmap(lambda a, p: design.estimator_error_system(a, B, p))(A_k, P)
@@ -132,19 +133,21 @@ def _dob_margins(z: DOBVariables) -> Array:
     return jax.vmap(lambda a, p: design.correction_gain_margin(a, B, p))(A_k, P)
 
 
-def _dob_names(g: ctl.DOBGains) -> dict[str, Any]:
-    k = np.asarray(g.k)
-    return {
-        "k1": k[0], "k2": k[1], "k3": k[2], "k4": k[3],
-        "observer_phi": np.asarray(g.observer[0]).tolist(),
-        "observer_l": np.asarray(g.observer[1]).tolist(),
-    }  # fmt: skip
+def _dob_names(axes):
+    def names(g: ctl.DOBGains) -> dict[str, Any]:
+        observer = np.asarray(g.observer)
+        return {
+            **_k_names(g),
+            **{f"observer_{a}": observer[i].tolist() for i, a in enumerate(axes)},
+        }
+
+    return names
 
 
 class SlidingModeVariables(NamedTuple):
-    log_lam: Array  # (2,)
-    log_kappa: Array  # (2,)
-    log_boundary: Array  # (2,)
+    log_lam: Array  # (n,)
+    log_kappa: Array  # (n,)
+    log_boundary: Array  # (n,)
 
 
 def _smc_to_gains(z):
@@ -156,7 +159,7 @@ def _smc_from_gains(g):
 
 
 def _smc_poles(z):
-    """(4,): the sliding surface's pole and the boundary layer's, per axis."""
+    """(2n,): the sliding surface's pole and the boundary layer's, per axis."""
     g = _smc_to_gains(z)
     return jnp.concatenate([g.lam, g.kappa / (g.lam * g.boundary)])
 
@@ -185,7 +188,7 @@ def _ad_poles(z):
 
 
 class ComputedTorqueVariables(NamedTuple):
-    log_k: Array  # (4,)
+    log_k: Array  # (2n,)
 
 
 def _no_margin(z):
@@ -193,12 +196,13 @@ def _no_margin(z):
 
 
 def _k_names(g):
-    k = np.asarray(g.k)
-    return {"k1": k[0], "k2": k[1], "k3": k[2], "k4": k[3]}
+    return {f"k{i + 1}": v for i, v in enumerate(np.asarray(g.k))}
 
 
-def for_controller(name: str) -> Parameterisation:
-    """The parameterisation of one controller (``dob``, ``sliding_mode``, ``adaptive``, ...)."""
+def for_controller(name: str, plant: str = "arm") -> Parameterisation:
+    """The parameterisation of one controller (``dob``, ``sliding_mode``, ``adaptive``, ...)
+    on the plant of that name (:mod:`tuning.plants`: it names the axes in files)."""
+    axes = plants.get(plant).axes
     if name == "dob":
         return Parameterisation(
             name,
@@ -206,7 +210,7 @@ def for_controller(name: str) -> Parameterisation:
             lambda g: _dob_from_design(g.k, g.observer, dob_weight(g)),
             _dob_poles,
             _dob_margins,
-            _dob_names,
+            _dob_names(axes),
         )
     if name == "sliding_mode":
         return Parameterisation(
@@ -270,8 +274,8 @@ def barrier(param: Parameterisation, z, *, max_pole: float, min_margin: float) -
     return b + jnp.where(finite, -jnp.log(jnp.maximum(safe, tiny)), 0.0)
 
 
-def paper_gains(name: str):
-    """The paper's gains for one controller (the tuner's default start)."""
+def paper_gains(name: str, plant: str = "arm"):
+    """The paper's gains for one controller (the tuner's default start) on that plant."""
     from tuning import registry
 
-    return registry.paper_gains(name)
+    return registry.paper_gains(name, plant)

@@ -12,17 +12,21 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import jax.numpy as jnp
+
 from dobjax import controllers as ctl
 from dobjax import paper
 from dobjax.controllers.base import Controller
-from dobjax.plant import ArmParams
+from dobjax.design import coefficients_from_poles
+from tuning import plants
 
 
 class Entry(NamedTuple):
     name: str
-    factory: Callable[[ArmParams], Controller]  # the controller designed on a model
+    factory: Callable[..., Controller]  # factory(model, plant=...): designed on a model
     paper_gains: Callable[[], Any]  # the gains of Section 5 (the tuner's default start)
     dt: float  # default integration step [s] of tune and evaluate
+    per_axis: Callable[[int], Any] | None = None  # the start on a plant of n axes (not the arm)
 
 
 #: The adaptive loop is stiff (closed-loop Jacobian eigenvalues near 1e3 1/s at the paper's
@@ -31,10 +35,22 @@ class Entry(NamedTuple):
 CONTROLLERS: dict[str, Entry] = {
     e.name: e
     for e in (
-        Entry("dob", ctl.dob, paper.dob_gains, paper.DT),
-        Entry("sliding_mode", ctl.sliding_mode, paper.sliding_mode_gains, paper.DT),
+        Entry("dob", ctl.dob, paper.dob_gains, paper.DT, lambda n: _dob_per_axis(n)),
+        Entry(
+            "sliding_mode",
+            ctl.sliding_mode,
+            paper.sliding_mode_gains,
+            paper.DT,
+            lambda n: ctl.SlidingModeGains(*(jnp.full(n, v) for v in (15.0, 25.0, 0.05))),
+        ),
         Entry("adaptive", ctl.adaptive, paper.adaptive_gains, 2.5e-4),
-        Entry("computed_torque", ctl.computed_torque, paper.computed_torque_gains, paper.DT),
+        Entry(
+            "computed_torque",
+            ctl.computed_torque,
+            paper.computed_torque_gains,
+            paper.DT,
+            lambda n: ctl.ComputedTorqueGains(jnp.tile(jnp.asarray(paper.K_TRACKING[:2]), n)),
+        ),
     )
 }
 
@@ -50,11 +66,33 @@ def get(name: str) -> Entry:
         raise ValueError(f"unknown controller {name!r}") from None
 
 
-def controller(name: str, model: ArmParams = paper.NOMINAL_PARAMS) -> Controller:
-    """The controller of that name, designed on ``model`` (the paper's nominal model)."""
-    return get(name).factory(model)
+def _dob_per_axis(n: int) -> ctl.DOBGains:
+    """The paper's DOB design on every axis: gains 28 and 400, poles (-6, -8), Q = 20 I."""
+    c = jnp.asarray(coefficients_from_poles(*paper.DOB_OBSERVER_POLES))
+    return ctl.make_dob_gains(
+        jnp.tile(jnp.asarray(paper.K_TRACKING[:2]), n),
+        jnp.stack([c] * n),
+        paper.DOB_Q_SCALE * jnp.stack([jnp.eye(2)] * n),
+    )
 
 
-def paper_gains(name: str):
-    """The paper's gains for the controller of that name."""
-    return get(name).paper_gains()
+def controller(name: str, model: Any = None, *, plant: str = "arm") -> Controller:
+    """The controller of that name for the plant of that name (:mod:`tuning.plants`), designed
+    on ``model`` (by default the plant's nominal model: the paper's for the arm).
+
+    ``ValueError`` if the controller does not exist for that plant (the adaptive one is the
+    arm's alone)."""
+    spec = plants.get(plant)
+    return get(name).factory(spec.nominal if model is None else model, plant=spec.plant)
+
+
+def paper_gains(name: str, plant: str = "arm"):
+    """The tuner's default start for the controller of that name: the paper's gains on the arm
+    (Section 5), the paper's per-axis design repeated on every axis of another plant."""
+    entry = get(name)
+    if plant == "arm":
+        return entry.paper_gains()
+    spec = plants.get(plant)
+    if entry.per_axis is None:
+        raise ValueError(f"controller {name!r} has no gains for plant {plant!r}")
+    return entry.per_axis(spec.plant.dof)

@@ -26,7 +26,7 @@ from dobjax.metrics import from_summary
 from dobjax.sampling import sample_scenarios
 from dobjax.simulation import rollout_summary
 from tuning import config as cfglib
-from tuning import gainset, io, lbfgs, optimise, programs
+from tuning import gainset, io, lbfgs, optimise, plants, programs
 from tuning import parameterisation as pz
 from tuning.errors import UserError
 from tuning.objective import controller_for, make_objective
@@ -65,23 +65,28 @@ def check_start(param, z, cfg) -> None:
 
 
 @functools.lru_cache(maxsize=16)
-def _batch_metrics(controller_name: str, horizon: float, dt: float):
-    """One compiled evaluation per (controller, horizon, step), shared by all gain sets."""
-    controller = controller_for(controller_name)
+def _batch_metrics(controller_name: str, horizon: float, dt: float, plant: str):
+    """One compiled evaluation per (controller, horizon, step, plant), shared by all gain sets."""
+    controller = controller_for(controller_name, plant)
+    plant_value = plants.get(plant).plant
 
     @jax.jit
     def run(gains, scenarios):
-        s = jax.vmap(lambda sc: rollout_summary(controller, gains, sc, horizon=horizon, dt=dt))(
-            scenarios
-        )
+        s = jax.vmap(
+            lambda sc: rollout_summary(
+                controller, gains, sc, horizon=horizon, dt=dt, plant=plant_value
+            )
+        )(scenarios)
         return jax.vmap(from_summary)(s)
 
     return run
 
 
-def heldout_metrics(controller_name: str, gains, scenarios, *, horizon: float, dt: float):
+def heldout_metrics(
+    controller_name: str, gains, scenarios, *, horizon: float, dt: float, plant: str = "arm"
+):
     """Per-axis mean RMS error, RMS control, control variation and divergence count."""
-    run = _batch_metrics(controller_name, horizon, dt)
+    run = _batch_metrics(controller_name, horizon, dt, plant)
     m = jax.tree.map(np.asarray, run(gains, scenarios))
     ok = ~m.diverged
     n_ok = int(ok.sum())
@@ -151,12 +156,12 @@ def tune(
     ``stop_after`` ends the run after that many steps without writing a result (as an
     interruption would, leaving the checkpoint): for testing ``--resume``.
     """
-    name = cfg["controller"]
+    name, plant = cfg["controller"], cfg["plant"]
     sim, opt_cfg = cfg["simulation"], cfg["optimizer"]
     dist = cfglib.distribution(cfg)
     objective = make_objective(cfg, dist)
     param = objective.param
-    z0 = param.from_gains(pz.paper_gains(name)) if init_z is None else init_z
+    z0 = param.from_gains(pz.paper_gains(name, plant)) if init_z is None else init_z
     check_start(param, z0, cfg)
     train_key, heldout_key = _keys(cfg["seed"])
     train = objective.sample(train_key)
@@ -174,9 +179,9 @@ def tune(
     gains = param.to_gains(z)
     gains0 = param.to_gains(z0)
     h, dt = sim["horizon"], sim["dt"]
-    start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt)
-    tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt)
-    fine = heldout_metrics(name, gains, heldout, horizon=h, dt=dt / 4)
+    start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt, plant=plant)
+    tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt, plant=plant)
+    fine = heldout_metrics(name, gains, heldout, horizon=h, dt=dt / 4, plant=plant)
     step_change = None
     if tuned["rms_error"] is not None and fine["rms_error"] is not None:
         step_change = float(
@@ -185,7 +190,8 @@ def tune(
         )  # fmt: skip
     doc = {
         "controller": name,
-        **gainset.describe_gains(name, gains),
+        **({} if plant == "arm" else {"plant": plant}),
+        **gainset.describe_gains(name, gains, plant),
         "variables": gainset.variables_to_json(z),
         "seed": cfg["seed"],
         "config": cfg,
@@ -469,8 +475,11 @@ def report(doc: dict[str, Any]) -> str:
     def fmt(v):
         return "n/a" if v is None else ", ".join(f"{x:.4g}" for x in v)
 
+    axes = ", ".join(plants.get(doc.get("plant", "arm")).axes)
+    controls = ", ".join(f"u{i + 1}" for i in range(len(h["start"]["rms_control"] or [0, 0])))
     rows = [
-        "| gains | mean RMS error [phi, l] | RMS control [u1, u2] | variation [1/s] | diverged |",
+        f"| gains | mean RMS error [{axes}] | RMS control [{controls}] | variation [1/s] "
+        "| diverged |",
         "|---|---|---|---|---|",
     ]
     for label, key in (

@@ -55,7 +55,6 @@ import numpy as np
 from tuning import config as cfglib
 from tuning import gainset, io, registry
 from tuning.evaluate.engine import (
-    CONTROLS,
     INFLUENCE_SAMPLE,
     PER_AXIS,
     Engine,
@@ -80,6 +79,7 @@ __all__ = [
     "default_chunk",
     "evaluate",
     "infer_controller",
+    "infer_plant",
     "influence",
     "load_gain_sets",
     "make_engine",
@@ -99,13 +99,21 @@ def infer_controller(paths: list[str]) -> str:
     return gainset.read(paths[0])[0]
 
 
-def load_gain_sets(paths: list[str], controller: str, *, include_paper: bool) -> list[GainSet]:
-    """Reads every gain file (each must be for ``controller``), the paper's gains first."""
+def infer_plant(paths: list[str]) -> str:
+    """The plant of the first gain file (the arm for a file that names none)."""
+    return gainset.read(paths[0])[3].get("plant", "arm")
+
+
+def load_gain_sets(
+    paths: list[str], controller: str, *, include_paper: bool, plant: str = "arm"
+) -> list[GainSet]:
+    """Reads every gain file (each must be for ``controller`` on ``plant``), the paper's gains
+    (the tuner's default start, on another plant) first."""
     sets = []
     if include_paper:
-        sets.append(GainSet("paper", "paper", registry.paper_gains(controller)))
+        sets.append(GainSet("paper", "paper", registry.paper_gains(controller, plant)))
     for p in paths:
-        _, _, gains, _ = gainset.read(p, expect_controller=controller)
+        _, _, gains, _ = gainset.read(p, expect_controller=controller, expect_plant=plant)
         label = Path(p).stem
         taken = {s.label for s in sets}
         k = 2
@@ -127,7 +135,7 @@ def make_engine(cfg: dict, *, devices=None) -> Engine:
     return Engine(
         cfg["controller"], cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
         horizon=sim["horizon"], dt=sim["dt"], error_weights=cfg["objective"]["error_weights"],
-        seed=cfg["evaluation"]["seed"], devices=devices,
+        seed=cfg["evaluation"]["seed"], devices=devices, plant=cfg["plant"],
     )  # fmt: skip
 
 
@@ -150,7 +158,9 @@ def evaluate(
     e = cfg["evaluation"]
     engine = make_engine(cfg, devices=devices) if engine is None else engine
     writes = out is not None and jax.process_index() == 0
-    table = TableWriter(Path(out) / "scenarios.csv") if writes else None
+    table = (
+        TableWriter(Path(out) / "scenarios.csv", engine.axes, engine.controls) if writes else None
+    )
     try:
         res = run(
             engine, sets, e["scenarios"], chunk=e["chunk"], budget_mib=e["memory_budget_mib"],
@@ -172,17 +182,24 @@ def evaluate(
     return doc
 
 
+def _axis_labels(engine: Engine) -> list[str]:
+    if engine.plant_name == "arm":
+        return ["phi [rad]", "l [m]"]
+    return [f"{a} [rad]" if engine.plant_name == "two_link" else a for a in engine.axes]
+
+
 def _document(cfg: dict, engine: Engine, sets, res: Results) -> dict[str, Any]:
     e, sim = cfg["evaluation"], cfg["simulation"]
     return {
         "format": FORMAT,
         "controller": cfg["controller"],
+        "plant": cfg["plant"],
         "scenarios": e["scenarios"],
         "seed": e["seed"],
         "horizon": sim["horizon"],
         "dt": sim["dt"],
         "measurement_noise": engine.noise is not None,
-        "axes": {"error": ["phi [rad]", "l [m]"], "control": list(CONTROLS)},
+        "axes": {"error": _axis_labels(engine), "control": list(engine.controls)},
         "execution": {
             "devices": [str(d) for d in engine.devices],
             "processes": jax.process_count(),

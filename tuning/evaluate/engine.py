@@ -19,7 +19,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from dobjax.metrics import from_summary
-from dobjax.plant import ArmParams
 from dobjax.sampling import (
     NoiseDistribution,
     ScenarioDistribution,
@@ -28,7 +27,7 @@ from dobjax.sampling import (
 )
 from dobjax.simulation import rollout, rollout_summary
 from tuning import config as cfglib
-from tuning import registry, sharding
+from tuning import plants, registry, sharding
 
 AXES = ("phi", "l")
 CONTROLS = ("u1", "u2")
@@ -89,9 +88,14 @@ class Engine:
         error_weights,
         seed: int,
         devices=None,
+        plant: str = "arm",
     ):
         self.controller_name = controller
-        self.controller = registry.controller(controller)
+        self.controller = registry.controller(controller, plant=plant)
+        spec = plants.get(plant)
+        self.plant_name, self.plant = plant, spec.plant
+        self.axes, self.components = spec.axes, spec.components
+        self.controls = tuple(f"u{i + 1}" for i in range(spec.plant.dof))
         self.dist, self.noise = dist, noise
         self.horizon, self.dt = horizon, dt
         self.error_weights = tuple(float(w) for w in error_weights)
@@ -125,7 +129,7 @@ class Engine:
         def one(scenario, nz):
             s = rollout_summary(
                 self.controller, gains, scenario, horizon=self.horizon, dt=self.dt,
-                **self._noise_kw(nz),
+                plant=self.plant, **self._noise_kw(nz),
             )  # fmt: skip
             m = from_summary(s)
             out = {k: getattr(m, k) for k in PER_AXIS}
@@ -198,7 +202,7 @@ class Engine:
             def f(g, sc, nz):
                 return rollout(
                     self.controller, g, sc, horizon=self.horizon, dt=self.dt,
-                    **self._noise_kw(nz),
+                    plant=self.plant, **self._noise_kw(nz),
                 )  # fmt: skip
 
             self._rollout = jax.jit(f)
@@ -231,26 +235,29 @@ def _total(mem):
     return mem["temp"] + mem["argument"] + mem["output"] - mem["alias"]
 
 
-def parameter_columns(scenarios, noise) -> dict[str, np.ndarray]:
-    """The sampled quantities of a batch of scenarios (host arrays), one named column each."""
+def parameter_columns(
+    scenarios, noise, axes=AXES, components=cfglib.NOISE_COMPONENTS
+) -> dict[str, np.ndarray]:
+    """The sampled quantities of a batch of scenarios (host arrays), one named column each;
+    ``axes`` and ``components`` name the plant's axes and state components (the arm's)."""
     cols: dict[str, np.ndarray] = {}
-    for f in ArmParams._fields:
+    for f in type(scenarios.params)._fields:
         cols[f] = np.asarray(getattr(scenarios.params, f))
     d = scenarios.disturbance
     bias = np.asarray(d.bias)
-    for a, ax in enumerate(AXES):
+    for a, ax in enumerate(axes):
         cols[f"d_bias_{ax}"] = bias[:, a]
     for name in ("amplitude", "frequency", "phase"):
         v = np.asarray(getattr(d, name))
-        for a, ax in enumerate(AXES):
+        for a, ax in enumerate(axes):
             for j in range(v.shape[-1]):
                 cols[f"d_{name}_{ax}_{j + 1}"] = v[:, a, j]
     off = np.asarray(scenarios.initial_offset)
-    for k, comp in enumerate(cfglib.NOISE_COMPONENTS):
+    for k, comp in enumerate(components):
         cols[f"offset_{comp}"] = off[:, k]
     if noise is not None:
         std = np.asarray(noise[0])
-        for k, comp in enumerate(cfglib.NOISE_COMPONENTS):
+        for k, comp in enumerate(components):
             cols[f"noise_std_{comp}"] = std[:, k]
     return cols
 
@@ -332,7 +339,7 @@ def run(
             host_nz = (
                 None if noise is None else jax.tree.map(lambda a, v=valid: _to_host(a)[:v], noise)
             )
-            cols = parameter_columns(host_sc, host_nz)
+            cols = parameter_columns(host_sc, host_nz, engine.axes, engine.components)
             if start < INFLUENCE_SAMPLE:
                 take = min(valid, INFLUENCE_SAMPLE - start)
                 for k, v in cols.items():

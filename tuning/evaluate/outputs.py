@@ -23,10 +23,10 @@ from tuning import io, plots
 from tuning.evaluate.engine import AXES, CONTROLS, PER_AXIS, Engine, Results
 
 
-def metric_columns() -> list[str]:
+def metric_columns(axes=AXES, controls=CONTROLS) -> list[str]:
     cols = []
     for k in PER_AXIS:
-        names = CONTROLS if k in ("rms_control", "control_variation_per_s") else AXES
+        names = controls if k in ("rms_control", "control_variation_per_s") else axes
         cols += [f"{k}_{a}" for a in names]
     return [*cols, "weighted_rms_error", "diverged", "diverged_at"]
 
@@ -39,8 +39,9 @@ class TableWriter:
     """The per-scenario CSV, streamed to a temporary file and renamed into place by
     :meth:`commit` (so the folder never holds a partial table)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, axes=AXES, controls=CONTROLS):
         self.path = Path(path)
+        self.axes, self.controls = tuple(axes), tuple(controls)
         fd, self.tmp = tempfile.mkstemp(
             dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
         )
@@ -51,7 +52,9 @@ class TableWriter:
     def write(self, start: int, labels: list[str], params: dict, metrics: list[dict]) -> None:
         names = list(params)
         if self.header is None:
-            self.header = ["gain_set", "scenario", *names, *metric_columns()]
+            self.header = [
+                "gain_set", "scenario", *names, *metric_columns(self.axes, self.controls)
+            ]  # fmt: skip
             self.writer.writerow(self.header)
         n = len(next(iter(params.values())))
         pcols = [[_fmt(float(x)) for x in params[k]] for k in names]
@@ -96,10 +99,13 @@ def _cell(v, digits=4):
 
 
 def comparison_table(summary: dict[str, Any]) -> str:
-    """Markdown: every gain set side by side (RMS error statistics per axis [phi rad, l m])."""
+    """Markdown: every gain set side by side (RMS error statistics per axis)."""
+    named = summary.get("axes", {"error": ["phi", "l"], "control": ["u1", "u2"]})
+    axes = ", ".join(a.split(" ")[0] for a in named["error"])
+    controls = ", ".join(named["control"])
     rows = [
-        "| gain set | diverged | RMS error mean [phi, l] | p50 | p90 | p99 | max "
-        "| mean RMS control [u1, u2] | mean control variation [1/s] "
+        f"| gain set | diverged | RMS error mean [{axes}] | p50 | p90 | p99 | max "
+        f"| mean RMS control [{controls}] | mean control variation [1/s] "
         "| most influential parameter (Spearman) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]

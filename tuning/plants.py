@@ -1,0 +1,132 @@
+"""The plants the commands know, by name (config key ``"plant"``, flag ``--plant``).
+
+Each :class:`PlantSpec` holds what the edge needs of a plant (:mod:`dobjax.plants`): the
+:class:`~dobjax.plants.Plant` itself, the nominal model the controllers are designed on, the
+default scenario at the centre of its distribution, the distribution's JSON defaults (so that
+``{"plant": "two_link"}`` alone is a complete config), which parameters must be positive, and
+the per-axis error weights of the tuning cost. :func:`register` adds a user's plant, after
+which ``tune``, ``evaluate`` and the Python API take it by name (docs/plants.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from dobjax import paper
+from dobjax.plants import ARM, Plant, two_link
+from dobjax.scenario import Scenario
+
+
+class PlantSpec(NamedTuple):
+    name: str
+    plant: Plant
+    nominal: Any  # parameters of the model the controllers are designed on (a NamedTuple)
+    scenario: Callable[[], Scenario]  # the default scenario: the distribution's centre
+    distribution: dict  # JSON defaults of the config's "distribution" section
+    positive: frozenset  # parameters whose range must be positive (the others non-negative)
+    error_weights: tuple  # per-axis weights of the tuning cost (config objective.error_weights)
+    description: str = ""
+
+    @property
+    def axes(self) -> tuple[str, ...]:
+        return self.plant.axis_names()
+
+    @property
+    def components(self) -> tuple[str, ...]:
+        """Names of the state components ``[q1, dq1, ...]`` (the arm's phi, dphi, l, dl)."""
+        return tuple(n for a in self.axes for n in (a, "d" + a))
+
+
+def _distribution(params: dict, bias) -> dict:
+    return {
+        "params": params,
+        "amplitude_scale": [0.75, 1.25],
+        "frequency_scale": [0.9, 1.1],
+        "phase": [0.0, 2.0 * math.pi],
+        "bias": bias,
+    }
+
+
+ARM_SPEC = PlantSpec(
+    "arm",
+    ARM,
+    paper.NOMINAL_PARAMS,
+    paper.scenario,
+    _distribution(
+        {
+            "M": [1.3, 1.7],
+            "alpha_m": {"low": 0.25, "high": 0.5, "log": True},
+            "alpha_s": [0.65, 1.05],
+            "alpha_f": [0.3, 0.6],
+            "k_m": {"low": 0.25, "high": 0.5, "log": True},
+            "k_s": [0.65, 1.05],
+            "k_f": [0.3, 0.6],
+            "g": 9.81,
+        },
+        0.0,
+    ),
+    frozenset({"M", "alpha_m", "k_m"}),
+    # the arm is about 1 m long: an angle error of 1 rad moves the tip about 1 m, as does a
+    # length error of 1 m, so weights (1 m^2/rad^2, 1) make the cost a tip displacement in m^2
+    (1.0, 1.0),
+    "the telescopic arm of Section 4.1",
+)
+
+TWO_LINK_SPEC = PlantSpec(
+    "two_link",
+    two_link.PLANT,
+    two_link.NOMINAL_PARAMS,
+    two_link.scenario,
+    _distribution(
+        {
+            "m1": [1.0, 1.4],
+            "m2": [1.0, 2.0],
+            "l1": 1.0,
+            "lc1": 0.5,
+            "lc2": [0.5, 0.75],
+            "I1": [0.08, 0.12],
+            "I2": [0.08, 0.2],
+            "f1": [0.2, 0.6],
+            "f2": [0.2, 0.6],
+            "g": 9.81,
+        },
+        [-2.0, 2.0],
+    ),
+    frozenset({"m1", "m2", "l1", "lc1", "lc2", "I1", "I2"}),
+    (1.0, 1.0),  # both joints in rad
+    "the planar two-link arm (dobjax.plants.two_link)",
+)
+
+_PLANTS: dict[str, PlantSpec] = {s.name: s for s in (ARM_SPEC, TWO_LINK_SPEC)}
+
+
+def names() -> tuple[str, ...]:
+    return tuple(_PLANTS)
+
+
+def get(name: str) -> PlantSpec:
+    """The spec of that name; ``ValueError`` naming it if there is none."""
+    try:
+        return _PLANTS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown plant {name!r}") from None
+
+
+def register(spec: PlantSpec) -> PlantSpec:
+    """Makes a user's plant known by ``spec.name`` (replacing one of the same name, except the
+    shipped ones). Its default distribution must name every parameter of ``spec.nominal``."""
+    if spec.name in ("arm", "two_link") and _PLANTS[spec.name] is not spec:
+        raise ValueError(f"plant name {spec.name!r} is taken by a shipped plant")
+    fields = set(type(spec.nominal)._fields)
+    given = set(spec.distribution.get("params", {}))
+    if given != fields:
+        raise ValueError(
+            f"plant {spec.name!r}: the distribution's params {sorted(given)} must be the "
+            f"parameters {sorted(fields)}"
+        )
+    if len(spec.error_weights) != spec.plant.dof:
+        raise ValueError(f"plant {spec.name!r}: one error weight per axis ({spec.plant.dof})")
+    _PLANTS[spec.name] = spec
+    return spec
