@@ -142,13 +142,15 @@ def _color(i: int) -> str:
     return _EVAL_COLORS[i % len(_EVAL_COLORS)]
 
 
-def rms_distribution_figure(path: Path, sets) -> Path:
+def rms_distribution_figure(path: Path, sets, axes=AXES) -> Path:
     """Histograms (log-spaced bins) of the per-axis RMS error of each gain set.
 
-    ``sets``: ``(label, rms_error (m, 2) of the non-diverged scenarios, number diverged)``.
+    ``sets``: ``(label, rms_error (m, n) of the non-diverged scenarios, number diverged)``;
+    ``axes``: a label per axis (the arm's by default).
     """
-    fig, axs = plt.subplots(1, 2, figsize=(10, 3.8))
-    for a in range(2):
+    fig, axs = plt.subplots(1, len(axes), figsize=(5 * len(axes), 3.8), squeeze=False)
+    axs = axs[0]
+    for a in range(len(axes)):
         vals = [v[:, a] for _, v, _ in sets if len(v)]
         vals = [v[v > 0] for v in vals]
         allv = np.concatenate(vals) if vals else np.array([1.0])
@@ -165,7 +167,7 @@ def rms_distribution_figure(path: Path, sets) -> Path:
                 axs[a].hist(v[:, a], bins=bins, histtype="step", lw=1.4, color=_color(i), label=lab)
                 axs[a].axvline(np.median(v[:, a]), color=_color(i), lw=0.8, ls="--")
         axs[a].set_xscale("log")
-        axs[a].set_xlabel(f"RMS error {AXES[a]}")
+        axs[a].set_xlabel(f"RMS error {axes[a]}")
         axs[a].set_ylabel("scenarios")
         axs[a].grid(alpha=0.3)
     axs[0].legend(fontsize=7)
@@ -194,24 +196,26 @@ def influence_figure(path: Path, sets, max_points: int = 2000) -> Path:
     return _save(fig, path)
 
 
-def worst_figure(path: Path, worst) -> Path:
+def worst_figure(path: Path, worst, axes=AXES) -> Path:
     """Tracking errors and controls of each gain set's worst scenario (up to a divergence).
 
-    ``worst``: ``(label, scenario index, Trajectory)`` with host arrays.
+    ``worst``: ``(label, scenario index, Trajectory)`` with host arrays; ``axes``: a label per
+    axis (the arm's by default).
     """
-    fig, axs = plt.subplots(2, 2, figsize=(11, 6), sharex=True)
+    n = len(axes)
+    fig, axs = plt.subplots(2, n, figsize=(5.5 * n, 6), sharex=True, squeeze=False)
     for i, (label, index, tr) in enumerate(worst):
         keep = tr.t <= float(tr.diverged_at)
         lab = f"{label}: scenario {index}"
         if bool(tr.diverged):
             lab += f" (diverged at {float(tr.diverged_at):.3g} s)"
-        for a, col in enumerate((0, 2)):
-            e = tr.x[keep, col] - tr.reference.q[keep, a]
+        for a in range(n):
+            e = tr.x[keep, 2 * a] - tr.reference.q[keep, a]
             axs[0, a].plot(tr.t[keep], e, color=_color(i), lw=1.0, label=lab)
             axs[1, a].plot(tr.t[keep], tr.u[keep, a], color=_color(i), lw=0.8)
-    for a in range(2):
-        axs[0, a].set_ylabel(f"error {AXES[a]}")
-        axs[1, a].set_ylabel(("u1", "u2")[a])
+    for a in range(n):
+        axs[0, a].set_ylabel(f"error {axes[a]}")
+        axs[1, a].set_ylabel(f"u{a + 1}")
         axs[1, a].set_xlabel("t [s]")
         for r in range(2):
             axs[r, a].grid(alpha=0.3)

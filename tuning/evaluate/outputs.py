@@ -147,10 +147,11 @@ def figures(out: Path, engine: Engine, sets, res: Results, doc) -> list[Path]:
             None if w["diverged"] else _weighted(compute_metrics(traj), engine.error_weights)
         )
         worst.append((s.label, w["index"], traj))
-    paths = [plots.rms_distribution_figure(out / "fig_rms_error.png", dist)]
+    axes = tuple(doc["axes"]["error"])
+    paths = [plots.rms_distribution_figure(out / "fig_rms_error.png", dist, axes)]
     if infl:
         paths.append(plots.influence_figure(out / "fig_influence.png", infl))
-    paths.append(plots.worst_figure(out / "fig_worst.png", worst))
+    paths.append(plots.worst_figure(out / "fig_worst.png", worst, axes))
     return paths
 
 
