@@ -65,6 +65,6 @@ def test_findings_of_takes_the_last_marker_line():
 def test_every_committed_notebook_has_findings():
     nbformat = pytest.importorskip("nbformat")
     paths = execute.notebooks()
-    assert [p.stem[:2] for p in paths] == ["01", "02", "03", "04"]
+    assert [p.stem[:2] for p in paths] == ["01", "02", "03", "04", "05"]
     for p in paths:
         assert execute.findings_of(nbformat.read(p, as_version=4)) is not None, p.name
