@@ -102,7 +102,6 @@ def cmd_tune(args) -> int:
 
 def cmd_bench(args) -> int:
     import importlib.util
-    import json
     from pathlib import Path
 
     from tuning import io
@@ -123,7 +122,7 @@ def cmd_bench(args) -> int:
     except (BaselineMismatchError, WorkerError) as e:  # not the user's doing: exit 1
         print(f"dobjax bench: error: {e}", file=sys.stderr)
         return 1
-    io.write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
+    io.write_text_atomic(out, io.dumps_strict(doc, indent=2) + "\n")
     print(report.table(doc))
     print(f"wrote {out} in {doc['wall_s']:.1f} s")
     return 0

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tuning import io
+
 CONTROLLERS = ("dob", "computed_torque", "sliding_mode", "adaptive")
 METHODS = ("lbfgs", "adam", "cmaes")
 
@@ -46,7 +48,10 @@ def run_one(work: Path, controller: str, method: str, seed: int, extra: list[str
     doc = json.loads(out.read_text())
     h = doc["history"]
     rows = h["per_step"]
-    best = np.minimum.accumulate([np.inf if r["cost"] is None else r["cost"] for r in rows])
+    # the best cost so far; a rejected step's cost (null, or NaN in files of older versions) is
+    # no candidate, and inf until a first valid one
+    costs = [np.inf if r["cost"] is None else r["cost"] for r in rows]
+    best = np.fmin.accumulate(np.where(np.isnan(costs), np.inf, costs)) if costs else np.array([])
     return {
         "label": label,
         "controller": controller,
@@ -90,7 +95,7 @@ def cmd_run(args) -> int:
     keep = {r["label"] for r in records}
     doc = {"runs": [r for r in old if r["label"] not in keep] + records}
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1) + "\n")
+    out.write_text(io.dumps_strict(doc, indent=1) + "\n")
     print(f"wrote {out}")
     return 0
 

@@ -62,7 +62,7 @@ def describe_gains(controller: str, gains) -> dict[str, Any]:
 
 def write(path, document: dict[str, Any]) -> Path:
     document = {"format": FORMAT, **document, "versions": versions()}
-    return io.write_text_atomic(Path(path), json.dumps(document, indent=2) + "\n")
+    return io.write_text_atomic(Path(path), io.dumps_strict(document, indent=2) + "\n")
 
 
 def read(path, *, expect_controller: str | None = None):

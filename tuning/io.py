@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
@@ -41,7 +42,7 @@ def write_text_atomic(path: Path, text: str) -> Path:
 
 def prepare_out_dir(out: str | os.PathLike) -> Path:
     """Creates the output folder; a clear error if the path is a file or cannot be made."""
-    path = Path(out)
+    path = check_out_path(out)
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {str(path)!r} exists and is not a folder")
     try:
@@ -49,3 +50,108 @@ def prepare_out_dir(out: str | os.PathLike) -> Path:
     except OSError as e:
         raise UsageError(f"cannot create output folder {str(path)!r}: {e.strerror}") from None
     return path
+
+
+# -- JSON: strict on the way out, one-line errors on the way in
+
+
+def finite_or_none(obj):
+    """``obj`` with every non-finite float (NaN, +-inf, numpy's too) replaced by ``None``;
+    numpy scalars and arrays become plain Python numbers and lists."""
+    import math
+
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_or_none(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return finite_or_none(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def dumps_strict(obj, **kwargs) -> str:
+    """Standard JSON: non-finite numbers written as ``null`` (:func:`finite_or_none`), never as
+    the ``NaN`` / ``Infinity`` that most parsers refuse."""
+    import json
+
+    return json.dumps(finite_or_none(obj), allow_nan=False, **kwargs)
+
+
+def read_json(path, what: str, error=UsageError) -> dict:
+    """The JSON object of the file at ``path``; any problem (missing, unreadable, not UTF-8, not
+    JSON, nested too deep, not an object) raises ``error`` with one line naming ``what`` and the
+    file."""
+    import json
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise error(f"{what} '{p}' does not exist") from None
+    except IsADirectoryError:
+        raise error(f"{what} '{p}' is a folder, not a file") from None
+    except UnicodeDecodeError:
+        raise error(f"{what} '{p}' is not UTF-8 text") from None
+    except OSError as e:
+        raise error(f"cannot read {what} '{p}': {e.strerror}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise error(f"{what} '{p}' is not valid JSON: {e.msg} at line {e.lineno}") from None
+    except RecursionError:
+        raise error(f"{what} '{p}' is nested too deeply to read") from None
+    except ValueError as e:  # e.g. an integer of more digits than Python converts
+        raise error(f"{what} '{p}' is not usable JSON: {_first_line(e)}") from None
+    if not isinstance(doc, dict):
+        raise error(f"{what} '{p}' must hold a JSON object, not a JSON {_json_type(doc)}")
+    return doc
+
+
+def _first_line(e: BaseException) -> str:
+    return (str(e).strip().splitlines() or [type(e).__name__])[0]
+
+
+def _json_type(v) -> str:
+    return {list: "array", str: "string", bool: "boolean", type(None): "null"}.get(
+        type(v), "number"
+    )
+
+
+def check_out_path(out, flag: str = "--out") -> Path:
+    """An output path that can be made, checked without creating anything: not empty, and its
+    nearest existing ancestor is a folder."""
+    s = str(out)
+    if not s.strip():
+        raise UsageError(f"{flag} must not be empty")
+    if "\x00" in s:
+        raise UsageError(f"{flag} must not contain a NUL character")
+    path = Path(s)
+    for parent in [path, *path.parents]:
+        if parent.exists() or parent.is_symlink():
+            if parent != path and not parent.is_dir():
+                raise UsageError(f"{flag} {s!r}: {str(parent)!r} exists and is not a folder")
+            break
+    return path
+
+
+def missing_folders(path: Path) -> list[Path]:
+    """The folders of ``path`` (itself included) that do not exist yet, outermost first."""
+    out = []
+    for p in [Path(path), *Path(path).parents]:
+        if p.exists():
+            break
+        out.append(p)
+    return out[::-1]
+
+
+def remove_empty_folders(folders: list[Path]) -> None:
+    """Removes those of ``folders`` (as :func:`missing_folders` listed them) that are empty."""
+    for p in reversed(folders):
+        with contextlib.suppress(OSError):
+            p.rmdir()

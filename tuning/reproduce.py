@@ -9,7 +9,6 @@ hold: a claim that fails is reported as failing, with the reason.
 from __future__ import annotations
 
 import functools
-import json
 from typing import Any, NamedTuple
 
 import jax
@@ -322,7 +321,7 @@ def write_outputs(out_dir, results: dict[str, Result], claims: list[Claim]) -> l
 
     doc = metrics_document(results, derived_gains())
     written = [
-        io.write_text_atomic(out_dir / "metrics.json", json.dumps(doc, indent=2) + "\n"),
+        io.write_text_atomic(out_dir / "metrics.json", io.dumps_strict(doc, indent=2) + "\n"),
         io.write_text_atomic(out_dir / "claims.md", claims_markdown(claims)),
     ]
     written += plots.reproduction_figures(out_dir, results)

@@ -260,6 +260,8 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
             "rms_error": np.asarray(info.rms_error).tolist(),
             "rollouts": done * batch, "wall_s": time.perf_counter() - t0,
         }  # fmt: skip
+        if not row["valid"]:  # the file writes its cost (NaN) as null: say why
+            row["rejected"] = _rejection(row, int(state.good_diverged))
         history.append(row)
         if progress is not None:
             progress(done, total, f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}")
@@ -281,6 +283,18 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
         "compile_s": compile_s,
     }
     return z, history, summary
+
+
+def _rejection(row: dict, good_diverged: int) -> str:
+    """Why Adam's step rejected its evaluation (:func:`tuning.optimise.make_step`)."""
+    if row["diverged"] > good_diverged:
+        return (
+            f"{row['diverged']} training scenarios diverged, more than the {good_diverged} "
+            "of the last valid point"
+        )
+    if not np.isfinite(row["grad_norm"]):
+        return "the gradient is not finite"
+    return "the cost is not finite"
 
 
 def lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):

@@ -44,7 +44,6 @@ statistic, which are therefore never NaN (``null`` when every scenario diverged)
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -161,7 +160,7 @@ def evaluate(
             return doc
         out = Path(out)
         written = figures(out, engine, sets, res, doc) if plots else []
-        summary = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+        summary = io.dumps_strict(doc, indent=2) + "\n"
         written.append(io.write_text_atomic(out / "summary.json", summary))
         written.insert(0, table.commit())  # the table last: no partial output if interrupted
     except BaseException:
