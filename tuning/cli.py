@@ -7,6 +7,7 @@ stderr naming the problem and exit code 2, without a traceback or a half-written
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -18,11 +19,14 @@ _cpu_devices = cpu_devices
 
 
 def cmd_reproduce(args) -> int:
-    from tuning import io, reproduce
+    from tuning import io, limits, reproduce
 
     t0 = time.perf_counter()
-    if not args.horizon > 0:
-        raise UsageError(f"--horizon must be positive, got {args.horizon}")
+    if not (math.isfinite(args.horizon) and args.horizon > 0):
+        raise UsageError(f"--horizon must be positive and finite, got {args.horizon}")
+    out = io.check_out_path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {str(out)!r} exists and is not a folder")
     from dobjax import paper, simulation
 
     setups = paper.setups()
@@ -35,11 +39,16 @@ def cmd_reproduce(args) -> int:
             gains=gains, description=f"{name} with the gains of {args.gains}"
         )
     for setup in setups.values():
+        if not args.horizon / setup.dt <= limits.MAX_STEPS:
+            raise UsageError(
+                f"--horizon {args.horizon:g} is {args.horizon / setup.dt:.3g} steps of dt = "
+                f"{setup.dt:g}, beyond the limit of {limits.MAX_STEPS:g} steps per rollout"
+            )
         try:
             simulation.num_steps(args.horizon, setup.dt)
         except ValueError as e:
             raise UsageError(f"--horizon {args.horizon}: {e}") from None
-    out = io.prepare_out_dir(args.out)  # after every input has been checked
+    limits.check_reproduce(setups, args.horizon, not args.no_step_check)
     results = reproduce.reproduce(
         setups,
         horizon=args.horizon,
@@ -47,7 +56,13 @@ def cmd_reproduce(args) -> int:
         progress=lambda name: print(f"  simulating {name} ...", file=sys.stderr, flush=True),
     )
     claims = reproduce.assess_claims(results)
-    written = reproduce.write_outputs(out, results, claims)
+    made = io.missing_folders(out)  # the folder is made only now, with everything computed
+    try:
+        io.prepare_out_dir(out)
+        written = reproduce.write_outputs(out, results, claims)
+    except BaseException:
+        io.remove_empty_folders(made)
+        raise
     print(reproduce.metrics_table(results))
     print()
     for c in claims:
@@ -58,11 +73,14 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from pathlib import Path
-
-    from tuning import config, gainset, io, tune
+    from tuning import config, gainset, io, limits, tune
     from tuning.progress import Progress
 
+    if args.seed is not None:
+        limits.check_seed(args.seed, "--seed")
+    for flag, value in (("--steps", args.steps), ("--starts", args.starts)):
+        if value is not None and value < (1 if flag == "--starts" else 0):
+            raise UsageError(f"{flag} must be at least {int(flag == '--starts')}, got {value}")
     overrides: dict = {}
     if args.controller is not None:
         overrides["controller"] = args.controller
@@ -72,29 +90,43 @@ def cmd_tune(args) -> int:
         overrides["seed"] = args.seed
     if args.starts is not None:
         overrides["lbfgs"] = {"starts": args.starts}
-    cfg = config.load(args.config, overrides)
+    cfg = config.load(args.config, overrides)  # the config's own budget checked too
     if args.steps is not None:  # the budget of the method the config and flags chose
         section, key = config.budget_key(cfg["optimizer"]["method"])
         cfg = config.load(args.config, {**overrides, section: {
             **overrides.get(section, {}), key: args.steps}})  # fmt: skip
+    out = io.check_out_path(args.out)
+    if out.exists() and out.is_dir():
+        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
+    limits.check_tune(cfg)
     init_z = None
     if args.init is not None:
         _, init_z, _, _ = gainset.read(args.init, expect_controller=cfg["controller"])
-    out = Path(args.out)
-    if out.exists() and out.is_dir():
-        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
-    io.prepare_out_dir(out.parent)
     method = cfg["optimizer"]["method"]
     section, key = config.budget_key(method)
     total = cfg[section][key] * (cfg["training"]["batch"] if method == "cmaes" else 1)
+    # nothing exists yet: the folder is made at the first checkpoint, and on an error of the
+    # user's (an infeasible start, found after the compile) what this run made is removed
+    made = io.missing_folders(out.parent)
+    ckpt = tune.checkpoint_path(out)
+    had_checkpoint = ckpt.exists()
+    from dobjax.design import DesignError
+
     bar = Progress(total, f"tune {cfg['controller']} ({method})")
-    doc = tune.tune(
-        cfg, init_z=init_z, out=out, resume=args.resume,
-        progress=lambda done, total, text: bar.update(done, text),
-    )  # fmt: skip
-    bar.close()
-    gainset.write(out, doc)
-    tune.checkpoint_path(out).unlink(missing_ok=True)
+    try:
+        doc = tune.tune(
+            cfg, init_z=init_z, out=out, resume=args.resume,
+            progress=lambda done, total, text: bar.update(done, text),
+        )  # fmt: skip
+        bar.close()
+        gainset.write(out, doc)
+    except (UserError, DesignError, OSError):
+        bar.close()
+        if not had_checkpoint:
+            ckpt.unlink(missing_ok=True)
+        io.remove_empty_folders(made)
+        raise
+    ckpt.unlink(missing_ok=True)
     print(tune.report(doc))
     print(f"wrote {out}")
     return 0
@@ -102,7 +134,6 @@ def cmd_tune(args) -> int:
 
 def cmd_bench(args) -> int:
     import importlib.util
-    from pathlib import Path
 
     from tuning import io
     from tuning.bench import harness, report
@@ -111,7 +142,7 @@ def cmd_bench(args) -> int:
 
     if importlib.util.find_spec("scipy") is None:
         raise UsageError("the solve_ivp baseline needs scipy: install the extra '.[bench]'")
-    out = Path(args.out)
+    out = io.check_out_path(args.out)
     if out.exists() and out.is_dir():
         raise UsageError(f"--out {str(out)!r} is a folder, not a file")
     io.prepare_out_dir(out.parent)  # before the measurements: a bad --out fails at once
@@ -129,15 +160,22 @@ def cmd_bench(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
-    from tuning import config, evaluate, io
+    from tuning import config, evaluate, io, limits
     from tuning.progress import Progress
 
     t0 = time.perf_counter()
     for flag, value in (("--scenarios", args.scenarios), ("--chunk", args.chunk)):
         if value is not None and value < 1:
             raise UsageError(f"{flag} must be at least 1, got {value}")
-    if args.memory_budget is not None and not args.memory_budget > 0:
-        raise UsageError(f"--memory-budget must be positive, got {args.memory_budget}")
+    if args.seed is not None:
+        limits.check_seed(args.seed, "--seed")
+    if args.memory_budget is not None and not (
+        math.isfinite(args.memory_budget) and args.memory_budget > 0
+    ):
+        raise UsageError(f"--memory-budget must be positive and finite, got {args.memory_budget}")
+    out = io.check_out_path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {str(out)!r} exists and is not a folder")
     overrides: dict = {}
     if args.controller is not None:
         overrides["controller"] = args.controller
@@ -154,7 +192,9 @@ def cmd_evaluate(args) -> int:
     sets = evaluate.load_gain_sets(
         args.gains, cfg["controller"], include_paper=cfg["evaluation"]["include_paper"]
     )
-    out = io.prepare_out_dir(args.out)  # after every input has been checked
+    limits.check_evaluate(cfg, len(sets))
+    made = io.missing_folders(out)
+    out = io.prepare_out_dir(out)  # after every input has been checked
     bar = Progress(1, f"evaluate {cfg['controller']}")
 
     def progress(done, total, text):
@@ -162,7 +202,11 @@ def cmd_evaluate(args) -> int:
         bar.every = max(1, total // 20)
         bar.update(done, text)
 
-    doc = evaluate.evaluate(cfg, sets, out, progress=progress)
+    try:  # evaluate writes nothing it leaves behind on an error; the folder goes too
+        doc = evaluate.evaluate(cfg, sets, out, progress=progress)
+    except BaseException:
+        io.remove_empty_folders(made)
+        raise
     bar.close()
     print(evaluate.comparison_table(doc))
     n, ex = cfg["evaluation"]["scenarios"], doc["execution"]
@@ -174,13 +218,38 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but an error is one line (``dobjax tune: error: ...``, exit code 2) like every
+    other error of the command line; ``--help`` shows the usage."""
+
+    def error(self, message):
+        message = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def whole(text: str) -> int:
+    """An integer flag as a user writes it: ``10``, ``10.0`` or ``1e3`` (a whole number, as the
+    config takes JSON's ``16.0``); ``10.5``, ``inf``, ``nan`` or ``ten`` are refused."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not (math.isfinite(v) and v == int(v)):
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}")
+    return int(v)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from tuning import config, registry  # imports JAX: call runtime.cpu_devices() first
 
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="dobjax", description="Disturbance-observer-based tracking control in JAX."
     )
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     r = sub.add_parser("reproduce", help="run the paper's controllers on its scenario")
     r.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
     r.add_argument(
@@ -201,13 +270,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--controller", choices=registry.NAMES)
     t.add_argument("--method", choices=config.METHODS, help="default lbfgs")
     t.add_argument(
-        "--steps", type=int, default=None,
+        "--steps", type=whole, default=None,
         help="L-BFGS iterations, Adam steps, or CMA-ES's budget in Adam steps x batch",
     )  # fmt: skip
     t.add_argument(
-        "--starts", type=int, default=None, help="L-BFGS starting points, run in one batch"
+        "--starts", type=whole, default=None, help="L-BFGS starting points, run in one batch"
     )
-    t.add_argument("--seed", type=int, default=None)
+    t.add_argument("--seed", type=whole, default=None)
     t.add_argument("--out", default="out/tuned.json", help="gain-set file (default out/tuned.json)")
     t.add_argument("--init", default=None, help="start from this gain-set file")
     t.add_argument("--resume", action="store_true", help="continue from the checkpoint of --out")
@@ -221,10 +290,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the controller the gain files must be for (default: the config's, or without "
         "--config the first gain file's)",
     )  # fmt: skip
-    e.add_argument("--scenarios", type=int, default=None, help="N (default 1024)")
-    e.add_argument("--seed", type=int, default=None, help="scenario seed (default 0)")
+    e.add_argument("--scenarios", type=whole, default=None, help="N (default 1024)")
+    e.add_argument("--seed", type=whole, default=None, help="scenario seed (default 0)")
     e.add_argument("--out", default="out/evaluate", help="output folder (default out/evaluate)")
-    e.add_argument("--chunk", type=int, default=None, help="scenarios per compiled batch")
+    e.add_argument("--chunk", type=whole, default=None, help="scenarios per compiled batch")
     e.add_argument(
         "--memory-budget", type=float, default=None, metavar="MIB",
         help="memory per device for one chunk (default 1024 MiB)",

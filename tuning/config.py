@@ -16,7 +16,7 @@ from typing import Any
 from dobjax import paper, simulation
 from dobjax.plant import ArmParams
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
-from tuning import registry
+from tuning import io, limits, registry
 from tuning.errors import UserError
 from tuning.parameterisation import MAX_POLE_STEP
 
@@ -138,7 +138,9 @@ def _is_range_dict(v) -> bool:
 
 def _number(v, key: str, *, positive=False, nonneg=False, integer=False) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ConfigError(f"config key '{key}' must be a number, got {json.dumps(v)}")
+        raise ConfigError(f"config key '{key}' must be a number, got {_show(v)}")
+    if isinstance(v, int) and abs(v) > MAX_INT:
+        raise ConfigError(f"config key '{key}' is too large, got {_show(v)}")
     if not math.isfinite(v):
         raise ConfigError(f"config key '{key}' must be finite, got {v}")
     if integer and int(v) != v:
@@ -150,9 +152,30 @@ def _number(v, key: str, *, positive=False, nonneg=False, integer=False) -> floa
     return int(v) if integer else float(v)
 
 
+#: The largest integer a config takes (a JSON integer beyond it does not fit a float64 exactly).
+MAX_INT = 2**53
+
+
+def _show(v, limit: int = 60) -> str:
+    """A value in an error message: its JSON, cut to ``limit`` characters."""
+    try:
+        text = json.dumps(v)
+    except (ValueError, TypeError, RecursionError):
+        text = repr(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _whole(section: dict, name: str, key: str, **kw) -> int:
+    """A whole number, written back as an int (JSON's ``16.0`` where an integer is meant)."""
+    section[name] = _number(section[name], key, integer=True, **kw)
+    return section[name]
+
+
 def _choice(v, key: str, options) -> str:
+    if not isinstance(v, str | bool | int | float | type(None)):
+        raise ConfigError(f"config key '{key}' must be one of {list(options)}, got {_show(v)}")
     if v not in options:
-        raise ConfigError(f"config key '{key}' must be one of {list(options)}, got {json.dumps(v)}")
+        raise ConfigError(f"config key '{key}' must be one of {list(options)}, got {_show(v)}")
     return v
 
 
@@ -186,7 +209,8 @@ def parse_range(v, key: str, *, positive=False, nonneg=False) -> Range:
 def validate(cfg: dict) -> dict:
     """Checks every value of a merged config; returns it unchanged or raises ConfigError."""
     _choice(cfg["controller"], "controller", CONTROLLERS)
-    _number(cfg["seed"], "seed", nonneg=True, integer=True)
+    cfg["seed"] = _number(cfg["seed"], "seed", nonneg=True, integer=True)
+    limits.check_seed(cfg["seed"], "config key 'seed'")
     s = cfg["simulation"]
     _number(s["horizon"], "simulation.horizon", positive=True)
     if s["dt"] is None:
@@ -196,9 +220,16 @@ def validate(cfg: dict) -> dict:
     if not (isinstance(c, bool) or (isinstance(c, str) and c in CHECKPOINTS)):
         raise ConfigError(
             "config key 'simulation.checkpoint' must be true, false, "
-            + ", ".join(json.dumps(c) for c in CHECKPOINTS) + f", got {json.dumps(c)}"
+            + ", ".join(json.dumps(c) for c in CHECKPOINTS) + f", got {_show(c)}"
         )  # fmt: skip
-    n = round(s["horizon"] / s["dt"])
+    ratio = s["horizon"] / s["dt"]
+    if not ratio <= limits.MAX_STEPS:  # before round(): inf has no whole number of steps
+        raise ConfigError(
+            f"config keys 'simulation.horizon' / 'simulation.dt' = {s['horizon']:g} / "
+            f"{s['dt']:g} give {ratio:.3g} steps per rollout, beyond the limit of "
+            f"{limits.MAX_STEPS:g}"
+        )
+    n = round(ratio)
     if abs(n * s["dt"] - s["horizon"]) > 1e-9 * s["horizon"]:
         raise ConfigError("config key 'simulation.horizon' is not a whole number of steps dt")
     o = cfg["objective"]
@@ -215,30 +246,30 @@ def validate(cfg: dict) -> dict:
     if not a < 1:
         raise ConfigError(f"config key 'objective.cvar_alpha' must be in [0, 1), got {a}")
     t = cfg["training"]
-    _number(t["batch"], "training.batch", positive=True, integer=True)
-    _number(t["heldout_batch"], "training.heldout_batch", positive=True, integer=True)
+    _whole(t, "batch", "training.batch", positive=True)
+    _whole(t, "heldout_batch", "training.heldout_batch", positive=True)
     p = cfg["optimizer"]
     _choice(p["method"], "optimizer.method", METHODS)
-    _number(p["steps"], "optimizer.steps", nonneg=True, integer=True)
+    _whole(p, "steps", "optimizer.steps", nonneg=True)
     _number(p["learning_rate"], "optimizer.learning_rate", positive=True)
     _choice(p["schedule"], "optimizer.schedule", SCHEDULES)
-    _number(p["warmup_steps"], "optimizer.warmup_steps", nonneg=True, integer=True)
+    _whole(p, "warmup_steps", "optimizer.warmup_steps", nonneg=True)
     _number(p["clip_norm"], "optimizer.clip_norm", positive=True)
-    _number(p["checkpoint_every"], "optimizer.checkpoint_every", positive=True, integer=True)
+    _whole(p, "checkpoint_every", "optimizer.checkpoint_every", positive=True)
     c = cfg["cmaes"]
-    pop = _number(c["popsize"], "cmaes.popsize", positive=True, integer=True)
+    pop = c["popsize"] = _number(c["popsize"], "cmaes.popsize", positive=True, integer=True)
     if pop < 2:
         raise ConfigError(f"config key 'cmaes.popsize' must be at least 2, got {pop}")
     _number(c["sigma0"], "cmaes.sigma0", positive=True)
     q = cfg["lbfgs"]
-    _number(q["iterations"], "lbfgs.iterations", nonneg=True, integer=True)
-    _number(q["memory"], "lbfgs.memory", positive=True, integer=True)
-    _number(q["linesearch_steps"], "lbfgs.linesearch_steps", positive=True, integer=True)
+    _whole(q, "iterations", "lbfgs.iterations", nonneg=True)
+    _whole(q, "memory", "lbfgs.memory", positive=True)
+    _whole(q, "linesearch_steps", "lbfgs.linesearch_steps", positive=True)
     _number(q["first_step"], "lbfgs.first_step", positive=True)
     _number(q["grad_tol"], "lbfgs.grad_tol", nonneg=True)
     _number(q["stall_tol"], "lbfgs.stall_tol", nonneg=True)
-    _number(q["stall_iterations"], "lbfgs.stall_iterations", positive=True, integer=True)
-    _number(q["starts"], "lbfgs.starts", positive=True, integer=True)
+    _whole(q, "stall_iterations", "lbfgs.stall_iterations", positive=True)
+    _whole(q, "starts", "lbfgs.starts", positive=True)
     _number(q["start_spread"], "lbfgs.start_spread", nonneg=True)
     k = cfg["constraints"]
     max_pole = _number(k["max_pole"], "constraints.max_pole", positive=True)
@@ -252,14 +283,16 @@ def validate(cfg: dict) -> dict:
     _number(k["barrier"], "constraints.barrier", nonneg=True)
     distribution(cfg)  # validates the ranges
     e = cfg["evaluation"]
-    _number(e["scenarios"], "evaluation.scenarios", positive=True, integer=True)
-    _number(e["seed"], "evaluation.seed", nonneg=True, integer=True)
+    _whole(e, "scenarios", "evaluation.scenarios", positive=True)
+    _whole(e, "seed", "evaluation.seed", nonneg=True)
+    limits.check_seed(e["seed"], "config key 'evaluation.seed'")
     if e["chunk"] is not None:
-        _number(e["chunk"], "evaluation.chunk", positive=True, integer=True)
+        _whole(e, "chunk", "evaluation.chunk", positive=True)
     _number(e["memory_budget_mib"], "evaluation.memory_budget_mib", positive=True)
     if not isinstance(e["include_paper"], bool):
         raise ConfigError("config key 'evaluation.include_paper' must be true or false")
     noise_distribution(cfg)  # validates the noise ranges
+    check_simulable(cfg)
     return cfg
 
 
@@ -318,24 +351,97 @@ def load(path: str | Path | None = None, overrides: dict | None = None) -> dict:
     """Defaults, merged with the JSON file at ``path`` and then ``overrides``; validated."""
     cfg = copy.deepcopy(DEFAULTS)
     if path is not None:
-        p = Path(path)
-        try:
-            text = p.read_text()
-        except FileNotFoundError:
-            raise ConfigError(f"config file '{p}' does not exist") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"config file '{p}' is not UTF-8 text") from None
-        except OSError as e:
-            raise ConfigError(f"cannot read config file '{p}': {e.strerror}") from None
-        try:
-            user = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise ConfigError(
-                f"config file '{p}' is not valid JSON: {e.msg} at line {e.lineno}"
-            ) from None
-        if not isinstance(user, dict):
-            raise ConfigError(f"config file '{p}' must hold a JSON object")
+        user = io.read_json(path, "config file", ConfigError)
         cfg = _merge(cfg, user, "")
     if overrides:
         cfg = _merge(cfg, overrides, "")
     return validate(cfg)
+
+
+# -- ranges that can be simulated (docs/validation.md)
+
+#: The magnitudes a physical quantity of the distribution may take: beyond them a float64
+#: rollout of this arm at dt ~ 1e-3 s loses all precision or overflows to NaN.
+PHYSICAL_MAX = 1e6
+#: The smallest a positive quantity (the mass M, the input gains alpha_m, k_m) may be: the
+#: accelerations scale with its inverse.
+PHYSICAL_MIN = 1e-6
+#: The largest weight or penalty of the cost: a batch's sum of weighted squared errors and its
+#: gradient stay far from float64's 1.8e308.
+WEIGHT_MAX = 1e9
+#: The largest CMA-ES sigma0 and L-BFGS start_spread: a standard deviation in the unconstrained
+#: (logarithmic) variables; e^100 is beyond any gain.
+SPREAD_MAX = 100.0
+#: Optimiser budgets (steps, iterations): the history keeps one row per step.
+MAX_ITERATIONS = 10**6
+#: The simulation's bounds on the arm length [m] (``dobjax.simulation.rollout``'s defaults): an
+#: arm at or below MIN_LENGTH, or beyond MAX_LENGTH, counts as diverged.
+MIN_LENGTH, MAX_LENGTH = 1e-3, 100.0
+
+
+def _within(r: Range, key: str, low: float, high: float, why: str) -> None:
+    for v in (r.low, r.high):
+        if not low <= v <= high:
+            raise ConfigError(f"config key '{key}' = {v:g} is outside [{low:g}, {high:g}]: {why}")
+
+
+def check_simulable(cfg: dict) -> None:
+    """Every quantity within a range a float64 rollout can simulate, and every size within
+    what the machine can run (:mod:`tuning.limits`; a step count beyond
+    :data:`tuning.limits.MAX_STEPS` is refused, not run for hours)."""
+    d = cfg["distribution"]
+    why = "beyond it a float64 rollout overflows or loses all precision"
+    for f in ArmParams._fields:
+        key = f"distribution.params.{f}"
+        r = parse_range(d["params"][f], key)
+        low = PHYSICAL_MIN if f in _POSITIVE_PARAMS else 0.0
+        _within(r, key, low, PHYSICAL_MAX, why)
+    for key in ("amplitude_scale", "frequency_scale", "phase", "bias"):
+        low = PHYSICAL_MIN if key == "frequency_scale" else -PHYSICAL_MAX
+        _within(parse_range(d[key], f"distribution.{key}"), f"distribution.{key}", low,
+                PHYSICAL_MAX, why)  # fmt: skip
+    for k in NOISE_COMPONENTS:
+        key = f"distribution.initial_offset.{k}"
+        _within(parse_range(d["initial_offset"][k], key), key, -PHYSICAL_MAX, PHYSICAL_MAX, why)
+        key = f"evaluation.measurement_noise.{k}"
+        n = cfg["evaluation"]["measurement_noise"][k]
+        _within(parse_range(n, key), key, 0.0, PHYSICAL_MAX, why)
+    # the arm's initial length: the reference's l_d(0) plus the offset, inside the bounds
+    from dobjax.scenario import initial_state
+
+    l_ref = float(initial_state(paper.scenario())[2])
+    off = parse_range(d["initial_offset"]["l"], "distribution.initial_offset.l")
+    if not l_ref + off.low > MIN_LENGTH:
+        raise ConfigError(
+            f"config key 'distribution.initial_offset.l' = {off.low:g} starts the arm at "
+            f"{l_ref + off.low:g} m, at or below the {MIN_LENGTH:g} m at which the simulation "
+            "stops it as diverged"
+        )
+    if not l_ref + off.high < MAX_LENGTH:
+        raise ConfigError(
+            f"config key 'distribution.initial_offset.l' = {off.high:g} starts the arm at "
+            f"{l_ref + off.high:g} m, beyond the {MAX_LENGTH:g} m at which the simulation "
+            "stops it as diverged"
+        )
+    o = cfg["objective"]
+    why = "the cost of a batch and its gradient would overflow float64"
+    for i, w in enumerate(o["error_weights"]):
+        key = f"objective.error_weights[{i}]"
+        _within(Range(w, w, False), key, 0.0, WEIGHT_MAX, why)
+    for k in ("control_weight", "smoothness_weight", "divergence_penalty"):
+        _within(Range(o[k], o[k], False), f"objective.{k}", 0.0, WEIGHT_MAX, why)
+    b = cfg["constraints"]["barrier"]
+    _within(Range(b, b, False), "constraints.barrier", 0.0, WEIGHT_MAX, why)
+    why = "a standard deviation of the logarithmic gains; e^100 is beyond any gain"
+    _within(Range(cfg["cmaes"]["sigma0"], cfg["cmaes"]["sigma0"], False), "cmaes.sigma0", 0.0,
+            SPREAD_MAX, why)  # fmt: skip
+    sp = cfg["lbfgs"]["start_spread"]
+    _within(Range(sp, sp, False), "lbfgs.start_spread", 0.0, SPREAD_MAX, why)
+    for key, v in (("optimizer.steps", cfg["optimizer"]["steps"]),
+                   ("lbfgs.iterations", cfg["lbfgs"]["iterations"])):  # fmt: skip
+        if v > MAX_ITERATIONS:
+            raise ConfigError(
+                f"config key '{key}' = {v:g} is beyond the limit of {MAX_ITERATIONS:g} (the "
+                "history keeps a row per step)"
+            )
+    limits.check_counts(cfg)

@@ -8,7 +8,6 @@ parameterisation exactly (``tuning.parameterisation``), from which the gains are
 
 from __future__ import annotations
 
-import json
 import platform
 from importlib import metadata
 from pathlib import Path
@@ -68,18 +67,7 @@ def write(path, document: dict[str, Any]) -> Path:
 def read(path, *, expect_controller: str | None = None):
     """Reads a gain-set file; returns ``(controller, variables, gains, document)``."""
     p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except FileNotFoundError:
-        raise GainSetError(f"gain file '{p}' does not exist") from None
-    except UnicodeDecodeError:
-        raise GainSetError(f"gain file '{p}' is not UTF-8 text") from None
-    except json.JSONDecodeError as e:
-        raise GainSetError(
-            f"gain file '{p}' is not valid JSON: {e.msg} at line {e.lineno}"
-        ) from None
-    except OSError as e:
-        raise GainSetError(f"cannot read gain file '{p}': {e.strerror}") from None
+    doc = io.read_json(p, "gain file", GainSetError)
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise GainSetError(f"gain file '{p}' is not a dobjax gain set (format {FORMAT})")
     controller = doc.get("controller")
@@ -97,9 +85,11 @@ def read(path, *, expect_controller: str | None = None):
         raise GainSetError(f"gain file '{p}' has malformed 'variables' for {controller!r}")
     fields = {}
     for k, ref in template._asdict().items():
+        if not _numeric(raw[k]):  # numpy would read "1.5" and true as numbers
+            raise GainSetError(f"gain file '{p}': variables.{k} is not numeric")
         try:
             v = jnp.asarray(np.asarray(raw[k], dtype=float))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise GainSetError(f"gain file '{p}': variables.{k} is not numeric") from None
         if v.shape != ref.shape:
             raise GainSetError(
@@ -109,4 +99,14 @@ def read(path, *, expect_controller: str | None = None):
             raise GainSetError(f"gain file '{p}': variables.{k} is not finite")
         fields[k] = v
     z = type(template)(**fields)
-    return controller, z, param.to_gains(z), doc
+    gains = param.to_gains(z)
+    if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(gains)):
+        raise GainSetError(f"gain file '{p}': its variables give gains that are not finite")
+    return controller, z, gains, doc
+
+
+def _numeric(v, depth: int = 0) -> bool:
+    """A number (not a boolean) or nested lists of numbers, a few levels deep at most."""
+    if isinstance(v, list):
+        return depth < 4 and all(_numeric(x, depth + 1) for x in v)
+    return isinstance(v, int | float) and not isinstance(v, bool)

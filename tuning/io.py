@@ -13,6 +13,7 @@ from tuning.errors import UsageError
 def write_bytes_atomic(path: Path, data: bytes) -> Path:
     """Writes ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # a folder checked, made at the first write
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:

@@ -30,6 +30,13 @@ def _save(fig, path: Path) -> Path:
     return io.write_bytes_atomic(path, buf.getvalue())
 
 
+def _legend(ax, **kw) -> None:
+    """A legend if anything was drawn with a label (else matplotlib warns: every scenario
+    diverged, say)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
 def _valid(r):
     """Samples up to divergence (the frozen tail after it is not shown)."""
     t = r.trajectory.t
@@ -62,7 +69,7 @@ def tracking_figure(results, names, path, title):
     axs[1].set_ylim(0.0, 2.0)
     axs[0].set_ylim(0.0, 2 * np.pi)
     axs[1].set_xlabel("t [s]")
-    axs[0].legend(fontsize=7, loc="upper right")
+    _legend(axs[0], fontsize=7, loc="upper right")
     axs[0].set_title(title)
     return _save(fig, path)
 
@@ -82,7 +89,7 @@ def error_figure(results, names, path, title, ylim=None):
         if ylim is not None:
             axs[i].set_ylim(-ylim[i], ylim[i])
     axs[1].set_xlabel("t [s]")
-    axs[0].legend(fontsize=7, loc="upper right")
+    _legend(axs[0], fontsize=7, loc="upper right")
     axs[0].set_title(title)
     return _save(fig, path)
 
@@ -100,7 +107,7 @@ def control_figure(results, names, path, title):
         axs[i].grid(alpha=0.3)
         axs[i].set_ylim(-1500, 1500)
     axs[1].set_xlabel("t [s]")
-    axs[0].legend(fontsize=7, loc="upper right")
+    _legend(axs[0], fontsize=7, loc="upper right")
     axs[0].set_title(title)
     return _save(fig, path)
 
@@ -164,11 +171,14 @@ def rms_distribution_figure(path: Path, sets) -> Path:
             if len(v):
                 axs[a].hist(v[:, a], bins=bins, histtype="step", lw=1.4, color=_color(i), label=lab)
                 axs[a].axvline(np.median(v[:, a]), color=_color(i), lw=0.8, ls="--")
+        if not any(len(v) for _, v, _ in sets):
+            axs[a].text(0.5, 0.5, "every scenario diverged", ha="center", va="center",
+                        transform=axs[a].transAxes)  # fmt: skip
         axs[a].set_xscale("log")
         axs[a].set_xlabel(f"RMS error {AXES[a]}")
         axs[a].set_ylabel("scenarios")
         axs[a].grid(alpha=0.3)
-    axs[0].legend(fontsize=7)
+    _legend(axs[0], fontsize=7)
     fig.suptitle(
         "Distribution of the RMS tracking error per gain set (dashed: median)", fontsize=10
     )
@@ -215,6 +225,6 @@ def worst_figure(path: Path, worst) -> Path:
         axs[1, a].set_xlabel("t [s]")
         for r in range(2):
             axs[r, a].grid(alpha=0.3)
-    axs[0, 0].legend(fontsize=7)
+    _legend(axs[0, 0], fontsize=7)
     fig.suptitle("Worst scenario of each gain set", fontsize=10)
     return _save(fig, path)

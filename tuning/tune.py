@@ -120,16 +120,52 @@ def _save_checkpoint(path: Path, state, history, fingerprint: str) -> None:
     _write_npz(path, {"fingerprint": fingerprint, "history": history}, arrays)
 
 
+class CheckpointError(UserError, ValueError):
+    """A checkpoint (``--resume``) that cannot be read; the message names the file."""
+
+
+def _read_npz(path: Path, read):
+    """``read(data)`` of the checkpoint at ``path``; a file that is not a readable checkpoint
+    (truncated, not a zip, missing entries) raises :class:`CheckpointError` naming it."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return read(data)
+    except UserError:
+        raise
+    except (OSError, EOFError, ValueError, KeyError, TypeError, IndexError,
+            zipfile.BadZipFile, RecursionError) as e:  # fmt: skip
+        what = (str(e).strip().splitlines() or [""])[0][:120]
+        raise CheckpointError(
+            f"checkpoint '{path}' cannot be read ({type(e).__name__}: {what}): remove it or "
+            "drop --resume"
+        ) from None
+
+
+def _leaf(data, name: str, like, path: Path):
+    v = data[name]
+    if v.shape != np.shape(like):
+        raise CheckpointError(
+            f"checkpoint '{path}': {name} has shape {v.shape}, expected {np.shape(like)}: remove "
+            "it or drop --resume"
+        )
+    return v
+
+
 def _load_checkpoint(path: Path, template, fingerprint: str):
-    with np.load(path) as data:
-        meta = json.loads(str(data["meta"]))
-        if meta["fingerprint"] != fingerprint:
-            raise UserError(
-                f"checkpoint '{path}' belongs to another config or start: "
-                "remove it or drop --resume"
-            )
-        leaves, treedef = jax.tree.flatten(template)
-        new = [jnp.asarray(data[f"leaf_{i}"], dtype=t.dtype) for i, t in enumerate(leaves)]
+    return _read_npz(path, lambda data: _load_checkpoint_data(data, path, template, fingerprint))
+
+
+def _load_checkpoint_data(data, path: Path, template, fingerprint: str):
+    meta = json.loads(str(data["meta"]))
+    if meta["fingerprint"] != fingerprint:
+        raise UserError(
+            f"checkpoint '{path}' belongs to another config or start: remove it or drop --resume"
+        )
+    leaves, treedef = jax.tree.flatten(template)
+    new = [jnp.asarray(_leaf(data, f"leaf_{i}", t, path), dtype=t.dtype)
+           for i, t in enumerate(leaves)]  # fmt: skip
     return jax.tree.unflatten(treedef, new), meta["history"]
 
 
@@ -374,23 +410,25 @@ def _save_starts(path: Path, starts, history, extra, fingerprint: str) -> None:
 
 
 def _load_starts(path: Path, count: int, fingerprint: str):
-    with np.load(path) as data:
-        meta = json.loads(str(data["meta"]))
-        if meta["fingerprint"] != fingerprint or len(meta["reasons"]) != count:
-            raise UserError(
-                f"checkpoint '{path}' belongs to another config or start: "
-                "remove it or drop --resume"
-            )
-        starts = []
-        for i, reason in enumerate(meta["reasons"]):
-            fields = {}
-            for k in lbfgs.Start._fields:
-                if k == "reason":
-                    fields[k] = reason
-                    continue
-                v = data[f"s{i}_{k}"]
-                fields[k] = v.item() if v.ndim == 0 else np.array(v)
-            starts.append(lbfgs.Start(**fields))
+    return _read_npz(path, lambda data: _load_starts_data(data, path, count, fingerprint))
+
+
+def _load_starts_data(data, path: Path, count: int, fingerprint: str):
+    meta = json.loads(str(data["meta"]))
+    if meta["fingerprint"] != fingerprint or len(meta["reasons"]) != count:
+        raise UserError(
+            f"checkpoint '{path}' belongs to another config or start: remove it or drop --resume"
+        )
+    starts = []
+    for i, reason in enumerate(meta["reasons"]):
+        fields = {}
+        for k in lbfgs.Start._fields:
+            if k == "reason":
+                fields[k] = reason
+                continue
+            v = data[f"s{i}_{k}"]
+            fields[k] = v.item() if v.ndim == 0 else np.array(v)
+        starts.append(lbfgs.Start(**fields))
     return starts, meta["history"], meta["extra"]
 
 

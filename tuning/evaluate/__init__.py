@@ -91,6 +91,9 @@ __all__ = [
 ]
 
 FORMAT = "dobjax-evaluation/1"
+#: The files :func:`evaluate` writes into its folder.
+OUTPUT_NAMES = ("scenarios.csv", "summary.json", "fig_rms_error.png", "fig_influence.png",
+                "fig_worst.png")  # fmt: skip
 
 
 def infer_controller(paths: list[str]) -> str:
@@ -150,6 +153,7 @@ def evaluate(
     engine = make_engine(cfg, devices=devices) if engine is None else engine
     writes = out is not None and jax.process_index() == 0
     table = TableWriter(Path(out) / "scenarios.csv") if writes else None
+    before = set(Path(out).iterdir()) if writes else set()
     try:
         res = run(
             engine, sets, e["scenarios"], chunk=e["chunk"], budget_mib=e["memory_budget_mib"],
@@ -166,6 +170,10 @@ def evaluate(
     except BaseException:
         if table is not None:
             table.abort()
+            # what this run wrote (a figure or two before the error): an error leaves nothing
+            for p in set(Path(out).iterdir()) - before:
+                if p.is_file() and p.name in OUTPUT_NAMES:
+                    p.unlink(missing_ok=True)
         raise
     doc["written"] = [str(p) for p in written]
     return doc
