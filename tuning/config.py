@@ -377,6 +377,8 @@ MAX_ITERATIONS = 10**6
 #: The simulation's bounds on the arm length [m] (``dobjax.simulation.rollout``'s defaults): an
 #: arm at or below MIN_LENGTH, or beyond MAX_LENGTH, counts as diverged.
 MIN_LENGTH, MAX_LENGTH = 1e-3, 100.0
+#: The most L-BFGS memory pairs and line-search trials.
+MAX_LBFGS = 1000
 
 
 def _within(r: Range, key: str, low: float, high: float, why: str) -> None:
@@ -443,5 +445,12 @@ def check_simulable(cfg: dict) -> None:
             raise ConfigError(
                 f"config key '{key}' = {v:g} is beyond the limit of {MAX_ITERATIONS:g} (the "
                 "history keeps a row per step)"
+            )
+    q = cfg["lbfgs"]
+    for key, why in (("memory", "the pairs of vectors L-BFGS keeps, allocated up front"),
+                     ("linesearch_steps", "the trials of one line search")):  # fmt: skip
+        if q[key] > MAX_LBFGS:
+            raise ConfigError(
+                f"config key 'lbfgs.{key}' = {q[key]:g} is beyond the limit of {MAX_LBFGS} ({why})"
             )
     limits.check_counts(cfg)
