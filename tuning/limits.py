@@ -122,7 +122,7 @@ def gradient_bytes_per_scenario(policy, n: int) -> float:
     from dobjax import simulation
     from tuning.objective import BLOCK_CARRY_BYTES, STEP_CARRY_BYTES
 
-    if policy is False:
+    if policy is False or policy == "none":
         return 4 * STEP_CARRY_BYTES * n
     if policy == "steps":
         return STEP_CARRY_BYTES * n
