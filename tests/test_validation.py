@@ -382,3 +382,36 @@ def test_everything_diverging_is_clean(work, capsys):
 
 if __name__ == "__main__":
     sys.exit(pytest.main([__file__, "-q"]))
+
+
+def test_an_error_after_the_figures_leaves_nothing(work, capsys, monkeypatch):
+    """evaluate wrote figures, then failed: the figures, the table and the folder go."""
+    from tuning import plots
+    from tuning.errors import UsageError
+
+    def fail(*args, **kwargs):
+        raise UsageError("the third figure failed")
+
+    monkeypatch.setattr(plots, "worst_figure", fail)
+    before = tree(work)
+    code, _, err = run(capsys, ["evaluate", "--gains", "paper.gains.json", "--config",
+                                "tiny.json", "--out", "new/ev"])  # fmt: skip
+    assert code == 2, err  # after the progress lines of the work done, the error
+    assert err.strip().splitlines()[-1] == "dobjax evaluate: error: the third figure failed"
+    assert tree(work) == before
+
+
+def test_reproduce_error_while_writing_leaves_no_folder(work, capsys, monkeypatch):
+    from tuning import plots
+    from tuning.errors import UsageError
+
+    def fail(*args, **kwargs):
+        raise UsageError("cannot draw")
+
+    monkeypatch.setattr(plots, "reproduction_figures", fail)
+    before = tree(work)
+    code, _, err = run(capsys, ["reproduce", "--horizon", "0.02", "--no-step-check",
+                                "--out", "new/rep"])  # fmt: skip
+    assert code == 2, err
+    assert err.strip().splitlines()[-1] == "dobjax reproduce: error: cannot draw"
+    assert tree(work) - before == set()

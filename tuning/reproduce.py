@@ -320,9 +320,21 @@ def write_outputs(out_dir, results: dict[str, Result], claims: list[Claim]) -> l
     from tuning import plots
 
     doc = metrics_document(results, derived_gains())
-    written = [
-        io.write_text_atomic(out_dir / "metrics.json", io.dumps_strict(doc, indent=2) + "\n"),
-        io.write_text_atomic(out_dir / "claims.md", claims_markdown(claims)),
-    ]
-    written += plots.reproduction_figures(out_dir, results)
+    text = io.dumps_strict(doc, indent=2) + "\n"  # before any file: it cannot fail after
+    before = set(out_dir.iterdir())
+    try:
+        written = [
+            io.write_text_atomic(out_dir / "metrics.json", text),
+            io.write_text_atomic(out_dir / "claims.md", claims_markdown(claims)),
+        ]
+        written += plots.reproduction_figures(out_dir, results)
+    except BaseException:  # an error leaves none of this run's files
+        for p in set(out_dir.iterdir()) - before:
+            if p.is_file() and (p.name in ("metrics.json", "claims.md") or _is_figure(p.name)):
+                p.unlink(missing_ok=True)
+        raise
     return [str(p) for p in written]
+
+
+def _is_figure(name: str) -> bool:
+    return name.startswith("fig_") and name.endswith(".png")
