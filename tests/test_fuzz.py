@@ -330,6 +330,9 @@ def _run(argv_files):
     outcome = check_contract(argv, files)
     COUNTS[outcome] += 1
     COUNTS["examples"] += 1
+    path = os.environ.get("DOBJAX_FUZZ_REPORT")
+    if path:  # the counts so far, for a long run watched from outside
+        Path(path).write_text(json.dumps(dict(sorted(COUNTS.items()))) + "\n")
 
 
 COMMON = {"deadline": None, "database": None, "print_blob": True,

@@ -100,6 +100,7 @@ def _files():
         "seedfloat.json": '{"seed": 1e19}',
         "steps_bad.json": '{"optimizer": {"steps": "many"}, "lbfgs": {"iterations": -1}}',
         "horizon.json": '{"simulation": {"horizon": 1e9}}',
+        "quarter.json": '{"simulation": {"horizon": 300}}',
         "dt.json": '{"simulation": {"dt": 1e-9}}',
         "batch.json": '{"training": {"batch": 1e9}}',
         "popsize.json": '{"optimizer": {"method": "cmaes"}, "cmaes": {"popsize": 1e9}}',
@@ -143,7 +144,9 @@ CASES = [
     (["reproduce", "--horizon", "-inf"], "--horizon"),
     (["tune", "--config", "sigma.json"], "cmaes.sigma0"),
     # the hang
-    (["reproduce", "--horizon", "1e9"], "beyond the limit of 1e+07 steps"),
+    (["reproduce", "--horizon", "1e9"], "beyond the limit of 1e+06 steps"),
+    (["reproduce", "--horizon", "200", "--no-step-check"], "for adaptive"),
+    (["tune", "--config", "quarter.json"], "quarter of the step"),
     (["reproduce", "--horizon", "200"], "for adaptive"),
     # output left behind
     (["tune", "--config", "infeasible.json", "--out", "newdir/sub/t.json"], "max_pole"),

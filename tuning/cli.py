@@ -38,11 +38,12 @@ def cmd_reproduce(args) -> int:
         setups[f"{name}_tuned"] = setups[name]._replace(
             gains=gains, description=f"{name} with the gains of {args.gains}"
         )
-    for setup in setups.values():
+    for name, setup in setups.items():
         if not args.horizon / setup.dt <= limits.MAX_STEPS:
             raise UsageError(
                 f"--horizon {args.horizon:g} is {args.horizon / setup.dt:.3g} steps of dt = "
-                f"{setup.dt:g}, beyond the limit of {limits.MAX_STEPS:g} steps per rollout"
+                f"{setup.dt:g} for {name}, beyond the limit of {limits.MAX_STEPS:g} steps per "
+                "rollout"
             )
         try:
             simulation.num_steps(args.horizon, setup.dt)

@@ -27,9 +27,12 @@ from tuning.errors import UserError
 #: ``seed + 1`` and CMA-ES ``seed + 1``, which then stay below 2^31 (a signed 32-bit integer,
 #: what every random-number generator used here takes).
 SEED_LIMIT = 2**31 - 1
-#: The most steps ``horizon / dt`` of one rollout (``dobjax reproduce`` also runs a quarter
-#: of the step, 4x the steps): about 10^7 RK4 steps take minutes per scenario on a CPU core.
-MAX_STEPS = 10**7
+#: The most steps of one rollout. ``dobjax reproduce`` also runs a quarter of the step (4x the
+#: steps) and ``dobjax tune`` evaluates the tuned gains at a quarter of the step, so for them
+#: ``horizon / dt`` is at most a quarter of it. The fuzz test found ``reproduce --horizon 200
+#: --no-step-check`` (4e6 steps of the adaptive loop's full trajectory) running past 300 s on
+#: the project's 2-core machine; 10^6 steps finish in about a minute.
+MAX_STEPS = 10**6
 #: The most scenarios of a batch, a population or an evaluation (the sizes' own bound; their
 #: memory is checked as well).
 MAX_COUNT = 10**9
@@ -183,7 +186,10 @@ def check_tune(cfg: dict) -> None:
     """The step count and the memory of ``dobjax tune`` for a validated config."""
     sim = cfg["simulation"]
     n = steps(sim["horizon"], sim["dt"])
-    check_steps(f"simulation.horizon / simulation.dt = {sim['horizon']:g} / {sim['dt']:g}", n)
+    check_steps(
+        f"tune's held-out check at a quarter of the step, 4 x simulation.horizon / "
+        f"simulation.dt = 4 x {sim['horizon']:g} / {sim['dt']:g},", 4 * n
+    )  # fmt: skip
     t = cfg["training"]
     method = cfg["optimizer"]["method"]
     par = {"lbfgs": f", {cfg['lbfgs']['starts']} starts", "adam": "",
