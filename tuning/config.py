@@ -408,21 +408,23 @@ def check_simulable(cfg: dict) -> None:
         key = f"evaluation.measurement_noise.{k}"
         n = cfg["evaluation"]["measurement_noise"][k]
         _within(parse_range(n, key), key, 0.0, PHYSICAL_MAX, why)
-    # the arm's initial length: the reference's l_d(0) plus the offset, inside the bounds
+    # the arm's initial length, the reference's l_d(0) plus the offset: a range of which every
+    # draw starts the arm out of bounds diverges in every scenario at t = 0 (a range partly out
+    # of bounds is a way to test the divergence path: tests/test_evaluate.py)
     from dobjax.scenario import initial_state
 
     l_ref = float(initial_state(paper.scenario())[2])
     off = parse_range(d["initial_offset"]["l"], "distribution.initial_offset.l")
-    if not l_ref + off.low > MIN_LENGTH:
-        raise ConfigError(
-            f"config key 'distribution.initial_offset.l' = {off.low:g} starts the arm at "
-            f"{l_ref + off.low:g} m, at or below the {MIN_LENGTH:g} m at which the simulation "
-            "stops it as diverged"
-        )
-    if not l_ref + off.high < MAX_LENGTH:
+    if not l_ref + off.high > MIN_LENGTH:
         raise ConfigError(
             f"config key 'distribution.initial_offset.l' = {off.high:g} starts the arm at "
-            f"{l_ref + off.high:g} m, beyond the {MAX_LENGTH:g} m at which the simulation "
+            f"{l_ref + off.high:g} m, at or below the {MIN_LENGTH:g} m at which the simulation "
+            "stops it as diverged"
+        )
+    if not l_ref + off.low < MAX_LENGTH:
+        raise ConfigError(
+            f"config key 'distribution.initial_offset.l' = {off.low:g} starts the arm at "
+            f"{l_ref + off.low:g} m, beyond the {MAX_LENGTH:g} m at which the simulation "
             "stops it as diverged"
         )
     o = cfg["objective"]
