@@ -44,7 +44,6 @@ statistic, which are therefore never NaN (``null`` when every scenario diverged)
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +91,9 @@ __all__ = [
 ]
 
 FORMAT = "dobjax-evaluation/1"
+#: The files :func:`evaluate` writes into its folder.
+OUTPUT_NAMES = ("scenarios.csv", "summary.json", "fig_rms_error.png", "fig_influence.png",
+                "fig_worst.png")  # fmt: skip
 
 
 def infer_controller(paths: list[str]) -> str:
@@ -161,6 +163,7 @@ def evaluate(
     table = (
         TableWriter(Path(out) / "scenarios.csv", engine.axes, engine.controls) if writes else None
     )
+    before = set(Path(out).iterdir()) if writes else set()
     try:
         res = run(
             engine, sets, e["scenarios"], chunk=e["chunk"], budget_mib=e["memory_budget_mib"],
@@ -171,12 +174,16 @@ def evaluate(
             return doc
         out = Path(out)
         written = figures(out, engine, sets, res, doc) if plots else []
-        summary = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+        summary = io.dumps_strict(doc, indent=2) + "\n"
         written.append(io.write_text_atomic(out / "summary.json", summary))
         written.insert(0, table.commit())  # the table last: no partial output if interrupted
     except BaseException:
         if table is not None:
             table.abort()
+            # what this run wrote (a figure or two before the error): an error leaves nothing
+            for p in set(Path(out).iterdir()) - before:
+                if p.is_file() and p.name in OUTPUT_NAMES:
+                    p.unlink(missing_ok=True)
         raise
     doc["written"] = [str(p) for p in written]
     return doc
