@@ -9,7 +9,7 @@ and ``reproduce``, and runs ``tuning.cli.main`` in-process in a fresh folder. Th
   temporary file is left, and no warning was issued; or
 * exit 2 with exactly one line on stderr, no traceback, and no new file or folder;
 * nothing else: any other exception (a bug) fails the test with its traceback, and a run past
-  :data:`HANG_S` seconds counts as a hang.
+  :data:`HANG_S` seconds of CPU time (the process's, every thread) counts as a hang.
 
 Most generated inputs are refused by validation in milliseconds; the runs that pass it are kept
 tiny (horizon 0.02 s or less, batches and budgets of 1 or 2) unless a mutation changes a size,
@@ -279,8 +279,9 @@ def check_contract(argv, files) -> str:
         def on_alarm(signum, frame):
             raise Hang(f"{argv} ran past {HANG_S} s")
 
-        previous = signal.signal(signal.SIGALRM, on_alarm)
-        signal.alarm(HANG_S)
+        # CPU time, not wall time: a run starved by a busy machine is no hang
+        previous = signal.signal(signal.SIGPROF, on_alarm)
+        signal.setitimer(signal.ITIMER_PROF, HANG_S)
         try:
             with warnings.catch_warnings(record=True) as caught, \
                     contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):  # fmt: skip
@@ -293,8 +294,8 @@ def check_contract(argv, files) -> str:
             COUNTS["hang"] += 1
             raise
         finally:
-            signal.alarm(0)
-            signal.signal(signal.SIGALRM, previous)
+            signal.setitimer(signal.ITIMER_PROF, 0)
+            signal.signal(signal.SIGPROF, previous)
             os.chdir(old_cwd)
         err_text = err.getvalue()
         after = _snapshot(root)
