@@ -93,13 +93,24 @@ def closed_loop(controller: Controller, gains: Any, scenario: Scenario, *, plant
     return f
 
 
-def _field(controller: Controller, gains: Any, params, noise: MeasurementNoise | None, plant):
+def _field(
+    controller: Controller, gains: Any, params, noise: MeasurementNoise | None, plant, limit=None
+):
     """The closed-loop field at one instant from its inputs there:
     ``dynamics(t, y, (r, r_dot, d), k, with_sample) -> (y_dot, Sample or None)``, ``k`` the step
-    (for the measurement noise)."""
+    (for the measurement noise). With ``limit`` the plant gets the saturated input
+    (:func:`saturate`), and the sample records it."""
 
-    def law(t_, x_, c_, r_):
-        return controller.step(gains, c_, t_, x_, r_)
+    if limit is None:
+
+        def law(t_, x_, c_, r_):
+            return controller.step(gains, c_, t_, x_, r_)
+
+    else:
+
+        def law(t_, x_, c_, r_):
+            out = controller.step(gains, c_, t_, x_, r_)
+            return out._replace(u=saturate(out.u, limit))
 
     def dynamics(t, y, inputs, k, with_sample):
         x, c = y
@@ -128,6 +139,17 @@ class _Sample(NamedTuple):
     reference: ReferenceSample
 
 
+def saturate(u, limit):
+    """The actuator's saturation ``clip(u, -limit, limit)`` per input (``limit`` (n,) > 0).
+
+    Differentiable almost everywhere: the derivative is 1 inside the limits and 0 beyond them
+    (at exactly ``|u| = limit`` JAX's ``clip`` picks one side), so a gradient through a saturated
+    interval carries nothing of that interval's input.
+    """
+    limit = jnp.asarray(limit)
+    return jnp.clip(u, -limit, limit)
+
+
 class _Options(NamedTuple):
     """The static options the three entry points pass to :func:`_scan`, checked."""
 
@@ -135,10 +157,31 @@ class _Options(NamedTuple):
     dt: float
     integrator: str
     plant: Plant
+    period_steps: int | None = None  # steps per control period; None: the continuous loop
+    delay: int = 0  # control delay in periods (0 or 1)
 
 
-def _options(horizon, dt, integrator, plant, scenario) -> _Options:
+def period_steps(control_period: float | None, dt: float) -> int | None:
+    """The number of integration steps per control period (a whole number), or None."""
+    if control_period is None:
+        return None
+    if not control_period > 0:
+        raise ValueError(f"control_period must be positive, got {control_period}")
+    m = round(control_period / dt)
+    if m < 1 or abs(m * dt - control_period) > 1e-9 * control_period:
+        raise ValueError(f"control_period {control_period} is not a whole number of steps dt={dt}")
+    return m
+
+
+def _options(
+    horizon, dt, integrator, plant, scenario, control_period=None, control_delay=0
+) -> _Options:
     n = num_steps(horizon, dt)
+    m = period_steps(control_period, dt)
+    if control_delay not in (0, 1):
+        raise ValueError(f"control_delay must be 0 or 1 period, got {control_delay!r}")
+    if control_delay and m is None:
+        raise ValueError("control_delay needs a control_period (the sampled-data loop)")
     if integrator not in integrate.INTEGRATORS:
         raise ValueError(
             f"integrator must be one of {sorted(integrate.INTEGRATORS)}, got {integrator!r}"
@@ -146,7 +189,7 @@ def _options(horizon, dt, integrator, plant, scenario) -> _Options:
     if not isinstance(plant, Plant):
         raise TypeError(f"plant must be a dobjax.plants.Plant, got {type(plant).__name__}")
     _check_scenario(plant, scenario)
-    return _Options(n, dt, integrator, plant)
+    return _Options(n, dt, integrator, plant, m, int(control_delay))
 
 
 def _check_scenario(plant: Plant, scenario: Scenario) -> None:
@@ -256,6 +299,7 @@ def _scan(
     checkpoint: str = "none",
     noise=None,
     samples=True,
+    limit=None,
 ) -> _ScanResult:
     """The shared scan: integrates, flags divergence and folds ``emit`` over the samples.
 
@@ -268,7 +312,14 @@ def _scan(
     segments of about sqrt(n) steps recomputed in reverse mode, so the gradient stores
     O(sqrt(n)) carries instead of O(n); ``"blocks"`` nests it in blocks of :data:`BLOCK_STEPS`
     steps, each recomputed whole in reverse mode with its steps' residuals.
+    ``limit`` (n,) saturates the plant input (:func:`saturate`). A control period
+    (``opts.period_steps``) runs the sampled-data loop instead (:func:`_scan_sampled`).
     """
+    if opts.period_steps is not None:
+        return _scan_sampled(
+            controller, gains, scenario, opts, emit=emit, emit_init=emit_init,
+            checkpoint=checkpoint, noise=noise, samples=samples, limit=limit,
+        )  # fmt: skip
     n, dt, plant = opts.n, opts.dt, opts.plant
     tableau = integrate.TABLEAUS[opts.integrator]
     x0 = initial_state(scenario)
@@ -279,7 +330,7 @@ def _scan(
     )
     y0 = (x0, c0)
 
-    dynamics = _field(controller, gains, scenario.params, noise, plant)
+    dynamics = _field(controller, gains, scenario.params, noise, plant, limit)
 
     def is_bad(y):
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(y)]))
@@ -346,6 +397,130 @@ def _scan(
     )
     acc, out_final = emit(acc, jnp.asarray(n, dtype), t_final, y_final[0], sample_final)
     return _ScanResult(acc, outs, out_final, diverged, diverged_at, y_final)
+
+
+class _Hold(NamedTuple):
+    """What the sampled-data controller's output stage holds between samples."""
+
+    u: Array  # (n,) the command applied since the last sample (before saturation)
+    pending: Array | tuple  # (n,) the command computed at the last sample, with a delay; else ()
+    estimate: Any  # the estimates of the last sample
+
+
+def _scan_sampled(
+    controller,
+    gains,
+    scenario,
+    opts: _Options,
+    *,
+    emit,
+    emit_init,
+    checkpoint,
+    noise,
+    samples,
+    limit,
+) -> _ScanResult:
+    """:func:`_scan` for the sampled-data loop (the module docstring, "Sampled-data control").
+
+    Step ``k`` of the plant (``t = k dt``) is a sample instant when ``k`` is a multiple of the
+    period's ``m`` steps. There the controller's ``step`` is evaluated on the measurement of
+    sample ``j = k / m`` (its own noise draw), its state advanced by forward Euler over the
+    period ``T = m dt``, and its command latched: applied at once (``delay`` 0) or at the next
+    sample (``delay`` 1; zero before the first). Between samples the command is held (ZOH) and
+    the controller state does not change. The plant is integrated by the rollout's integrator at
+    ``dt`` with the held, saturated input. The sample passed to ``emit`` records that input and
+    ``u_dot = 0`` (the input is piecewise constant), and the estimates of the last sample.
+    The scan runs ``n + 1`` steps, the last being the final sample (its step is dropped).
+    """
+    n, dt, plant, m = opts.n, opts.dt, opts.plant, opts.period_steps
+    tableau = integrate.TABLEAUS[opts.integrator]
+    x0 = initial_state(scenario)
+    dtype = x0.dtype
+    period = jnp.asarray(m * dt, dtype)
+    ts, sig0 = _time_signals(scenario, dt, dtype)
+    r0 = reference_at(scenario.reference, 0.0)
+    c0 = controller.init(gains, 0.0, _measurement(noise, 0, x0), r0)
+    out0 = controller.step(gains, c0, jnp.asarray(0.0, dtype), unstack(x0), r0)
+    zeros_u = jnp.zeros_like(out0.u)
+    hold0 = _Hold(
+        zeros_u, zeros_u if opts.delay else (), jax.tree.map(jnp.zeros_like, out0.estimate)
+    )
+    y0 = (x0, c0, hold0)
+    params = scenario.params
+
+    def is_bad(y):
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(y)]))
+        if plant.out_of_range is None:
+            return ~finite
+        return ~finite | plant.out_of_range(y[0])
+
+    def controller_update(y, t, k, r):
+        """The output stage and the controller state after step ``k``'s (possible) sample."""
+        x, c, hold = y
+        j = jnp.floor(k / m)
+        is_sample = k - j * m == 0
+        out = controller.step(gains, c, t, unstack(_measurement(noise, j, x)), r)
+        c_euler = jax.tree.map(lambda a, b: a + period * b, c, out.state_dot)
+        c_new = jax.tree.map(lambda a, b: jnp.where(is_sample, a, b), c_euler, c)
+        if opts.delay:
+            u = jnp.where(is_sample, hold.pending, hold.u)
+            pending = jnp.where(is_sample, out.u, hold.pending)
+        else:
+            u = jnp.where(is_sample, out.u, hold.u)
+            pending = ()
+        est = jax.tree.map(lambda a, b: jnp.where(is_sample, a, b), out.estimate, hold.estimate)
+        return c_new, _Hold(u, pending, est)
+
+    def body(carry, k):
+        y, sig, diverged, diverged_at, acc = carry
+        t = k * jnp.asarray(dt, dtype)
+        nodes = {0.0: sig}
+        for node in tableau.nodes:
+            if node not in nodes:
+                nodes[node] = _advance(ts, sig, node)
+        inputs = {node: _inputs(scenario, ts, s_) for node, s_ in nodes.items()}
+        r = inputs[0.0][0]
+        c_new, hold = controller_update(y, t, k, r)
+        u = hold.u if limit is None else saturate(hold.u, limit)
+
+        def f(i, t_, x_):
+            d = inputs[tableau.nodes[i]][2]
+            return plant.dynamics(params, unstack(x_), u, d), None
+
+        x_new, _ = integrate.explicit_rk(tableau, f, t, y[0], dt)
+        sig_next = nodes[1.0] if 1.0 in nodes else _advance(ts, sig, 1.0)
+        if samples:
+            sample = _Sample(u, jnp.zeros_like(u), hold.estimate, r)
+            acc, out = emit(acc, k, t, y[0], sample)
+        else:
+            out = ()
+        y_new = (x_new, c_new, hold)
+        bad = is_bad(y_new) & (k < n)
+        diverged_at = jnp.where(bad & ~diverged, t + dt, diverged_at)
+        diverged = diverged | bad
+        keep = diverged | (k >= n)
+        y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y, y_new)
+        return (y_next, sig_next, diverged, diverged_at, acc), out
+
+    bad0 = is_bad(y0)
+    at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
+    init = (_tie(y0, gains), sig0, bad0, at0, _tie(emit_init(dtype), gains))
+    steps = jnp.arange(n + 1 if samples else n, dtype=dtype)
+    if checkpoint == "steps":
+        carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
+    elif checkpoint == "blocks":
+        carry, outs = _nested_scan(body, init, steps, _divisor_near(n, BLOCK_STEPS))
+    elif checkpoint == "segments":
+        carry, outs = _nested_scan(jax.checkpoint(body), init, steps, _segment_length(n))
+    else:
+        carry, outs = jax.lax.scan(body, init, steps)
+    y_final, _, diverged, diverged_at, acc = carry
+    end = y_final[:2]
+    if not samples:
+        return _ScanResult(acc, outs, None, diverged, diverged_at, end)
+    out_final = jax.tree.map(lambda o: o[n], outs)
+    outs = jax.tree.map(lambda o: o[:n], outs)
+    return _ScanResult(acc, outs, out_final, diverged, diverged_at, end)
 
 
 @jax.custom_jvp
@@ -456,6 +631,9 @@ def rollout(
     integrator: str = "rk4",
     plant: Plant = ARM,
     noise: MeasurementNoise | None = None,
+    control_period: float | None = None,
+    control_delay: int = 0,
+    input_limit=None,
 ) -> Trajectory:
     """Simulates one closed-loop scenario and returns its sampled trajectory.
 
@@ -469,21 +647,28 @@ def rollout(
       plant: the :class:`~dobjax.plants.Plant` (its dynamics and valid region); static. The
         telescopic arm by default; ``scenario.params`` are its parameters.
       noise: optional measurement noise: the controller sees ``x + std * N(0, 1)``, one draw per
-        step held over the step (a sampled sensor); the plant and the metrics use the true
-        ``x``. ``None`` (default): noise-free.
+        step held over the step (a sampled sensor), or per sample with a ``control_period``;
+        the plant and the metrics use the true ``x``. ``None`` (default): noise-free.
+      control_period: the sampled-data controller's period [s], a whole number of steps
+        ``dt``; static. ``None`` (default): the continuous-time loop. See the module docstring.
+      control_delay: 0 (default) or 1: the command computed at a sample is applied at once or
+        one period later (a computation delay); static.
+      input_limit: optional (n,) positive bound per input: the plant gets
+        :func:`saturate` ``(u, input_limit)``, and ``u`` records that input.
 
     Returns:
       The :class:`Trajectory` with its divergence flag.
     """
-    opts = _options(horizon, dt, integrator, plant, scenario)
+    opts = _options(horizon, dt, integrator, plant, scenario, control_period, control_delay)
     n = opts.n
 
     def emit(acc, k, t, x, sample):
         return acc, (x, sample)
 
     res = _scan(
-        controller, gains, scenario, opts, emit=emit, emit_init=lambda dtype: (), noise=noise
-    )
+        controller, gains, scenario, opts, emit=emit, emit_init=lambda dtype: (), noise=noise,
+        limit=input_limit,
+    )  # fmt: skip
     xs, samples = res.outs
     x_final, sample_final = res.final
     diverged, diverged_at = res.diverged, res.diverged_at
@@ -518,6 +703,9 @@ def rollout_final(
     integrator: str = "rk4",
     plant: Plant = ARM,
     noise: MeasurementNoise | None = None,
+    control_period: float | None = None,
+    control_delay: int = 0,
+    input_limit=None,
 ) -> FinalState:
     """Integrates one closed-loop scenario to the horizon and keeps only its end state.
 
@@ -526,10 +714,10 @@ def rollout_final(
     solve of the closed loop, plus the divergence flags. For terminal costs and sets of end
     states; ``dobjax bench`` times it against the baselines that integrate the same loop.
     """
-    opts = _options(horizon, dt, integrator, plant, scenario)
+    opts = _options(horizon, dt, integrator, plant, scenario, control_period, control_delay)
     res = _scan(
         controller, gains, scenario, opts, emit=lambda acc, k, t, x, sample: (acc, ()),
-        emit_init=lambda dtype: (), noise=noise, samples=False,
+        emit_init=lambda dtype: (), noise=noise, samples=False, limit=input_limit,
     )  # fmt: skip
     x, c = res.end
     return FinalState(x, c, res.diverged, res.diverged_at)
@@ -577,6 +765,14 @@ def _errors(x, r: ReferenceSample):
     return q - r.q, dq - r.dq
 
 
+class InputSummary(NamedTuple):
+    """What a rollout's plant input did (``rollout_summary(..., inputs=True)``); kept apart from
+    :class:`Summary`, whose fields the recorded regression data fix."""
+
+    max_abs_control: Array  # (n,) largest |u| of the plant input
+    saturated_time: Array  # (n,) time the input spent at its limit (0 without a limit)
+
+
 def rollout_summary(
     controller: Controller,
     gains: Any,
@@ -589,7 +785,11 @@ def rollout_summary(
     plant: Plant = ARM,
     checkpoint: bool | str = False,
     noise: MeasurementNoise | None = None,
-) -> Summary:
+    control_period: float | None = None,
+    control_delay: int = 0,
+    input_limit=None,
+    inputs: bool = False,
+) -> Summary | tuple[Summary, InputSummary]:
     """Simulates one closed-loop scenario keeping only its :class:`Summary`.
 
     Arguments as for :func:`rollout`; ``settle_time`` starts the "after transients" interval.
@@ -601,11 +801,30 @@ def rollout_summary(
     its steps' residuals: a tenth of the carries of ``"steps"``, and on this CPU a faster
     gradient from a few hundred scenarios up (``tuning.objective.checkpoint_policy``).
     ``sq_control_rate`` uses the trapezoidal rule (it needs ``u''``, which is not recorded).
+
+    With a ``control_period`` the input is piecewise constant (ZOH) and its integrals are exact:
+    ``sq_control`` sums ``dt u^2`` of each held value, ``control_variation`` sums the jumps at
+    the sample instants inside ``(0, T)``, and ``sq_control_rate`` is the discrete rate's
+    ``sum (delta u / T_s)^2 T_s`` over those jumps (``T_s`` the period; the derivative of a
+    held input is zero between samples and a Dirac at them). The error integrals keep the
+    Hermite cubics of ``e`` (the plant state stays smooth).
+
+    With ``inputs=True`` it returns ``(Summary, InputSummary)``: the largest ``|u|`` (the
+    Hermite cubic's maximum, at most ``input_limit``, in the continuous loop; the largest held
+    value with a period) and the time at the limit (trapezoidal rule on the indicator
+    ``|u| >= limit`` of the samples in the continuous loop; exact with a period).
     """
     policy = _policy(checkpoint)
-    opts = _options(horizon, dt, integrator, plant, scenario)
+    opts = _options(horizon, dt, integrator, plant, scenario, control_period, control_delay)
     n = opts.n
     h = dt
+    held = opts.period_steps is not None
+    limit = None if input_limit is None else jnp.asarray(input_limit)
+
+    def at_limit(u):
+        if limit is None:
+            return jnp.zeros_like(u)
+        return (jnp.abs(u) >= limit.astype(u.dtype)).astype(u.dtype)
 
     def emit(acc, k, t, x, sample):
         prev, sums = acc
@@ -613,10 +832,29 @@ def rollout_summary(
         cur = (e, de, sample.u, sample.u_dot)
         after = (t - h >= settle_time - 1e-9 * horizon).astype(t.dtype)
         terms = step_summary(h, *prev[:2], *cur[:2], *prev[2:], *cur[2:], after)
+        if held:
+            u0, u1 = prev[2], cur[2]
+            inside = (k < n).astype(t.dtype)  # a jump at t = T is outside the horizon
+            jump = u1 - u0
+            period = opts.period_steps * h
+            terms["sq_control"] = h * u0 * u0
+            terms["control_variation"] = inside * jnp.abs(jump)
+            terms["sq_control_rate"] = inside * jump * jump / period
+        if inputs:
+            if held:
+                terms["max_abs_control"] = jnp.abs(prev[2])
+                terms["saturated_time"] = h * at_limit(prev[2])
+            else:
+                cu = hermite.cubic(h, prev[2], prev[3], cur[2], cur[3])
+                peak = hermite.max_abs(cu)
+                terms["max_abs_control"] = peak if limit is None else jnp.minimum(peak, limit)
+                terms["saturated_time"] = 0.5 * h * (at_limit(prev[2]) + at_limit(cur[2]))
         use = (k > 0).astype(t.dtype)
         new = {
             key: (
-                jnp.maximum(sums[key], use * v) if key == "max_abs_error" else sums[key] + use * v
+                jnp.maximum(sums[key], use * v)
+                if key in ("max_abs_error", "max_abs_control")
+                else sums[key] + use * v
             )
             for key, v in terms.items()
             if key in sums
@@ -634,22 +872,26 @@ def rollout_summary(
             control_variation=z2,
             sq_control_rate=z2,
         )
+        if inputs:
+            sums.update(max_abs_control=z2, saturated_time=z2)
         return (z2, z2, z2, z2), sums
 
     res = _scan(
         controller, gains, scenario, opts, emit=emit, emit_init=emit_init, checkpoint=policy,
-        noise=noise,
+        noise=noise, limit=limit,
     )  # fmt: skip
     _, sums = res.acc
     diverged, diverged_at = res.diverged, res.diverged_at
     dtype = diverged_at.dtype
-    return Summary(
+    extra = {k: sums.pop(k) for k in ("max_abs_control", "saturated_time") if k in sums}
+    summary = Summary(
         horizon=jnp.asarray(n * dt, dtype),
         settle_span=_settle_span(n, dt, settle_time, horizon, dtype),
         diverged=diverged,
         diverged_at=diverged_at,
         **sums,
     )
+    return (summary, InputSummary(**extra)) if inputs else summary
 
 
 def _settle_span(n, dt, settle_time, horizon, dtype):
