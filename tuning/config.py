@@ -17,7 +17,7 @@ from dobjax import simulation
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
 from tuning import plants, registry
 from tuning.errors import UserError
-from tuning.parameterisation import MAX_POLE_STEP
+from tuning.parameterisation import MAX_POLE_PERIOD, MAX_POLE_STEP
 
 CONTROLLERS = registry.NAMES
 AGGREGATES = ("mean", "cvar", "max")
@@ -43,7 +43,18 @@ _BASE: dict[str, Any] = {
     "controller": "dob",
     "seed": 0,
     # dt None: 1e-3, or 2.5e-4 for the stiff adaptive loop (see dobjax.paper.DT_ADAPTIVE).
-    "simulation": {"horizon": 5.0, "dt": None, "checkpoint": "auto"},
+    # control_period [s]: None, the continuous-time controller; else the sampled-data one (a whole
+    # number of steps dt, zero-order hold), its command applied control_delay (0 or 1) periods
+    # after its sample (dobjax.simulation, docs/deployment.md)
+    "simulation": {
+        "horizon": 5.0,
+        "dt": None,
+        "checkpoint": "auto",
+        "control_period": None,
+        "control_delay": 0,
+    },
+    # limit: None, or one positive bound per input (the plant gets clip(u, -limit, limit))
+    "actuator": {"limit": None},
     "objective": {
         "error_weights": None,  # per axis, from the plant
         "control_weight": 0.0,
@@ -52,7 +63,9 @@ _BASE: dict[str, Any] = {
         "cvar_alpha": 0.9,
         "divergence_penalty": 10.0,
     },
-    "training": {"batch": 16, "heldout_batch": 64},
+    # measurement_noise: as evaluation.measurement_noise, for the training and held-out batches
+    # (drawn once from the seed: the same draws at every tuning step; held-out draws its own)
+    "training": {"batch": 16, "heldout_batch": 64, "measurement_noise": None},
     "optimizer": {
         "method": "lbfgs",
         "steps": 150,
@@ -82,7 +95,7 @@ _BASE: dict[str, Any] = {
     "distribution": None,  # the plant's: params, amplitude and frequency scales, phase, bias,
     # and initial_offset per state component (the arm's phi, dphi, l, dl)
     # dobjax evaluate: the scenarios are drawn from "distribution" above (per scenario index, so
-    # every gain set sees the same draws); measurement noise is evaluation only (tune ignores it).
+    # every gain set sees the same draws); tune uses training.measurement_noise instead.
     "evaluation": {
         "scenarios": 1024,
         "seed": 0,
@@ -105,6 +118,7 @@ def defaults(plant: str = "arm") -> dict[str, Any]:
     zeros = {c: 0.0 for c in spec.components}
     cfg["distribution"] = {**copy.deepcopy(spec.distribution), "initial_offset": dict(zeros)}
     cfg["evaluation"]["measurement_noise"] = dict(zeros)
+    cfg["training"]["measurement_noise"] = dict(zeros)
     return cfg
 
 
@@ -260,6 +274,7 @@ def validate(cfg: dict) -> dict:
         )
     _number(k["min_margin"], "constraints.min_margin", nonneg=True)
     _number(k["barrier"], "constraints.barrier", nonneg=True)
+    _validate_deployment(cfg, spec, max_pole)
     distribution(cfg)  # validates the ranges
     e = cfg["evaluation"]
     _number(e["scenarios"], "evaluation.scenarios", positive=True, integer=True)
@@ -271,6 +286,77 @@ def validate(cfg: dict) -> dict:
         raise ConfigError("config key 'evaluation.include_paper' must be true or false")
     noise_distribution(cfg)  # validates the noise ranges
     return cfg
+
+
+def _validate_deployment(cfg: dict, spec, max_pole: float) -> None:
+    """The sampled-data, actuator and training-noise keys (docs/deployment.md)."""
+    s = cfg["simulation"]
+    period = s["control_period"]
+    if period is not None:
+        period = _number(period, "simulation.control_period", positive=True)
+        m = round(period / s["dt"])
+        if m < 1 or abs(m * s["dt"] - period) > 1e-9 * period:
+            raise ConfigError(
+                f"config key 'simulation.control_period' = {period:g} s is not a whole number "
+                f"of steps simulation.dt = {s['dt']:g} s"
+            )
+        if max_pole * period > MAX_POLE_PERIOD + 1e-12:
+            raise ConfigError(
+                f"config key 'simulation.control_period' = {period:g} s is too slow for "
+                f"'constraints.max_pole' = {max_pole:g} 1/s (|pole| T = {max_pole * period:.3g}"
+                f" > {MAX_POLE_PERIOD}): use constraints.max_pole <= "
+                f"{MAX_POLE_PERIOD / period:.4g} 1/s or a shorter period"
+            )
+    delay = s["control_delay"]
+    if isinstance(delay, bool) or delay not in (0, 1):
+        raise ConfigError(
+            f"config key 'simulation.control_delay' must be 0 or 1 (periods), got "
+            f"{json.dumps(delay)}"
+        )
+    if delay and period is None:
+        raise ConfigError(
+            "config key 'simulation.control_delay' needs 'simulation.control_period' (a delay "
+            "of the sampled-data controller)"
+        )
+    lim = cfg["actuator"]["limit"]
+    if lim is not None:
+        if not isinstance(lim, list) or len(lim) != spec.plant.dof:
+            raise ConfigError(
+                "config key 'actuator.limit' must be null or one positive bound per input ["
+                + ", ".join(f"u{i + 1}" for i in range(spec.plant.dof)) + "]"
+            )  # fmt: skip
+        for i, v in enumerate(lim):
+            _number(v, f"actuator.limit[{i}]", positive=True)
+    training_noise_distribution(cfg)  # validates the training noise ranges
+
+
+def rollout_options(cfg: dict) -> dict[str, Any]:
+    """The rollout keywords of the sampled-data controller and the actuator of a validated
+    config (:func:`dobjax.simulation.rollout_summary`)."""
+    s, lim = cfg["simulation"], cfg["actuator"]["limit"]
+    return {
+        "control_period": None if s["control_period"] is None else float(s["control_period"]),
+        "control_delay": int(s["control_delay"]),
+        "input_limit": None if lim is None else tuple(float(v) for v in lim),
+    }
+
+
+def training_noise_distribution(cfg: dict) -> NoiseDistribution | None:
+    """The training (and held-out) measurement-noise distribution; None when every deviation
+    is fixed at 0 (then the rollouts run without noise, exactly as before)."""
+    n = cfg["training"]["measurement_noise"]
+    if not isinstance(n, dict):
+        raise ConfigError("config key 'training.measurement_noise' must be an object")
+    std = tuple(
+        parse_range(n.get(k, 0.0), f"training.measurement_noise.{k}", nonneg=True)
+        for k in plants.get(cfg["plant"]).components
+    )
+    unknown = set(n) - set(plants.get(cfg["plant"]).components)
+    if unknown:
+        raise ConfigError(f"unknown config key 'training.measurement_noise.{sorted(unknown)[0]}'")
+    if all(r.low == 0.0 and r.high == 0.0 for r in std):
+        return None
+    return NoiseDistribution(std)
 
 
 def budget_key(method: str) -> tuple[str, str]:

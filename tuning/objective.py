@@ -12,6 +12,13 @@ worst ``1 - alpha`` fraction) or the worst case. A diverged scenario is never av
 silently: its cost is replaced by the constant ``divergence_penalty`` (no gradient flows from
 it), the loss reports how many diverged, and the tuner rejects any step that makes more of them
 diverge.
+
+The rollouts are those the config describes: the sampled-data controller of
+``simulation.control_period`` / ``control_delay``, the saturation of ``actuator.limit``, and,
+with ``training.measurement_noise``, noisy measurements. The noise is drawn with the batch
+(:class:`NoisyBatch`, from the batch's key) and is part of it: the tuner's fixed training batch
+carries the same draws to every step (common random numbers), so the cost stays a
+deterministic, piecewise-smooth function of the gains.
 """
 
 from __future__ import annotations
@@ -25,8 +32,10 @@ from jax import Array
 
 from dobjax import simulation
 from dobjax.controllers import base
-from dobjax.sampling import ScenarioDistribution, sample_scenarios
+from dobjax.sampling import ScenarioDistribution, sample_noise_at, sample_scenarios
+from dobjax.scenario import MeasurementNoise, Scenario
 from dobjax.simulation import Summary, rollout_summary
+from tuning import config as cfglib
 from tuning import parameterisation as pz
 from tuning import plants, registry
 from tuning.sharding import spread_batch
@@ -101,6 +110,24 @@ def checkpoint_policy(setting, batch: int, horizon: float, dt: float):
     return policy if batch * per_scenario <= STEPS_BUDGET_BYTES else "segments"
 
 
+#: The measurement noise of a batch drawn from ``key`` comes from ``fold_in(key, NOISE_STREAM)``
+#: (scenario ``i``'s from ``fold_in`` of that and ``i``: :func:`dobjax.sampling.sample_noise_at`).
+NOISE_STREAM = 3
+
+
+class NoisyBatch(NamedTuple):
+    """A batch of scenarios with the measurement noise of each (a leading batch axis on both)."""
+
+    scenarios: Scenario
+    noise: MeasurementNoise
+
+
+def sample_noise(noise_dist, key, n: int) -> MeasurementNoise:
+    """The measurement noise of the ``n`` scenarios of the batch drawn from ``key``."""
+    std, nkey = sample_noise_at(noise_dist, jax.random.fold_in(key, NOISE_STREAM), jnp.arange(n))
+    return MeasurementNoise(std, nkey)
+
+
 class Objective(NamedTuple):
     """``loss(z, key) -> (cost, LossInfo)`` and what it was built from."""
 
@@ -118,15 +145,20 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
     plant_value = plants.get(plant).plant
     sim, obj = cfg["simulation"], cfg["objective"]
     batch = cfg["training"]["batch"] if batch is None else batch
+    options = cfglib.rollout_options(cfg)
+    noise_dist = cfglib.training_noise_distribution(cfg)
 
-    def summary(gains, scenario, checkpoint):
+    def summary(gains, scenario, checkpoint, noise):
         return rollout_summary(
             controller, gains, scenario, horizon=sim["horizon"], dt=sim["dt"],
-            checkpoint=checkpoint, plant=plant_value,
+            checkpoint=checkpoint, plant=plant_value, noise=noise, **options,
         )  # fmt: skip
 
     def batch_loss(z, scenarios):
         scenarios = spread_batch(scenarios)
+        noise = None
+        if isinstance(scenarios, NoisyBatch):
+            scenarios, noise = scenarios
         gains = param.to_gains(z)
         # One copy of the gains per scenario: in reverse mode each scenario then carries its
         # own gain cotangent through the scan, and the batch is summed once at the end instead
@@ -134,7 +166,10 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
         n = jax.tree.leaves(scenarios)[0].shape[0]
         gains = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), gains)
         checkpoint = checkpoint_policy(sim["checkpoint"], n, sim["horizon"], sim["dt"])
-        s = jax.vmap(lambda g, sc: summary(g, sc, checkpoint))(gains, scenarios)
+        if noise is None:
+            s = jax.vmap(lambda g, sc: summary(g, sc, checkpoint, None))(gains, scenarios)
+        else:
+            s = jax.vmap(lambda g, sc, nz: summary(g, sc, checkpoint, nz))(gains, scenarios, noise)
         J = jax.vmap(
             lambda si: scenario_cost(si, obj["error_weights"], obj["control_weight"],
                                      obj["smoothness_weight"])
@@ -151,7 +186,10 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
         return cost, LossInfo(J, jnp.sum(s.diverged), rms)
 
     def sample(key):
-        return sample_scenarios(dist, key, batch)
+        scenarios = sample_scenarios(dist, key, batch)
+        if noise_dist is None:
+            return scenarios
+        return NoisyBatch(scenarios, sample_noise(noise_dist, key, batch))
 
     def loss(z, key):
         return batch_loss(z, sample(key))

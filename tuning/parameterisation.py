@@ -38,6 +38,13 @@ from tuning import plants
 #: The largest ``|pole| dt`` a fixed step resolves: RK4's local error on ``y' = lambda y`` is
 #: ``(|lambda| dt)^5 / 120`` per step, 2.7e-6 at 0.2.
 MAX_POLE_STEP = 0.2
+#: With a sampled-data controller (``simulation.control_period``), the bound on ``max_pole *
+#: control_period``: the controller states advance by forward Euler over the period, so a pole
+#: ``-p`` becomes ``1 - p T`` per sample; at ``p T <= 0.5`` that stays in [0.5, 1), stable and
+#: without the sign flips of ``p T > 1``, within 20% of the exact ``exp(-p T)``, and the tracking
+#: loop gets at least 4 samples per time constant (the usual sampled-data rule of thumb of a
+#: sample rate well above the closed-loop bandwidth). docs/deployment.md.
+MAX_POLE_PERIOD = 0.5
 
 
 class Parameterisation(NamedTuple):

@@ -32,6 +32,11 @@ METRIC_FIELDS = (
 
 _NOT_IN_TABLE = ("mean_error_after_1s", "max_abs_error")
 
+#: The actuator's metrics, also written per controller (after METRIC_FIELDS; neither in the
+#: table nor in the step-change check): the peak |u| of the samples and the share of the horizon
+#: at a limit (0 here: the paper's setups have no actuator limit).
+ACTUATOR_FIELDS = ("max_abs_control", "saturated_fraction")
+
 
 class Result(NamedTuple):
     name: str
@@ -50,7 +55,7 @@ def _metrics_dict(m: dobjax.Metrics) -> dict[str, Any]:
     """Plain numbers; a diverged run's metrics are None: they describe no valid trajectory."""
     diverged = bool(m.diverged)
     out = {}
-    for f in METRIC_FIELDS:
+    for f in (*METRIC_FIELDS, *ACTUATOR_FIELDS):
         v = np.asarray(getattr(m, f))
         # None, not NaN: a diverged run, or "after 1 s" on a horizon shorter than 1 s.
         out[f] = None if diverged or not np.all(np.isfinite(v)) else v.tolist()
@@ -73,7 +78,7 @@ def simulate(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HOR
     @functools.partial(jax.jit, compiler_options=programs.quick_compile_options())
     def run(gains, scenario):
         traj = dobjax.rollout(setup.controller, gains, scenario, horizon=horizon, dt=dt)
-        return traj, dobjax.compute_metrics(traj)
+        return traj, dobjax.compute_metrics(traj, inputs=True)
 
     return run(setup.gains, scenario)
 

@@ -29,7 +29,7 @@ from tuning import config as cfglib
 from tuning import gainset, io, lbfgs, optimise, plants, programs
 from tuning import parameterisation as pz
 from tuning.errors import UserError
-from tuning.objective import controller_for, make_objective
+from tuning.objective import NoisyBatch, controller_for, make_objective, sample_noise
 
 
 class InfeasibleStart(UserError, ValueError):  # noqa: N818 - reads as the message
@@ -65,29 +65,47 @@ def check_start(param, z, cfg) -> None:
 
 
 @functools.lru_cache(maxsize=16)
-def _batch_metrics(controller_name: str, horizon: float, dt: float, plant: str):
-    """One compiled evaluation per (controller, horizon, step, plant), shared by all gain sets."""
+def _batch_metrics(
+    controller_name: str, horizon: float, dt: float, plant: str, options: tuple = ()
+):
+    """One compiled evaluation per (controller, horizon, step, plant, rollout options), shared
+    by all gain sets."""
     controller = controller_for(controller_name, plant)
     plant_value = plants.get(plant).plant
+    kw = dict(options)
+
+    def one(gains, sc, noise):
+        s, ins = rollout_summary(
+            controller, gains, sc, horizon=horizon, dt=dt, plant=plant_value, noise=noise,
+            inputs=True, **kw,
+        )  # fmt: skip
+        return from_summary(s, ins)
 
     @jax.jit
-    def run(gains, scenarios):
-        s = jax.vmap(
-            lambda sc: rollout_summary(
-                controller, gains, sc, horizon=horizon, dt=dt, plant=plant_value
-            )
-        )(scenarios)
-        return jax.vmap(from_summary)(s)
+    def run(gains, scenarios, noise):
+        if noise is None:
+            return jax.vmap(lambda sc: one(gains, sc, None))(scenarios)
+        return jax.vmap(lambda sc, nz: one(gains, sc, nz))(scenarios, noise)
 
     return run
 
 
 def heldout_metrics(
-    controller_name: str, gains, scenarios, *, horizon: float, dt: float, plant: str = "arm"
-):
-    """Per-axis mean RMS error, RMS control, control variation and divergence count."""
-    run = _batch_metrics(controller_name, horizon, dt, plant)
-    m = jax.tree.map(np.asarray, run(gains, scenarios))
+    controller_name: str, gains, scenarios, *, horizon: float, dt: float, plant: str = "arm",
+    noise=None, control_period=None, control_delay: int = 0, input_limit=None,
+):  # fmt: skip
+    """Per-axis mean RMS error, RMS control, control variation and divergence count; the peak
+    ``|u|`` over the batch (``max_abs_control``) and the mean share of the horizon at the
+    actuator's limit (``saturated_fraction``). ``scenarios`` may be a
+    :class:`~tuning.objective.NoisyBatch`; ``noise`` and the rest as for the rollout."""
+    if isinstance(scenarios, NoisyBatch):
+        scenarios, noise = scenarios
+    options = (
+        ("control_period", control_period), ("control_delay", control_delay),
+        ("input_limit", None if input_limit is None else tuple(input_limit)),
+    )  # fmt: skip
+    run = _batch_metrics(controller_name, horizon, dt, plant, options)
+    m = jax.tree.map(np.asarray, run(gains, scenarios, noise))
     ok = ~m.diverged
     n_ok = int(ok.sum())
 
@@ -102,6 +120,8 @@ def heldout_metrics(
         "max_rms_error": np.max(m.rms_error[ok], axis=0).tolist() if n_ok else None,
         "rms_control": mean(m.rms_control),
         "control_variation_per_s": mean(m.control_variation_per_s),
+        "max_abs_control": np.max(m.max_abs_control[ok], axis=0).tolist() if n_ok else None,
+        "saturated_fraction": mean(m.saturated_fraction),
     }
 
 
@@ -165,7 +185,11 @@ def tune(
     check_start(param, z0, cfg)
     train_key, heldout_key = _keys(cfg["seed"])
     train = objective.sample(train_key)
-    heldout = sample_scenarios(dist, heldout_key, cfg["training"]["heldout_batch"])
+    n_heldout = cfg["training"]["heldout_batch"]
+    heldout = sample_scenarios(dist, heldout_key, n_heldout)
+    noise_dist = cfglib.training_noise_distribution(cfg)
+    if noise_dist is not None:  # fresh draws: the held-out batch's own key
+        heldout = NoisyBatch(heldout, sample_noise(noise_dist, heldout_key, n_heldout))
     t0 = time.perf_counter()
     method = opt_cfg["method"]
     run = {"lbfgs": _run_lbfgs, "adam": _run_adam, "cmaes": _run_cmaes}[method]
@@ -179,9 +203,10 @@ def tune(
     gains = param.to_gains(z)
     gains0 = param.to_gains(z0)
     h, dt = sim["horizon"], sim["dt"]
-    start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt, plant=plant)
-    tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt, plant=plant)
-    fine = heldout_metrics(name, gains, heldout, horizon=h, dt=dt / 4, plant=plant)
+    kw = dict(plant=plant, **cfglib.rollout_options(cfg))
+    start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt, **kw)
+    tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt, **kw)
+    fine = heldout_metrics(name, gains, heldout, horizon=h, dt=dt / 4, **kw)
     step_change = None
     if tuned["rms_error"] is not None and fine["rms_error"] is not None:
         step_change = float(
@@ -479,8 +504,8 @@ def report(doc: dict[str, Any]) -> str:
     controls = ", ".join(f"u{i + 1}" for i in range(len(h["start"]["rms_control"] or [0, 0])))
     rows = [
         f"| gains | mean RMS error [{axes}] | RMS control [{controls}] | variation [1/s] "
-        "| diverged |",
-        "|---|---|---|---|---|",
+        f"| peak control [{controls}] | saturated fraction | diverged |",
+        "|---|---|---|---|---|---|---|",
     ]
     for label, key in (
         ("start", "start"),
@@ -490,7 +515,8 @@ def report(doc: dict[str, Any]) -> str:
         m = h[key]
         rows.append(
             f"| {label} | {fmt(m['rms_error'])} | {fmt(m['rms_control'])} "
-            f"| {fmt(m['control_variation_per_s'])} | {m['diverged']}/{m['n']} |"
+            f"| {fmt(m['control_variation_per_s'])} | {fmt(m.get('max_abs_control'))} "
+            f"| {fmt(m.get('saturated_fraction'))} | {m['diverged']}/{m['n']} |"
         )
     change = h["rms_error_change_at_quarter_step"]
     rows.append("")

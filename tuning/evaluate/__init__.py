@@ -136,6 +136,7 @@ def make_engine(cfg: dict, *, devices=None) -> Engine:
         cfg["controller"], cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
         horizon=sim["horizon"], dt=sim["dt"], error_weights=cfg["objective"]["error_weights"],
         seed=cfg["evaluation"]["seed"], devices=devices, plant=cfg["plant"],
+        **cfglib.rollout_options(cfg),
     )  # fmt: skip
 
 
@@ -199,6 +200,9 @@ def _document(cfg: dict, engine: Engine, sets, res: Results) -> dict[str, Any]:
         "horizon": sim["horizon"],
         "dt": sim["dt"],
         "measurement_noise": engine.noise is not None,
+        "control_period": sim["control_period"],
+        "control_delay": sim["control_delay"],
+        "actuator_limit": cfg["actuator"]["limit"],
         "axes": {"error": _axis_labels(engine), "control": list(engine.controls)},
         "execution": {
             "devices": [str(d) for d in engine.devices],

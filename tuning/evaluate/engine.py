@@ -41,7 +41,11 @@ PER_AXIS = (
     "max_abs_error",
     "rms_control",
     "control_variation_per_s",
+    "max_abs_control",
+    "saturated_fraction",
 )
+#: The metrics of PER_AXIS that are per input (named u1, u2, ...), not per axis.
+PER_INPUT = ("rms_control", "control_variation_per_s", "max_abs_control", "saturated_fraction")
 #: Scenarios kept for the influence analysis (the first ones: an i.i.d. sample).
 INFLUENCE_SAMPLE = 100_000
 MIN_CHUNK_PER_DEVICE = 256
@@ -89,6 +93,9 @@ class Engine:
         seed: int,
         devices=None,
         plant: str = "arm",
+        control_period: float | None = None,
+        control_delay: int = 0,
+        input_limit=None,
     ):
         self.controller_name = controller
         self.controller = registry.controller(controller, plant=plant)
@@ -98,6 +105,12 @@ class Engine:
         self.controls = tuple(f"u{i + 1}" for i in range(spec.plant.dof))
         self.dist, self.noise = dist, noise
         self.horizon, self.dt = horizon, dt
+        # the sampled-data controller and the actuator (dobjax.simulation.rollout_summary)
+        self.options = {
+            "control_period": control_period,
+            "control_delay": control_delay,
+            "input_limit": None if input_limit is None else tuple(input_limit),
+        }
         self.error_weights = tuple(float(w) for w in error_weights)
         self.key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM)
         self.devices = list(jax.devices() if devices is None else devices)
@@ -127,11 +140,11 @@ class Engine:
         w = jnp.asarray(self.error_weights)
 
         def one(scenario, nz):
-            s = rollout_summary(
+            s, ins = rollout_summary(
                 self.controller, gains, scenario, horizon=self.horizon, dt=self.dt,
-                plant=self.plant, **self._noise_kw(nz),
+                plant=self.plant, inputs=True, **self.options, **self._noise_kw(nz),
             )  # fmt: skip
-            m = from_summary(s)
+            m = from_summary(s, ins)
             out = {k: getattr(m, k) for k in PER_AXIS}
             out["weighted_rms_error"] = jnp.sqrt(jnp.sum(w * s.sq_error) / s.horizon)
             out["diverged"] = s.diverged
@@ -202,7 +215,7 @@ class Engine:
             def f(g, sc, nz):
                 return rollout(
                     self.controller, g, sc, horizon=self.horizon, dt=self.dt,
-                    plant=self.plant, **self._noise_kw(nz),
+                    plant=self.plant, **self.options, **self._noise_kw(nz),
                 )  # fmt: skip
 
             self._rollout = jax.jit(f)

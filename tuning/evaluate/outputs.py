@@ -20,13 +20,13 @@ import numpy as np
 
 from dobjax.metrics import compute_metrics
 from tuning import io, plots
-from tuning.evaluate.engine import AXES, CONTROLS, PER_AXIS, Engine, Results
+from tuning.evaluate.engine import AXES, CONTROLS, PER_AXIS, PER_INPUT, Engine, Results
 
 
 def metric_columns(axes=AXES, controls=CONTROLS) -> list[str]:
     cols = []
     for k in PER_AXIS:
-        names = controls if k in ("rms_control", "control_variation_per_s") else axes
+        names = controls if k in PER_INPUT else axes
         cols += [f"{k}_{a}" for a in names]
     return [*cols, "weighted_rms_error", "diverged", "diverged_at"]
 
@@ -106,8 +106,9 @@ def comparison_table(summary: dict[str, Any]) -> str:
     rows = [
         f"| gain set | diverged | RMS error mean [{axes}] | p50 | p90 | p99 | max "
         f"| mean RMS control [{controls}] | mean control variation [1/s] "
+        f"| peak control [{controls}] | mean saturated fraction "
         "| most influential parameter (Spearman) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, s in summary["gain_sets"].items():
         r = s["rms_error"] or {}
@@ -117,7 +118,8 @@ def comparison_table(summary: dict[str, Any]) -> str:
             f"| {label} | {s['diverged']}/{s['n']} | {_cell(r.get('mean'))} | {_cell(r.get('p50'))}"
             f" | {_cell(r.get('p90'))} | {_cell(r.get('p99'))} | {_cell(r.get('max'))}"
             f" | {_cell(s['rms_control']['mean'])} | {_cell(s['control_variation_per_s']['mean'])}"
-            f" | {who} |"
+            f" | {_cell(s.get('max_abs_control', {}).get('max'))}"
+            f" | {_cell(s.get('saturated_fraction', {}).get('mean'))} | {who} |"
         )
     return "\n".join(rows)
 
