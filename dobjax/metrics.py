@@ -84,7 +84,7 @@ def input_summary(
     if input_limit is None:
         at = jnp.zeros_like(u)
     else:
-        at = (jnp.abs(u) >= jnp.asarray(input_limit, u.dtype)).astype(u.dtype)
+        at = (jnp.abs(u) >= jnp.asarray(input_limit, u.dtype)[None, :]).astype(u.dtype)
     if control_period is not None:
         return InputSummary(jnp.max(jnp.abs(u[:-1]), axis=0), jnp.sum(h * at[:-1], axis=0))
     return InputSummary(jnp.max(jnp.abs(u), axis=0), jnp.sum(0.5 * h * (at[:-1] + at[1:]), axis=0))
