@@ -19,6 +19,28 @@ and ``diverged`` is set, so a batch never fills with NaN and every consumer can 
 region ends where its length falls to ``min_length`` (1 mm) or exceeds ``max_length`` (100 m
 for a 1 m arm: an unstable loop growing exponentially); :func:`dobjax.plants.arm.plant` builds
 the arm with other bounds.
+
+Sampled-data control (``control_period=T``, a whole number ``m`` of steps ``dt``; ``None``, the
+default, is the continuous-time loop above, whose code path is unchanged). The controller runs
+at the sample instants ``t_j = j T`` only, as an embedded one does: at ``t_j`` its ``step`` is
+evaluated on that sample's measurement ``y_j`` (one noise draw per sample), and
+
+    c_{j+1} = c_j + T f_c(c_j, y_j, r(t_j))      (forward Euler over the period)
+    u(t) = u_j  for t in [t_j, t_{j+1})           (zero-order hold; with control_delay = 1,
+                                                   u_{j-1}, and 0 before the first sample)
+
+where ``f_c`` is the controller's continuous-time state equation (the observer, Eq. 2, and the
+estimation law, Eq. 3, of the DOB; Eqs. 8-10 of the adaptive controller). Forward Euler is what
+the ZOH's order allows: the hold alone makes the sampled loop differ from the continuous one by
+O(T), so a higher-order update of ``c`` with the measurement frozen would not raise that order
+(tests/test_deploy.py measures first order: period = dt against the continuous loop, 0.3 s,
+max state difference halving with dt). The plant is integrated by the rollout's integrator at
+``dt`` with the held input. A controller pole ``-p`` becomes ``1 - p T`` per sample, stable for
+``p T < 2``; the tuner keeps ``p T <= 0.5`` (``tuning.parameterisation.MAX_POLE_PERIOD``).
+
+Actuator saturation (``input_limit``, (n,) > 0): the plant receives ``clip(u, -limit, limit)``
+(:func:`saturate`), in either loop; ``u`` in the trajectory and the metrics is that input. The
+controller is not told (no anti-windup): it is the paper's design, saturated.
 """
 
 from __future__ import annotations

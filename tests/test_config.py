@@ -60,9 +60,13 @@ def test_load_does_not_modify_the_defaults(tmp_path):
 def test_file_then_overrides_are_merged(tmp_path):
     p = write(tmp_path, json.dumps({"simulation": {"horizon": 0.5}, "training": {"batch": 3}}))
     cfg = config.load(p, {"training": {"batch": 2}, "seed": 4})
-    assert cfg["simulation"] == {"horizon": 0.5, "dt": 1e-3, "checkpoint": "auto"}
+    assert cfg["simulation"] == {
+        "horizon": 0.5, "dt": 1e-3, "checkpoint": "auto", "control_period": None,
+        "control_delay": 0,
+    }  # fmt: skip
     assert config.load(overrides={"simulation": {"dt": 5e-4}})["simulation"]["dt"] == 5e-4
-    assert cfg["training"] == {"batch": 2, "heldout_batch": 64}
+    zeros = dict.fromkeys(("phi", "dphi", "l", "dl"), 0.0)
+    assert cfg["training"] == {"batch": 2, "heldout_batch": 64, "measurement_noise": zeros}
     assert cfg["seed"] == 4
 
 

@@ -267,4 +267,7 @@ def test_vmap_and_diverged_flag():
     for i, tr in enumerate(trajs):
         single = metrics_jit(tr)
         for a, b in zip(ms, single, strict=True):
+            if b is None:  # the actuator's metrics, not asked for
+                assert a is None
+                continue
             np.testing.assert_allclose(a[i], b, rtol=1e-14)

@@ -1,0 +1,229 @@
+"""``python -m tuning.deploy``: do the tuned gains survive deployment? (docs/deployment.md)
+
+Two studies, each on the evaluation's scenarios (``dobjax evaluate``'s engine: scenario ``i``
+drawn from the evaluation seed and ``i`` alone, the same for every gain set):
+
+- **the table**: the paper's gains, the ideal-tuned gains (``results/tuned_dob.json``) and the
+  gains tuned under the deployable config (``results/tuned_dob_deployable.json``, from ``dobjax
+  tune --config configs/deployable.json --out results/tuned_dob_deployable.json``), each
+  evaluated on the ideal loop (the default config) and under ``configs/deployable.json``: mean
+  RMS error per axis over the scenarios that did not diverge, the peak ``|u|`` over every
+  scenario, the mean saturated fraction, and the divergences;
+- **the period sweep**: the ideal loop with a sampled-data controller of period ``T`` (no delay,
+  limit or noise, so that only the sample rate changes), for the ideal-tuned gains and for gains
+  re-tuned at that period (``dobjax tune`` with ``simulation.control_period = T`` and
+  ``constraints.max_pole = min(200, MAX_POLE_PERIOD / T)``, from the paper's gains; written to
+  ``results/tuned_dob_T<ms>ms.json``, re-used when present).
+
+It writes ``docs/deployment_results.json`` and ``docs/deployment.png`` and prints both tables as
+markdown. ``--scenarios`` sets how many scenarios each evaluation uses (default 1000),
+``--periods`` the sweep's periods in ms, ``--iterations`` the re-tunes' L-BFGS budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tuning.runtime import configure_jax
+
+configure_jax()  # as the command line does, before JAX is imported
+
+from tuning import config as cfglib  # noqa: E402
+from tuning import evaluate, gainset, io, tune  # noqa: E402
+from tuning.parameterisation import MAX_POLE_PERIOD  # noqa: E402
+
+DEPLOYABLE = "configs/deployable.json"
+IDEAL_GAINS = "results/tuned_dob.json"
+DEPLOYABLE_GAINS = "results/tuned_dob_deployable.json"
+
+
+def _evaluate(cfg: dict, files: list[str], include_paper: bool) -> dict[str, Any]:
+    sets = evaluate.load_gain_sets(files, "dob", include_paper=include_paper)
+    doc = evaluate.evaluate(cfg, sets, None, plots=False)
+    out = {}
+    for label, s in doc["gain_sets"].items():
+        r = s["rms_error"] or {}
+        out[label] = {
+            "n": s["n"],
+            "diverged": s["diverged"],
+            "rms_error_mean": r.get("mean"),
+            "rms_error_max": r.get("max"),
+            "max_abs_control": s["max_abs_control"]["max"],
+            "saturated_fraction": s["saturated_fraction"]["mean"],
+        }
+    return out
+
+
+def table_study(scenarios: int) -> dict[str, Any]:
+    """The gain sets of the table on the ideal loop and under the deployable config."""
+    ev = {"evaluation": {"scenarios": scenarios}}
+    loops = {"ideal": cfglib.load(None, ev), "deployable": cfglib.load(DEPLOYABLE, ev)}
+    return {
+        name: _evaluate(cfg, [IDEAL_GAINS, DEPLOYABLE_GAINS], True) for name, cfg in loops.items()
+    }
+
+
+def period_config(period_ms: float, scenarios: int, iterations: int | None) -> dict:
+    period = period_ms * 1e-3
+    over: dict[str, Any] = {
+        "simulation": {"control_period": period},
+        "constraints": {"max_pole": min(200.0, MAX_POLE_PERIOD / period)},
+        "evaluation": {"scenarios": scenarios},
+    }
+    if iterations is not None:
+        over["lbfgs"] = {"iterations": iterations}
+    return cfglib.load(None, over)
+
+
+def sweep_study(periods_ms, scenarios: int, iterations: int | None) -> dict[str, Any]:
+    """The ideal-tuned gains and gains re-tuned at each period, on the sampled ideal loop."""
+    rows = {}
+    for p in periods_ms:
+        cfg = period_config(p, scenarios, iterations)
+        path = Path(f"results/tuned_dob_T{p:g}ms.json")
+        if not path.exists():
+            doc = tune.tune(cfg, out=path)
+            gainset.write(path, doc)
+            tune.checkpoint_path(path).unlink(missing_ok=True)
+        retune = json.loads(path.read_text())
+        res = _evaluate(cfg, [IDEAL_GAINS, str(path)], False)
+        rows[f"{p:g}"] = {
+            "period_ms": p,
+            "max_pole": cfg["constraints"]["max_pole"],
+            "retuned_file": str(path),
+            "retune_iterations": retune["history"].get("iterations"),
+            "retune_reason": retune["history"].get("reason"),
+            "ideal_tuned": res["tuned_dob"],
+            "retuned": res[path.stem],
+        }
+    return rows
+
+
+def _cell(v, digits=4) -> str:
+    if v is None:
+        return "n/a"
+    return ", ".join(f"{x:.{digits}g}" for x in v)
+
+
+def table_markdown(table: dict[str, Any]) -> str:
+    rows = [
+        "| gain set | loop | mean RMS error [phi rad, l m] | peak |u| [u1, u2] "
+        "| mean saturated fraction | diverged |",
+        "|---|---|---|---|---|---|",
+    ]
+    labels = list(next(iter(table.values())))
+    for label in labels:
+        for loop, res in table.items():
+            m = res[label]
+            rows.append(
+                f"| {label} | {loop} | {_cell(m['rms_error_mean'])} "
+                f"| {_cell(m['max_abs_control'])} | {_cell(m['saturated_fraction'], 3)} "
+                f"| {m['diverged']}/{m['n']} |"
+            )
+    return "\n".join(rows)
+
+
+def sweep_markdown(sweep: dict[str, Any]) -> str:
+    rows = [
+        "| period [ms] | max_pole [1/s] | ideal-tuned: RMS error [phi, l] | diverged "
+        "| re-tuned: RMS error [phi, l] | diverged |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in sweep.values():
+        a, b = r["ideal_tuned"], r["retuned"]
+        rows.append(
+            f"| {r['period_ms']:g} | {r['max_pole']:g} | {_cell(a['rms_error_mean'])} "
+            f"| {a['diverged']}/{a['n']} | {_cell(b['rms_error_mean'])} "
+            f"| {b['diverged']}/{b['n']} |"
+        )
+    return "\n".join(rows)
+
+
+def figure(doc: dict[str, Any], path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    from tuning.plots import _save
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    table = doc["table"]
+    labels = list(next(iter(table.values())))
+    width = 0.2
+    for j, (loop, res) in enumerate(table.items()):
+        for a, axis in enumerate(("phi", "l")):
+            v = [
+                np.nan if res[k]["rms_error_mean"] is None else res[k]["rms_error_mean"][a]
+                for k in labels
+            ]
+            x = np.arange(len(labels)) + (2 * j + a - 1.5) * width
+            ax1.bar(x, v, width, label=f"{loop} loop, {axis}", hatch="//" if j else None)
+    ax1.set_xticks(np.arange(len(labels)), labels)
+    ax1.set_yscale("log")
+    ax1.set_ylabel("mean RMS error [rad | m] (non-diverged)")
+    ax1.set_title("gain sets on the ideal loop and under configs/deployable.json")
+    ax1.legend(fontsize=7)
+    sweep = doc.get("sweep") or {}
+    if sweep:
+        T = [r["period_ms"] for r in sweep.values()]
+        for key, style in (("ideal_tuned", "o-"), ("retuned", "s--")):
+            for a, axis in enumerate(("phi", "l")):
+                v = [
+                    np.nan if r[key]["rms_error_mean"] is None else r[key]["rms_error_mean"][a]
+                    for r in sweep.values()
+                ]
+                ax2.plot(T, v, style, label=f"{key.replace('_', '-')}, {axis}")
+        ax2.set_xscale("log")
+        ax2.set_yscale("log")
+        ax2.set_xticks(T, [f"{t:g}" for t in T])
+        ax2.set_xlabel("control period [ms] (ideal loop otherwise)")
+        ax2.set_ylabel("mean RMS error [rad | m] (non-diverged)")
+        ax2.set_title("error against the sample period")
+        ax2.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m tuning.deploy", description=__doc__.split("\n")[0])
+    p.add_argument("--scenarios", type=int, default=1000)
+    p.add_argument(
+        "--periods", type=float, nargs="*", default=[1, 2, 5, 10],
+        help="the sweep's periods [ms]; none: keep the sweep of --out",
+    )  # fmt: skip
+    p.add_argument("--iterations", type=int, default=None, help="re-tunes' L-BFGS budget")
+    p.add_argument("--skip-table", action="store_true", help="re-use the table of --out")
+    p.add_argument("--out", default="docs/deployment_results.json")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    old = json.loads(out.read_text()) if out.exists() else {}
+    table = old["table"] if args.skip_table else table_study(args.scenarios)
+    # "--periods" with no value keeps the sweep of --out
+    sweep = (
+        sweep_study(args.periods, args.scenarios, args.iterations)
+        if args.periods
+        else old.get("sweep", {})
+    )
+    doc = {
+        "command": "python -m tuning.deploy",
+        "scenarios": args.scenarios,
+        "table": table,
+        "sweep": sweep,
+        "wall_s": time.perf_counter() - t0,
+    }
+    io.write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
+    figure(doc, out.with_name("deployment.png"))
+    print(table_markdown(table))
+    if sweep:
+        print()
+        print(sweep_markdown(sweep))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
