@@ -53,6 +53,8 @@ def _evaluate(cfg: dict, files: list[str], include_paper: bool) -> dict[str, Any
             "n": s["n"],
             "diverged": s["diverged"],
             "rms_error_mean": r.get("mean"),
+            "rms_error_p50": r.get("p50"),
+            "rms_error_p99": r.get("p99"),
             "rms_error_max": r.get("max"),
             "max_abs_control": s["max_abs_control"]["max"],
             "saturated_fraction": s["saturated_fraction"]["mean"],
@@ -105,6 +107,33 @@ def sweep_study(periods_ms, scenarios: int, iterations: int | None) -> dict[str,
     return rows
 
 
+def steady_peaks(n: int = 64) -> str:
+    """The peak ``|u|`` the ideal-tuned gains need on the ideal loop, per time window, over the
+    ``n`` held-out scenarios of ``dobjax tune``'s default seed (what ``actuator.limit`` of the
+    deployable config is sized from)."""
+    import jax
+
+    from dobjax import simulation
+    from dobjax.sampling import sample_scenarios
+    from tuning.registry import controller
+
+    cfg = cfglib.load()
+    scenarios = sample_scenarios(cfglib.distribution(cfg), tune._keys(cfg["seed"])[1], n)
+    gains = gainset.read(IDEAL_GAINS)[2]
+    ctl = controller("dob", plant="arm")
+    run = jax.jit(jax.vmap(lambda sc: simulation.rollout(ctl, gains, sc, horizon=5.0).u))
+    u = np.abs(np.asarray(run(scenarios)))
+    lines = []
+    for a, b in ((0.0, 0.2), (0.2, 1.0), (1.0, 5.0)):
+        peak = u[:, round(a / 1e-3) : round(b / 1e-3) + 1].max(axis=1)
+        lines.append(
+            f"[{a:g}, {b:g}] s: per-scenario peak |u| [u1, u2]: median "
+            f"{_cell(np.median(peak, 0))}, p90 {_cell(np.percentile(peak, 90, 0))}, "
+            f"max {_cell(peak.max(0))}"
+        )
+    return "\n".join(lines)
+
+
 def _cell(v, digits=4) -> str:
     if v is None:
         return "n/a"
@@ -113,9 +142,9 @@ def _cell(v, digits=4) -> str:
 
 def table_markdown(table: dict[str, Any]) -> str:
     rows = [
-        "| gain set | loop | mean RMS error [phi rad, l m] | peak |u| [u1, u2] "
-        "| mean saturated fraction | diverged |",
-        "|---|---|---|---|---|---|",
+        "| gain set | loop | RMS error [phi rad, l m]: mean | median | p99 | max "
+        "| peak abs u [u1, u2] | mean saturated fraction | diverged |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     labels = list(next(iter(table.values())))
     for label in labels:
@@ -123,6 +152,8 @@ def table_markdown(table: dict[str, Any]) -> str:
             m = res[label]
             rows.append(
                 f"| {label} | {loop} | {_cell(m['rms_error_mean'])} "
+                f"| {_cell(m.get('rms_error_p50'))} | {_cell(m.get('rms_error_p99'))} "
+                f"| {_cell(m['rms_error_max'])} "
                 f"| {_cell(m['max_abs_control'])} | {_cell(m['saturated_fraction'], 3)} "
                 f"| {m['diverged']}/{m['n']} |"
             )
@@ -131,15 +162,16 @@ def table_markdown(table: dict[str, Any]) -> str:
 
 def sweep_markdown(sweep: dict[str, Any]) -> str:
     rows = [
-        "| period [ms] | max_pole [1/s] | ideal-tuned: RMS error [phi, l] | diverged "
-        "| re-tuned: RMS error [phi, l] | diverged |",
-        "|---|---|---|---|---|---|",
+        "| period [ms] | max_pole [1/s] | ideal-tuned: mean RMS error [phi, l] | median "
+        "| diverged | re-tuned: mean RMS error [phi, l] | median | diverged |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in sweep.values():
         a, b = r["ideal_tuned"], r["retuned"]
         rows.append(
             f"| {r['period_ms']:g} | {r['max_pole']:g} | {_cell(a['rms_error_mean'])} "
-            f"| {a['diverged']}/{a['n']} | {_cell(b['rms_error_mean'])} "
+            f"| {_cell(a.get('rms_error_p50'))} | {a['diverged']}/{a['n']} "
+            f"| {_cell(b['rms_error_mean'])} | {_cell(b.get('rms_error_p50'))} "
             f"| {b['diverged']}/{b['n']} |"
         )
     return "\n".join(rows)
@@ -198,7 +230,11 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=None, help="re-tunes' L-BFGS budget")
     p.add_argument("--skip-table", action="store_true", help="re-use the table of --out")
     p.add_argument("--out", default="docs/deployment_results.json")
+    p.add_argument("--peaks", action="store_true", help="only the ideal-tuned gains' peaks")
     args = p.parse_args(argv)
+    if args.peaks:
+        print(steady_peaks())
+        return 0
     out = Path(args.out)
     t0 = time.perf_counter()
     old = json.loads(out.read_text()) if out.exists() else {}
@@ -211,8 +247,9 @@ def main(argv=None) -> int:
     )
     doc = {
         "command": "python -m tuning.deploy",
-        "scenarios": args.scenarios,
+        "table_scenarios": old["table_scenarios"] if args.skip_table else args.scenarios,
         "table": table,
+        "sweep_scenarios": args.scenarios if args.periods else old.get("sweep_scenarios"),
         "sweep": sweep,
         "wall_s": time.perf_counter() - t0,
     }
