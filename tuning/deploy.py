@@ -17,7 +17,9 @@ drawn from the evaluation seed and ``i`` alone, the same for every gain set):
 
 It writes ``docs/deployment_results.json`` and ``docs/deployment.png`` and prints both tables as
 markdown. ``--scenarios`` sets how many scenarios each evaluation uses (default 1000),
-``--periods`` the sweep's periods in ms, ``--iterations`` the re-tunes' L-BFGS budget.
+``--periods`` the sweep's periods in ms, ``--iterations`` the re-tunes' L-BFGS budget,
+``--init`` another start for the re-tunes (rows ``<period>_from_<stem>``, added to the sweep of
+``--out``).
 """
 
 from __future__ import annotations
@@ -83,20 +85,27 @@ def period_config(period_ms: float, scenarios: int, iterations: int | None) -> d
     return cfglib.load(None, over)
 
 
-def sweep_study(periods_ms, scenarios: int, iterations: int | None) -> dict[str, Any]:
-    """The ideal-tuned gains and gains re-tuned at each period, on the sampled ideal loop."""
+def sweep_study(
+    periods_ms, scenarios: int, iterations: int | None, init: str | None = None
+) -> dict[str, Any]:
+    """The ideal-tuned gains and gains re-tuned at each period, on the sampled ideal loop;
+    re-tuned from the paper's gains, or from the gain file ``init`` (its rows are keyed and its
+    files named with ``_from_<init's stem>``)."""
     rows = {}
+    tag = "" if init is None else f"_from_{Path(init).stem}"
+    init_z = None if init is None else gainset.read(init, expect_controller="dob")[1]
     for p in periods_ms:
         cfg = period_config(p, scenarios, iterations)
-        path = Path(f"results/tuned_dob_T{p:g}ms.json")
+        path = Path(f"results/tuned_dob_T{p:g}ms{tag}.json")
         if not path.exists():
-            doc = tune.tune(cfg, out=path)
+            doc = tune.tune(cfg, init_z=init_z, out=path)
             gainset.write(path, doc)
             tune.checkpoint_path(path).unlink(missing_ok=True)
         retune = json.loads(path.read_text())
         res = _evaluate(cfg, [IDEAL_GAINS, str(path)], False)
-        rows[f"{p:g}"] = {
+        rows[f"{p:g}{tag}"] = {
             "period_ms": p,
+            "start": "paper" if init is None else init,
             "max_pole": cfg["constraints"]["max_pole"],
             "retuned_file": str(path),
             "retune_iterations": retune["history"].get("iterations"),
@@ -163,15 +172,16 @@ def table_markdown(table: dict[str, Any]) -> str:
 def sweep_markdown(sweep: dict[str, Any]) -> str:
     rows = [
         "| period [ms] | max_pole [1/s] | ideal-tuned: mean RMS error [phi, l] | median "
-        "| diverged | re-tuned: mean RMS error [phi, l] | median | diverged |",
-        "|---|---|---|---|---|---|---|---|",
+        "| diverged | re-tuned from | re-tuned: mean RMS error [phi, l] | median | diverged |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in sweep.values():
+    for r in sorted(sweep.values(), key=lambda r: (r["period_ms"], r.get("start", "paper"))):
         a, b = r["ideal_tuned"], r["retuned"]
         rows.append(
             f"| {r['period_ms']:g} | {r['max_pole']:g} | {_cell(a['rms_error_mean'])} "
             f"| {_cell(a.get('rms_error_p50'))} | {a['diverged']}/{a['n']} "
-            f"| {_cell(b['rms_error_mean'])} | {_cell(b.get('rms_error_p50'))} "
+            f"| {r.get('start', 'paper')} | {_cell(b['rms_error_mean'])} "
+            f"| {_cell(b.get('rms_error_p50'))} "
             f"| {b['diverged']}/{b['n']} |"
         )
     return "\n".join(rows)
@@ -186,35 +196,35 @@ def figure(doc: dict[str, Any], path: Path) -> Path:
     table = doc["table"]
     labels = list(next(iter(table.values())))
     width = 0.2
+
+    def stat(m, key, a):
+        return np.nan if m.get(key) is None else m[key][a]
+
     for j, (loop, res) in enumerate(table.items()):
         for a, axis in enumerate(("phi", "l")):
-            v = [
-                np.nan if res[k]["rms_error_mean"] is None else res[k]["rms_error_mean"][a]
-                for k in labels
-            ]
             x = np.arange(len(labels)) + (2 * j + a - 1.5) * width
-            ax1.bar(x, v, width, label=f"{loop} loop, {axis}", hatch="//" if j else None)
+            med = [stat(res[k], "rms_error_p50", a) for k in labels]
+            mean = [stat(res[k], "rms_error_mean", a) for k in labels]
+            ax1.bar(x, med, width, label=f"{loop} loop, {axis}", hatch="//" if j else None)
+            ax1.plot(x, mean, "k.", label="mean" if j == a == 0 else None)
     ax1.set_xticks(np.arange(len(labels)), labels)
     ax1.set_yscale("log")
-    ax1.set_ylabel("mean RMS error [rad | m] (non-diverged)")
-    ax1.set_title("gain sets on the ideal loop and under configs/deployable.json")
+    ax1.set_ylabel("RMS error [rad | m]: median (bars), mean (dots)")
+    ax1.set_title("ideal loop vs configs/deployable.json")
     ax1.legend(fontsize=7)
-    sweep = doc.get("sweep") or {}
+    sweep = {k: r for k, r in (doc.get("sweep") or {}).items() if "_from_" not in k}
     if sweep:
         T = [r["period_ms"] for r in sweep.values()]
         for key, style in (("ideal_tuned", "o-"), ("retuned", "s--")):
             for a, axis in enumerate(("phi", "l")):
-                v = [
-                    np.nan if r[key]["rms_error_mean"] is None else r[key]["rms_error_mean"][a]
-                    for r in sweep.values()
-                ]
+                v = [stat(r[key], "rms_error_p50", a) for r in sweep.values()]
                 ax2.plot(T, v, style, label=f"{key.replace('_', '-')}, {axis}")
         ax2.set_xscale("log")
         ax2.set_yscale("log")
         ax2.set_xticks(T, [f"{t:g}" for t in T])
-        ax2.set_xlabel("control period [ms] (ideal loop otherwise)")
-        ax2.set_ylabel("mean RMS error [rad | m] (non-diverged)")
-        ax2.set_title("error against the sample period")
+        ax2.set_xlabel("control period [ms]")
+        ax2.set_ylabel("median RMS error [rad | m] (non-diverged)")
+        ax2.set_title("error against the sample period (ideal loop otherwise)")
         ax2.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, path)
@@ -228,6 +238,7 @@ def main(argv=None) -> int:
         help="the sweep's periods [ms]; none: keep the sweep of --out",
     )  # fmt: skip
     p.add_argument("--iterations", type=int, default=None, help="re-tunes' L-BFGS budget")
+    p.add_argument("--init", default=None, help="re-tune from this gain file, not the paper's")
     p.add_argument("--skip-table", action="store_true", help="re-use the table of --out")
     p.add_argument("--out", default="docs/deployment_results.json")
     p.add_argument("--peaks", action="store_true", help="only the ideal-tuned gains' peaks")
@@ -239,12 +250,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     old = json.loads(out.read_text()) if out.exists() else {}
     table = old["table"] if args.skip_table else table_study(args.scenarios)
-    # "--periods" with no value keeps the sweep of --out
-    sweep = (
-        sweep_study(args.periods, args.scenarios, args.iterations)
-        if args.periods
-        else old.get("sweep", {})
-    )
+    # "--periods" with no value keeps the sweep of --out; new rows replace those of --out
+    sweep = dict(old.get("sweep", {}))
+    if args.periods:
+        sweep.update(sweep_study(args.periods, args.scenarios, args.iterations, args.init))
     doc = {
         "command": "python -m tuning.deploy",
         "table_scenarios": old["table_scenarios"] if args.skip_table else args.scenarios,
