@@ -43,6 +43,12 @@ def test_zero_order_hold_is_piecewise_constant_on_the_sample_grid():
     assert np.all(jumps.max(axis=1) > 0), "u must change at every sample instant"
     assert np.all(np.asarray(tr.u_dot) == 0.0)
     assert not bool(tr.diverged)
+    end = jax.jit(
+        lambda g: simulation.rollout_final(
+            CONTROLLER, g, SCENARIO, horizon=0.3, dt=dt, control_period=m * dt
+        )
+    )(GAINS)
+    np.testing.assert_array_equal(np.asarray(end.x), np.asarray(tr.x[-1]))
 
 
 def test_one_period_delay_applies_each_command_one_period_later():

@@ -13,7 +13,8 @@ drawn from the evaluation seed and ``i`` alone, the same for every gain set):
   limit or noise, so that only the sample rate changes), for the ideal-tuned gains and for gains
   re-tuned at that period (``dobjax tune`` with ``simulation.control_period = T`` and
   ``constraints.max_pole = min(200, MAX_POLE_PERIOD / T)``, from the paper's gains; written to
-  ``results/tuned_dob_T<ms>ms.json``, re-used when present).
+  ``results/tuned_dob_T<ms>ms.json``, re-used when present); period 0 is the continuous loop,
+  where the ideal-tuned gains are the tune.
 
 It writes ``docs/deployment_results.json`` and ``docs/deployment.png`` and prints both tables as
 markdown. ``--scenarios`` sets how many scenarios each evaluation uses (default 1000),
@@ -74,12 +75,12 @@ def table_study(scenarios: int) -> dict[str, Any]:
 
 
 def period_config(period_ms: float, scenarios: int, iterations: int | None) -> dict:
+    """The ideal loop with a control period of ``period_ms`` (0: the continuous loop)."""
     period = period_ms * 1e-3
-    over: dict[str, Any] = {
-        "simulation": {"control_period": period},
-        "constraints": {"max_pole": min(200.0, MAX_POLE_PERIOD / period)},
-        "evaluation": {"scenarios": scenarios},
-    }
+    over: dict[str, Any] = {"evaluation": {"scenarios": scenarios}}
+    if period:
+        over["simulation"] = {"control_period": period}
+        over["constraints"] = {"max_pole": min(200.0, MAX_POLE_PERIOD / period)}
     if iterations is not None:
         over["lbfgs"] = {"iterations": iterations}
     return cfglib.load(None, over)
@@ -96,13 +97,14 @@ def sweep_study(
     init_z = None if init is None else gainset.read(init, expect_controller="dob")[1]
     for p in periods_ms:
         cfg = period_config(p, scenarios, iterations)
-        path = Path(f"results/tuned_dob_T{p:g}ms{tag}.json")
+        # period 0, the continuous loop: the ideal-tuned gains are its tune
+        path = Path(IDEAL_GAINS if p == 0 else f"results/tuned_dob_T{p:g}ms{tag}.json")
         if not path.exists():
             doc = tune.tune(cfg, init_z=init_z, out=path)
             gainset.write(path, doc)
             tune.checkpoint_path(path).unlink(missing_ok=True)
         retune = json.loads(path.read_text())
-        res = _evaluate(cfg, [IDEAL_GAINS, str(path)], False)
+        res = _evaluate(cfg, [IDEAL_GAINS] if p == 0 else [IDEAL_GAINS, str(path)], False)
         rows[f"{p:g}{tag}"] = {
             "period_ms": p,
             "start": "paper" if init is None else init,
@@ -212,13 +214,38 @@ def figure(doc: dict[str, Any], path: Path) -> Path:
     ax1.set_ylabel("RMS error [rad | m]: median (bars), mean (dots)")
     ax1.set_title("ideal loop vs configs/deployable.json")
     ax1.legend(fontsize=7)
-    sweep = {k: r for k, r in (doc.get("sweep") or {}).items() if "_from_" not in k}
-    if sweep:
-        T = [r["period_ms"] for r in sweep.values()]
-        for key, style in (("ideal_tuned", "o-"), ("retuned", "s--")):
+    rows = [r for r in (doc.get("sweep") or {}).values()]
+    for r in rows:
+        if r["period_ms"] == 0:  # the continuous loop
+            for a, c in enumerate(("tab:blue", "tab:orange")):
+                v = stat(r["ideal_tuned"], "rms_error_p50", a)
+                ax2.axhline(v, color=c, ls=":", lw=1, label=f"continuous, {('phi', 'l')[a]}")
+    periods = sorted({r["period_ms"] for r in rows if r["period_ms"] > 0})
+    if periods:
+
+        def rank(r):
+            m = r["retuned"]
+            return (m["diverged"], stat(m, "rms_error_p50", 0))
+
+        best = {p: min((r for r in rows if r["period_ms"] == p), key=rank) for p in periods}
+        ideal = [best[p]["ideal_tuned"] for p in periods]
+        retuned = [best[p]["retuned"] for p in periods]
+        for name, ms, style in (("ideal-tuned", ideal, "o-"), ("re-tuned", retuned, "s--")):
             for a, axis in enumerate(("phi", "l")):
-                v = [stat(r[key], "rms_error_p50", a) for r in sweep.values()]
-                ax2.plot(T, v, style, label=f"{key.replace('_', '-')}, {axis}")
+                v = [stat(m, "rms_error_p50", a) for m in ms]
+                ax2.plot(periods, v, style, label=f"{name}, {axis}")
+            for p, m in zip(periods, ms, strict=True):
+                if m["diverged"]:
+                    y = stat(m, "rms_error_p50", 0)
+                    y = 1e-3 if not np.isfinite(y) else y
+                    ax2.annotate(f"{name}: {m['diverged']}/{m['n']} diverged", (p, y),
+                                 fontsize=7, xytext=(4, 6), textcoords="offset points")  # fmt: skip
+        others = [r for r in rows if r["period_ms"] > 0 and r is not best[r["period_ms"]]]
+        for i, r in enumerate(others):
+            v = [stat(r["retuned"], "rms_error_p50", a) for a in range(2)]
+            label = f"re-tuned from {Path(str(r.get('start', 'paper'))).stem}" if i == 0 else None
+            ax2.plot([r["period_ms"]] * 2, v, "kx", label=label)
+        T = periods
         ax2.set_xscale("log")
         ax2.set_yscale("log")
         ax2.set_xticks(T, [f"{t:g}" for t in T])
