@@ -271,7 +271,7 @@ def test_default_step_is_converged(name):
     assert not bool(coarse.diverged) and not bool(fine.diverged)
     worst = 0.0
     for field in coarse._fields:
-        if field == "diverged":
+        if field == "diverged" or getattr(coarse, field) is None:  # None: actuator, not asked
             continue
         a, b = np.asarray(getattr(coarse, field)), np.asarray(getattr(fine, field))
         # A signed mean error sits near zero: its natural scale is the RMS error it belongs to.
@@ -352,6 +352,9 @@ def test_summary_metrics_equal_trajectory_metrics(name):
     m_online = from_summary(online)
     m_traj = compute_metrics(traj, settle_time=SETTLE)
     for field in m_traj._fields:
+        if getattr(m_traj, field) is None:  # the actuator's metrics, not asked for: both None
+            assert getattr(m_online, field) is None, field
+            continue
         a, b = np.asarray(getattr(m_online, field)), np.asarray(getattr(m_traj, field))
         if field == "diverged":
             np.testing.assert_array_equal(a, b)
