@@ -1,4 +1,4 @@
-"""Sampled-data control, actuator saturation and training noise (issue 16, docs/deployment.md).
+"""Sampled-data control, actuator saturation and training noise (docs/deployment.md).
 
 The sampled-data loop of :mod:`dobjax.simulation` (``control_period``): the input is held
 between samples (ZOH), a period of one step ``dt`` agrees with the continuous-time loop to first

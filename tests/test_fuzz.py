@@ -1,4 +1,4 @@
-"""A property-based test of the command line's contract on hostile input (issue 17).
+"""A property-based test of the command line's contract on hostile input.
 
 Hypothesis generates configs (mutations of the defaults: wrong types, whole floats, huge, tiny,
 negative and non-finite numbers, unknown keys, deep nesting, a non-object top level), gain-set

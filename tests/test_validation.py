@@ -1,4 +1,4 @@
-"""Hostile input (issue 17): every case of the issue ends in one line on stderr with exit code 2,
+"""Hostile input: every known case ends in one line on stderr with exit code 2,
 no traceback and nothing written, or in a clean run with strictly valid JSON.
 
 The commands run in-process through ``cli.main`` in a temporary working folder; the refusals
