@@ -13,7 +13,7 @@ JAX 0.4/0.5; ``tests/test_validation.py`` pins them against it):
   :data:`SCENARIO_BYTES`, whatever the horizon (measured 1.3 to 1.5 kB);
 * a gradient through a rollout of ``n`` steps keeps, per scenario, the carries of the
   reverse-mode policy (:func:`gradient_bytes_per_scenario`, from
-  :data:`tuning.objective.STEP_CARRY_BYTES`).
+  :data:`tuning.checkpointing.STEP_CARRY_BYTES`).
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def gradient_bytes_per_scenario(policy, n: int) -> float:
     stages), one carry per step (``"steps"``), per block of 10 (``"blocks"``, with one block's
     residuals), or ``2 sqrt(n)`` (``True``, ``"segments"``)."""
     from dobjax import simulation
-    from tuning.objective import BLOCK_CARRY_BYTES, STEP_CARRY_BYTES
+    from tuning.checkpointing import BLOCK_CARRY_BYTES, STEP_CARRY_BYTES
 
     if policy is False or policy == "none":
         return 4 * STEP_CARRY_BYTES * n
@@ -139,7 +139,7 @@ def tune_bytes(cfg: dict) -> float:
     """The memory ``dobjax tune`` plans for a validated config: the training and held-out
     batches, and per parallel point (L-BFGS's starts, CMA-ES's population) the batch's
     gradient carries (Adam, L-BFGS) or its forward rollouts (CMA-ES)."""
-    from tuning.objective import checkpoint_policy
+    from tuning.checkpointing import checkpoint_policy
 
     sim, t = cfg["simulation"], cfg["training"]
     n = steps(sim["horizon"], sim["dt"])
