@@ -393,19 +393,9 @@ def _scan(
         y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y, y_new)
         return (y_next, sig_next, diverged, diverged_at, acc), out
 
-    # An initial state outside the valid region has diverged at t = 0 (it is frozen there).
-    bad0 = is_bad(y0)
-    at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
-    init = (_tie(y0, gains), sig0, bad0, at0, _tie(emit_init(dtype), gains))
+    init = _initial_carry(y0, sig0, is_bad, gains, emit_init(dtype), dtype)
     steps = jnp.arange(n + 1 if fold else n, dtype=dtype)
-    if checkpoint == "steps":
-        carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
-    elif checkpoint == "blocks":
-        carry, outs = _nested_scan(body, init, steps, _divisor_near(n, BLOCK_STEPS))
-    elif checkpoint == "segments":
-        carry, outs = _nested_scan(jax.checkpoint(body), init, steps, _segment_length(n))
-    else:
-        carry, outs = jax.lax.scan(body, init, steps)
+    carry, outs = _scan_with_policy(body, init, steps, checkpoint, n)
     y_final, sig_final, diverged, diverged_at, acc = carry
     if not samples:
         return _ScanResult(acc, outs, None, diverged, diverged_at, y_final)
@@ -524,18 +514,9 @@ def _scan_sampled(
         y_next = jax.tree.map(lambda a, b: jnp.where(keep, a, b), y, y_new)
         return (y_next, sig_next, diverged, diverged_at, acc), out
 
-    bad0 = is_bad(y0)
-    at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
-    init = (_tie(y0, gains), sig0, bad0, at0, _tie(emit_init(dtype), gains))
+    init = _initial_carry(y0, sig0, is_bad, gains, emit_init(dtype), dtype)
     steps = jnp.arange(n + 1 if samples else n, dtype=dtype)
-    if checkpoint == "steps":
-        carry, outs = jax.lax.scan(jax.checkpoint(body), init, steps)
-    elif checkpoint == "blocks":
-        carry, outs = _nested_scan(body, init, steps, _divisor_near(n, BLOCK_STEPS))
-    elif checkpoint == "segments":
-        carry, outs = _nested_scan(jax.checkpoint(body), init, steps, _segment_length(n))
-    else:
-        carry, outs = jax.lax.scan(body, init, steps)
+    carry, outs = _scan_with_policy(body, init, steps, checkpoint, n)
     y_final, _, diverged, diverged_at, acc = carry
     end = y_final[:2]
     if not samples:
@@ -543,6 +524,26 @@ def _scan_sampled(
     out_final = jax.tree.map(lambda o: o[n], outs)
     outs = jax.tree.map(lambda o: o[:n], outs)
     return _ScanResult(acc, outs, out_final, diverged, diverged_at, end)
+
+
+def _initial_carry(y0, sig0, is_bad, gains, acc0, dtype):
+    """The scan's first carry ``(y, signals, diverged, diverged_at, acc)``; an initial state
+    outside the valid region has diverged at t = 0 (it is frozen there)."""
+    bad0 = is_bad(y0)
+    at0 = jnp.where(bad0, jnp.asarray(0.0, dtype), jnp.asarray(jnp.inf, dtype))
+    return (_tie(y0, gains), sig0, bad0, at0, _tie(acc0, gains))
+
+
+def _scan_with_policy(body, init, steps, checkpoint: str, n: int):
+    """``lax.scan(body, init, steps)`` under the reverse-mode policy ``checkpoint``
+    (:data:`POLICIES`)."""
+    if checkpoint == "steps":
+        return jax.lax.scan(jax.checkpoint(body), init, steps)
+    if checkpoint == "blocks":
+        return _nested_scan(body, init, steps, _divisor_near(n, BLOCK_STEPS))
+    if checkpoint == "segments":
+        return _nested_scan(jax.checkpoint(body), init, steps, _segment_length(n))
+    return jax.lax.scan(body, init, steps)
 
 
 @jax.custom_jvp
