@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from helpers import SETUPS
 
+from dobjax import controllers as ctl
 from dobjax import paper, simulation
 from dobjax.controllers import make_dob_gains
 from dobjax.metrics import compute_metrics, from_summary
-from dobjax.scenario import MeasurementNoise
+from dobjax.scenario import Disturbance, MeasurementNoise
 from tuning import config
 from tuning.config import ConfigError
 from tuning.objective import NoisyBatch, make_objective
@@ -113,26 +114,81 @@ def test_held_summary_equals_the_metrics_of_its_trajectory():
     np.testing.assert_allclose(np.asarray(s.sq_control), 1e-3 * np.sum(u * u, axis=0), rtol=1e-12)
 
 
-def _cost(scale, period, limit):
+ANTI_WINDUP = ctl.dob(paper.NOMINAL_PARAMS, input_limit=LIMIT)
+
+
+def _cost(scale, period, limit, controller=CONTROLLER):
     """Sum of the squared-error integrals of a 0.2 s rollout, the tracking and observer gains
     scaled by ``scale`` (2,)."""
     k, obs, Q = (jnp.asarray(v) for v in paper.dob_design())
     gains = make_dob_gains(k * scale[0], obs * scale[1], Q)
     s = simulation.rollout_summary(
-        CONTROLLER, gains, SCENARIO, horizon=0.2, control_period=period, input_limit=limit
+        controller, gains, SCENARIO, horizon=0.2, control_period=period, input_limit=limit
     )
     return jnp.sum(s.sq_error) + 1e-7 * jnp.sum(s.sq_control)
 
 
-@pytest.mark.parametrize(("period", "limit"), [(2e-3, None), (2e-3, LIMIT), (None, LIMIT)])
-def test_gradient_through_hold_and_saturation_matches_central_differences(period, limit):
-    f = jax.jit(lambda a: _cost(a, period, limit))
+@pytest.mark.parametrize(
+    ("period", "limit", "controller"),
+    [(2e-3, None, CONTROLLER), (2e-3, LIMIT, CONTROLLER), (None, LIMIT, CONTROLLER),
+     (2e-3, LIMIT, ANTI_WINDUP)],
+    ids=["hold", "hold-saturation", "saturation", "hold-saturation-anti-windup"],
+)  # fmt: skip
+def test_gradient_through_hold_and_saturation_matches_central_differences(
+    period, limit, controller
+):
+    f = jax.jit(lambda a: _cost(a, period, limit, controller))
     a0 = jnp.array([1.0, 1.0])
-    g = np.asarray(jax.jit(jax.grad(lambda a: _cost(a, period, limit)))(a0))
+    g = np.asarray(jax.jit(jax.grad(lambda a: _cost(a, period, limit, controller)))(a0))
     h = 1e-6
     fd = np.array([(float(f(a0 + h * e)) - float(f(a0 - h * e))) / (2 * h) for e in np.eye(2)])
     np.testing.assert_allclose(g, fd, rtol=1e-5)
     assert np.all(np.abs(g) > 0)
+
+
+LOW = np.array([100.0, 100.0])  # without a disturbance the paper's gains ask ~150 at first
+
+
+def _exact_model_rollout(controller, limit):
+    """0.4 s on the nominal plant with no external disturbance: the lumped disturbance the
+    observer should estimate is zero; the paper's gains saturate at ``LOW`` early on."""
+    zero = Disturbance(*(jnp.zeros_like(v) for v in SCENARIO.disturbance))
+    sc = paper.scenario(paper.NOMINAL_PARAMS)._replace(disturbance=zero)
+    return jax.jit(lambda g: simulation.rollout(controller, g, sc, horizon=0.4, input_limit=limit))(
+        GAINS
+    )
+
+
+def test_anti_windup_observer_reads_no_disturbance_in_saturation():
+    """The applied input drives the observer: with an exact model and no disturbance its
+    estimate stays at round-off while the input saturates; the observer driven by the commanded
+    acceleration reads the torque it did not get as a disturbance."""
+    plain = _exact_model_rollout(CONTROLLER, LOW)
+    aw = _exact_model_rollout(ctl.dob(paper.NOMINAL_PARAMS, input_limit=LOW), LOW)
+    assert np.all(np.abs(np.asarray(aw.u)).max(axis=0) == LOW), "the test needs saturation"
+    assert float(jnp.max(jnp.abs(aw.estimate))) < 1e-8
+    assert float(jnp.max(jnp.abs(plain.estimate))) > 1.0
+
+
+def test_anti_windup_changes_nothing_below_the_limit():
+    """A limit never reached: the same trajectory, to round-off (XLA fuses the longer step
+    differently, so not bit for bit)."""
+    big = np.array([1e9, 1e9])
+    aw = ctl.dob(paper.NOMINAL_PARAMS, input_limit=big)
+    a = _rollout(0.3, 1e-3, input_limit=big)
+    b = jax.jit(lambda g: simulation.rollout(aw, g, SCENARIO, horizon=0.3, input_limit=big))(GAINS)
+    np.testing.assert_allclose(np.asarray(b.x), np.asarray(a.x), rtol=1e-11, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(b.u), np.asarray(a.u), rtol=1e-11, atol=1e-10)
+
+
+def test_config_anti_windup_reaches_the_controller():
+    cfg = config.load("configs/deployable.json", {})
+    assert config.observer_limit(cfg) == tuple(cfg["actuator"]["limit"])
+    off = config.load("configs/deployable.json", {"actuator": {"anti_windup": False}})
+    assert config.observer_limit(off) is None
+    assert config.observer_limit(config.load(None, {})) is None
+    with pytest.raises(ConfigError, match=r"actuator\.anti_windup"):
+        config.load(None, {"actuator": {"anti_windup": 1}})
 
 
 def test_noise_draws_are_a_function_of_the_seed():
@@ -196,3 +252,54 @@ def test_config_checks_the_deployment_keys():
     )
     with pytest.raises(ValueError, match="whole number"):
         simulation.rollout(CONTROLLER, GAINS, SCENARIO, horizon=0.1, control_period=1.5e-3)
+
+
+#: A small deployable job: the paper's gains saturate at LIMIT within its 0.3 s.
+SMALL_DEPLOYABLE = {
+    "simulation": {"horizon": 0.3, "control_period": 2e-3, "control_delay": 1},
+    "actuator": {"limit": LIMIT.tolist()},
+    "training": {
+        "batch": 2, "heldout_batch": 2, "continuation": True,
+        "measurement_noise": {"phi": 1e-4, "dphi": 0.1, "l": 3e-6, "dl": 4e-3},
+    },
+    "lbfgs": {"iterations": 3},
+    "optimizer": {"checkpoint_every": 1},
+}  # fmt: skip
+
+
+@pytest.mark.expensive
+def test_continuation_tunes_the_ideal_loop_first_and_resumes_bit_for_bit(tmp_path):
+    """``training.continuation``: the first stage is a tune of the ideal loop written beside
+    the result, the second starts from it under the config, the held-out ``start`` is the job's
+    start; an interrupted first or second stage resumes to the uninterrupted result."""
+    import json
+
+    from tuning import gainset, tune
+
+    cfg = config.load(None, SMALL_DEPLOYABLE)
+    doc = tune.tune(cfg, out=tmp_path / "a.json")
+    stage = json.loads(tune.stage_path(tmp_path / "a.json").read_text())
+    assert stage["config"] == config.ideal_loop(cfg)
+    assert stage["config"]["actuator"]["limit"] is None
+    assert stage["config"]["simulation"]["control_period"] is None
+    assert doc["config"] == cfg and doc["history"]["continuation"]["file"] == "a.ideal.json"
+    # the second stage starts where the first ended
+    _, ideal_end, _, _ = gainset.read(tune.stage_path(tmp_path / "a.json"))
+    plain = dict(cfg, training={**cfg["training"], "continuation": False})
+    from_stage = tune.tune(plain, init_z=ideal_end, out=tmp_path / "c.json")
+    assert from_stage["variables"] == doc["variables"]
+    # the held-out start is the paper's gains under the deployable loop, not the stage's end
+    paper_start = tune.tune(plain, out=tmp_path / "p.json")["heldout"]["start"]
+    assert doc["heldout"]["start"] == paper_start
+    # interrupted in the first stage, then resumed
+    out = tmp_path / "b.json"
+    assert tune.tune(cfg, out=out, stop_after=2) == {}
+    assert tune.checkpoint_path(tune.stage_path(out)).exists()
+    assert tune.tune(cfg, out=out, resume=True)["variables"] == doc["variables"]
+    # interrupted in the second stage: the finished first stage is read back, not re-run
+    tune.checkpoint_path(out).unlink()  # the finished run's (the command line removes it)
+    written = tune.stage_path(out).stat().st_mtime_ns
+    assert tune.tune(cfg, out=out, resume=True, stop_after=1) == {}
+    assert tune.stage_path(out).stat().st_mtime_ns == written
+    assert tune.checkpoint_path(out).exists()
+    assert tune.tune(cfg, out=out, resume=True)["variables"] == doc["variables"]

@@ -110,6 +110,7 @@ def cmd_tune(args) -> int:
     method = cfg["optimizer"]["method"]
     section, key = config.budget_key(method)
     total = cfg[section][key] * (cfg["training"]["batch"] if method == "cmaes" else 1)
+    total *= 2 if cfg["training"]["continuation"] else 1  # the ideal loop's stage first
     # nothing exists yet: the folder is made at the first checkpoint, and on an error of the
     # user's (an infeasible start, found after the compile) what this run made is removed
     made = io.missing_folders(out.parent)

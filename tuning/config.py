@@ -53,8 +53,9 @@ _BASE: dict[str, Any] = {
         "control_period": None,
         "control_delay": 0,
     },
-    # limit: None, or one positive bound per input (the plant gets clip(u, -limit, limit))
-    "actuator": {"limit": None},
+    # limit: None, or one positive bound per input (the plant gets clip(u, -limit, limit));
+    # anti_windup: the DOB's observer is driven by the applied input (docs/deployment.md)
+    "actuator": {"limit": None, "anti_windup": True},
     "objective": {
         "error_weights": None,  # per axis, from the plant
         "control_weight": 0.0,
@@ -64,8 +65,15 @@ _BASE: dict[str, Any] = {
         "divergence_penalty": 10.0,
     },
     # measurement_noise: as evaluation.measurement_noise, for the training and held-out batches
-    # (drawn once from the seed: the same draws at every tuning step; held-out draws its own)
-    "training": {"batch": 16, "heldout_batch": 64, "measurement_noise": None},
+    # (drawn once from the seed: the same draws at every tuning step; held-out draws its own).
+    # continuation: tune on the ideal loop first (no control period, delay, limit or noise),
+    # then on this config from its result (tuning.tune, docs/deployment.md#continuation)
+    "training": {
+        "batch": 16,
+        "heldout_batch": 64,
+        "measurement_noise": None,
+        "continuation": False,
+    },
     "optimizer": {
         "method": "lbfgs",
         "steps": 150,
@@ -272,6 +280,11 @@ def validate(cfg: dict) -> dict:
     t = cfg["training"]
     _whole(t, "batch", "training.batch", positive=True)
     _whole(t, "heldout_batch", "training.heldout_batch", positive=True)
+    if not isinstance(t["continuation"], bool):
+        raise ConfigError(
+            "config key 'training.continuation' must be true or false, got "
+            + _show(t["continuation"])
+        )
     p = cfg["optimizer"]
     _choice(p["method"], "optimizer.method", METHODS)
     _whole(p, "steps", "optimizer.steps", nonneg=True)
@@ -360,6 +373,11 @@ def _validate_deployment(cfg: dict, spec, max_pole: float) -> None:
             )  # fmt: skip
         for i, v in enumerate(lim):
             _number(v, f"actuator.limit[{i}]", positive=True)
+    if not isinstance(cfg["actuator"]["anti_windup"], bool):
+        raise ConfigError(
+            "config key 'actuator.anti_windup' must be true or false, got "
+            + _show(cfg["actuator"]["anti_windup"])
+        )
     training_noise_distribution(cfg)  # validates the training noise ranges
 
 
@@ -372,6 +390,29 @@ def rollout_options(cfg: dict) -> dict[str, Any]:
         "control_delay": int(s["control_delay"]),
         "input_limit": None if lim is None else tuple(float(v) for v in lim),
     }
+
+
+def ideal_loop(cfg: dict) -> dict:
+    """The validated config without its deployment: the continuous-time controller, no
+    actuator limit, no training noise, no continuation (the first stage of
+    ``training.continuation``). Everything else, the constraints included, is kept."""
+    out = copy.deepcopy(cfg)
+    out["simulation"]["control_period"] = None
+    out["simulation"]["control_delay"] = 0
+    out["actuator"]["limit"] = None
+    t = out["training"]
+    t["measurement_noise"] = {k: 0.0 for k in plants.get(cfg["plant"]).components}
+    t["continuation"] = False
+    return out
+
+
+def observer_limit(cfg: dict) -> tuple[float, ...] | None:
+    """The input limit the controller's anti-windup reads: the actuator's, unless
+    ``actuator.anti_windup`` is false (then None, as without a limit)."""
+    lim = cfg["actuator"]["limit"]
+    if lim is None or not cfg["actuator"]["anti_windup"]:
+        return None
+    return tuple(float(v) for v in lim)
 
 
 def training_noise_distribution(cfg: dict) -> NoiseDistribution | None:

@@ -76,10 +76,11 @@ def aggregate(J: Array, how: str, alpha: float = 0.9) -> Array:
     raise ValueError(f"unknown aggregate {how!r}")
 
 
-def controller_for(name: str, plant: str = "arm") -> base.Controller:
+def controller_for(name: str, plant: str = "arm", input_limit=None) -> base.Controller:
     """The controller of that name on the plant of that name, designed on its nominal model
-    (the paper's, for the arm)."""
-    return registry.controller(name, plant=plant)
+    (the paper's, for the arm); ``input_limit`` for its anti-windup
+    (:func:`tuning.config.observer_limit`)."""
+    return registry.controller(name, plant=plant, input_limit=input_limit)
 
 
 #: The measurement noise of a batch drawn from ``key`` comes from ``fold_in(key, NOISE_STREAM)``
@@ -112,7 +113,7 @@ class Objective(NamedTuple):
 def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None = None):
     """The objective of a validated config (see :mod:`tuning.config`)."""
     name, plant = cfg["controller"], cfg["plant"]
-    controller = controller_for(name, plant)
+    controller = controller_for(name, plant, cfglib.observer_limit(cfg))
     param = pz.for_controller(name, plant)
     plant_value = plants.get(plant).plant
     sim, obj = cfg["simulation"], cfg["objective"]

@@ -27,6 +27,7 @@ class Entry(NamedTuple):
     paper_gains: Callable[[], Any]  # the gains of Section 5 (the tuner's default start)
     dt: float  # default integration step [s] of tune and evaluate
     per_axis: Callable[[int], Any] | None = None  # the start on a plant of n axes (not the arm)
+    anti_windup: bool = False  # factory(..., input_limit=) drives its states by the applied input
 
 
 #: The adaptive loop is stiff (closed-loop Jacobian eigenvalues near 1e3 1/s at the paper's
@@ -35,7 +36,7 @@ class Entry(NamedTuple):
 CONTROLLERS: dict[str, Entry] = {
     e.name: e
     for e in (
-        Entry("dob", ctl.dob, paper.dob_gains, paper.DT, lambda n: _dob_per_axis(n)),
+        Entry("dob", ctl.dob, paper.dob_gains, paper.DT, lambda n: _dob_per_axis(n), True),
         Entry(
             "sliding_mode",
             ctl.sliding_mode,
@@ -76,14 +77,19 @@ def _dob_per_axis(n: int) -> ctl.DOBGains:
     )
 
 
-def controller(name: str, model: Any = None, *, plant: str = "arm") -> Controller:
+def controller(name: str, model: Any = None, *, plant: str = "arm", input_limit=None) -> Controller:
     """The controller of that name for the plant of that name (:mod:`tuning.plants`), designed
-    on ``model`` (by default the plant's nominal model: the paper's for the arm).
+    on ``model`` (by default the plant's nominal model: the paper's for the arm). An
+    ``input_limit`` (the actuator's bound per input) reaches the controllers with an
+    anti-windup (the DOB's, docs/deployment.md#anti-windup); the others ignore it.
 
     ``ValueError`` if the controller does not exist for that plant (the adaptive one is the
     arm's alone)."""
-    spec = plants.get(plant)
-    return get(name).factory(spec.nominal if model is None else model, plant=spec.plant)
+    spec, entry = plants.get(plant), get(name)
+    model = spec.nominal if model is None else model
+    if entry.anti_windup and input_limit is not None:
+        return entry.factory(model, plant=spec.plant, input_limit=tuple(input_limit))
+    return entry.factory(model, plant=spec.plant)
 
 
 def paper_gains(name: str, plant: str = "arm"):

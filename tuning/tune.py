@@ -66,11 +66,12 @@ def check_start(param, z, cfg) -> None:
 
 @functools.lru_cache(maxsize=16)
 def _batch_metrics(
-    controller_name: str, horizon: float, dt: float, plant: str, options: tuple = ()
-):
+    controller_name: str, horizon: float, dt: float, plant: str, options: tuple = (),
+    observer_limit: tuple | None = None,
+):  # fmt: skip
     """One compiled evaluation per (controller, horizon, step, plant, rollout options), shared
     by all gain sets."""
-    controller = controller_for(controller_name, plant)
+    controller = controller_for(controller_name, plant, observer_limit)
     plant_value = plants.get(plant).plant
     kw = dict(options)
 
@@ -93,18 +94,21 @@ def _batch_metrics(
 def heldout_metrics(
     controller_name: str, gains, scenarios, *, horizon: float, dt: float, plant: str = "arm",
     noise=None, control_period=None, control_delay: int = 0, input_limit=None,
+    observer_limit=None,
 ):  # fmt: skip
     """Per-axis mean RMS error, RMS control, control variation and divergence count; the peak
     ``|u|`` over the batch (``max_abs_control``) and the mean share of the horizon at the
     actuator's limit (``saturated_fraction``). ``scenarios`` may be a
-    :class:`~tuning.objective.NoisyBatch`; ``noise`` and the rest as for the rollout."""
+    :class:`~tuning.objective.NoisyBatch`; ``noise`` and the rest as for the rollout;
+    ``observer_limit`` for the controller's anti-windup (:func:`tuning.config.observer_limit`)."""
     if isinstance(scenarios, NoisyBatch):
         scenarios, noise = scenarios
     options = (
         ("control_period", control_period), ("control_delay", control_delay),
         ("input_limit", None if input_limit is None else tuple(input_limit)),
     )  # fmt: skip
-    run = _batch_metrics(controller_name, horizon, dt, plant, options)
+    limit = None if observer_limit is None else tuple(observer_limit)
+    run = _batch_metrics(controller_name, horizon, dt, plant, options, limit)
     m = jax.tree.map(np.asarray, run(gains, scenarios, noise))
     ok = ~m.diverged
     n_ok = int(ok.sum())
@@ -211,7 +215,86 @@ def tune(
 
     ``stop_after`` ends the run after that many steps without writing a result (as an
     interruption would, leaving the checkpoint): for testing ``--resume``.
+
+    With ``training.continuation`` the job runs in two stages: first on the ideal loop
+    (:func:`tuning.config.ideal_loop`: no control period, limit or noise), written to
+    :func:`stage_path` ``(out)`` as a gain file of its own, then on the config from that
+    result. A resumed run re-uses a finished first stage of the same config and start;
+    ``stop_after`` applies to the stage that is running. The held-out ``start`` stays the
+    job's start, so the report compares the result with it.
     """
+    if cfg["training"]["continuation"]:
+        first = _first_stage(cfg, init_z, out, resume, progress, stop_after)
+        if first is None:
+            return {}
+        name, plant = cfg["controller"], cfg["plant"]
+        start = init_z
+        if start is None:
+            start = pz.for_controller(name, plant).from_gains(pz.paper_gains(name, plant))
+        section, key = cfglib.budget_key(cfg["optimizer"]["method"])
+        method = cfg["optimizer"]["method"]
+        done = cfg[section][key] * (cfg["training"]["batch"] if method == "cmaes" else 1)
+        later = None if progress is None else (lambda d, t, text: progress(done + d, t, text))
+        doc = _tune(
+            {**cfg, "training": {**cfg["training"], "continuation": False}},
+            init_z=first["z"], start_z=start, out=out, resume=resume, progress=later,
+            stop_after=stop_after,
+        )  # fmt: skip
+        if doc:
+            doc["config"] = cfg
+            doc["history"]["continuation"] = first["summary"]
+        return doc
+    return _tune(cfg, init_z=init_z, out=out, resume=resume, progress=progress,
+                 stop_after=stop_after)  # fmt: skip
+
+
+def stage_path(out: Path) -> Path:
+    """Where ``training.continuation`` writes its first stage's gain file."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.ideal{out.suffix or '.json'}")
+
+
+def _first_stage(cfg, init_z, out, resume, progress, stop_after):
+    """The ideal-loop stage of a continuation: its variables and a summary, or None when
+    ``stop_after`` interrupted it. Re-used from its file when resuming the same job."""
+    ideal = cfglib.ideal_loop(cfg)
+    path = stage_path(out)
+    if resume and path.exists():
+        _, z, _, doc = gainset.read(path, expect_controller=cfg["controller"],
+                                    expect_plant=cfg["plant"])  # fmt: skip
+        if doc.get("config") == ideal and doc.get("start") == _start_json(cfg, init_z):
+            return {"z": z, "summary": _stage_summary(path, doc)}
+    doc = _tune(ideal, init_z=init_z, out=path, resume=resume, progress=progress,
+                stop_after=stop_after)  # fmt: skip
+    if not doc:
+        return None
+    doc["start"] = _start_json(cfg, init_z)
+    gainset.write(path, doc)
+    checkpoint_path(path).unlink(missing_ok=True)
+    _, z, _, _ = gainset.read(path)
+    return {"z": z, "summary": _stage_summary(path, doc)}
+
+
+def _start_json(cfg, init_z):
+    """The job's start as the files write variables (None: the paper's gains)."""
+    return None if init_z is None else gainset.variables_to_json(init_z)
+
+
+def _stage_summary(path: Path, doc: dict) -> dict:
+    h = doc["history"]
+    return {
+        "file": path.name,
+        "iterations": h.get("iterations", len(h["per_step"])),
+        "final_cost": h.get("final_cost"),
+        "reason": h.get("reason"),
+        "wall_s": h["wall_s"],
+        "heldout_ideal": doc["heldout"]["tuned"]["rms_error"],
+    }
+
+
+def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
+          stop_after=None):  # fmt: skip
+    """One stage: the run from ``init_z``; the held-out ``start`` is ``start_z`` when given."""
     name, plant = cfg["controller"], cfg["plant"]
     sim, opt_cfg = cfg["simulation"], cfg["optimizer"]
     dist = cfglib.distribution(cfg)
@@ -219,6 +302,7 @@ def tune(
     param = objective.param
     z0 = param.from_gains(pz.paper_gains(name, plant)) if init_z is None else init_z
     check_start(param, z0, cfg)
+    z_report = z0 if start_z is None else start_z
     train_key, heldout_key = _keys(cfg["seed"])
     train = objective.sample(train_key)
     n_heldout = cfg["training"]["heldout_batch"]
@@ -237,9 +321,9 @@ def tune(
         return {}
     wall = time.perf_counter() - t0
     gains = param.to_gains(z)
-    gains0 = param.to_gains(z0)
+    gains0 = param.to_gains(z_report)
     h, dt = sim["horizon"], sim["dt"]
-    kw = dict(plant=plant, **cfglib.rollout_options(cfg))
+    kw = dict(plant=plant, observer_limit=cfglib.observer_limit(cfg), **cfglib.rollout_options(cfg))
     start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt, **kw)
     tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt, **kw)
     fine = heldout_metrics(name, gains, heldout, horizon=h, dt=dt / 4, **kw)

@@ -25,6 +25,12 @@ Options, fixed when the controller is built (docs/conventions.md#observer-input 
   gains.K_o``). From :func:`make_dob_gains` that start is the (A7) equilibrium, where (A6) stays;
   give another ``K_o`` to watch it converge. ``K_o(0) = 0`` is no default on purpose: for the
   paper's design the ``K_o B K_o`` term carries the flow from zero off to infinity.
+- ``input_limit``: ``None`` (default) or the actuator's (n,) bound. With it the observer is
+  driven by the acceleration the nominal model predicts for the *applied* input
+  ``clip(u, -limit, limit)``, ``v_a = v + (a_n(x, u_sat) - a_n(x, u))``, instead of ``v``: the
+  anti-windup of docs/deployment.md#anti-windup. Below the limit ``v_a = v`` (to round-off:
+  XLA fuses the longer step differently); in saturation the observer no longer reads the
+  input it did not get as a disturbance.
 """
 
 from __future__ import annotations
@@ -89,6 +95,7 @@ def dob(
     observer_input: str = "uncorrected",
     nominal: str = "computed_torque",
     correction_gain_mode: str = "steady",
+    input_limit: ArrayLike | None = None,
 ) -> Controller:
     """Builds the DOB controller on the nominal ``model`` of ``plant`` (the arm by default); see
     the module docstring for the options."""
@@ -102,6 +109,23 @@ def dob(
             f"got {correction_gain_mode!r}"
         )
     integrated = correction_gain_mode == "integrated"
+    if input_limit is not None:
+        limit = jnp.asarray(input_limit)
+        if limit.shape != (plant.dof,) or not bool(jnp.all(limit > 0)):
+            raise ValueError(
+                f"input_limit must be {plant.dof} positive bounds, got {input_limit!r}"
+            )
+
+    def applied(x, u, v):
+        """The acceleration the observer is driven by: ``v``, or that of the saturated input."""
+        if input_limit is None:
+            return v
+        u_sat = jnp.clip(u, -limit, limit)
+        if nominal == "double_integrator":
+            return u_sat
+        zero = jnp.zeros_like(u)
+        lost = plant.accelerations(model, x, u_sat, zero) - plant.accelerations(model, x, u, zero)
+        return v + lost  # below the limit the two accelerations are the same numbers
 
     def init(gains, t0, x0, r0):
         del t0, r0
@@ -122,7 +146,8 @@ def dob(
         e0, e1 = unstack(e)
         _, p1 = unstack(gains.P, -2)  # the second row of each axis' P: B^T P
         p10, p11 = unstack(p1)
-        x_hat_dot = stack([unstack(state.x_hat)[1], v + d_obs - c0 * e0 - c1 * e1], axis=-1)
+        v_a = applied(x, u, v)
+        x_hat_dot = stack([unstack(state.x_hat)[1], v_a + d_obs - c0 * e0 - c1 * e1], axis=-1)
         d_hat_o_dot = -(p10 * e0 + p11 * e1)
         K_o_dot = -_riccati_residual(state.K_o, gains.observer, gains.P) if integrated else ()
         return ControlOutput(

@@ -138,7 +138,7 @@ def make_engine(cfg: dict, *, devices=None) -> Engine:
         cfg["controller"], cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
         horizon=sim["horizon"], dt=sim["dt"], error_weights=cfg["objective"]["error_weights"],
         seed=cfg["evaluation"]["seed"], devices=devices, plant=cfg["plant"],
-        **cfglib.rollout_options(cfg),
+        anti_windup=cfg["actuator"]["anti_windup"], **cfglib.rollout_options(cfg),
     )  # fmt: skip
 
 

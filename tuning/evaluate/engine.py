@@ -96,9 +96,12 @@ class Engine:
         control_period: float | None = None,
         control_delay: int = 0,
         input_limit=None,
+        anti_windup: bool = True,
     ):
         self.controller_name = controller
-        self.controller = registry.controller(controller, plant=plant)
+        self.controller = registry.controller(
+            controller, plant=plant, input_limit=input_limit if anti_windup else None
+        )
         spec = plants.get(plant)
         self.plant_name, self.plant = plant, spec.plant
         self.axes, self.components = spec.axes, spec.components
