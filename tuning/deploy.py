@@ -6,7 +6,8 @@ drawn from the evaluation seed and ``i`` alone, the same for every gain set):
 - **the table**: the paper's gains, the ideal-tuned gains (``results/tuned_dob.json``) and the
   gains tuned under the deployable config (``results/tuned_dob_deployable.json``, from ``dobjax
   tune --config configs/deployable.json --out results/tuned_dob_deployable.json``), each
-  evaluated on the ideal loop (the default config) and under ``configs/deployable.json``: mean
+  evaluated on the ideal loop (the default config), under ``configs/deployable.json`` and under
+  it with ``actuator.anti_windup`` off (the DOB's observer driven by the commanded input): mean
   RMS error per axis over the scenarios that did not diverge, the peak ``|u|`` over every
   scenario, the mean saturated fraction, and the divergences;
 - **the period sweep**: the ideal loop with a sampled-data controller of period ``T`` (no delay,
@@ -46,7 +47,9 @@ IDEAL_GAINS = "results/tuned_dob.json"
 DEPLOYABLE_GAINS = "results/tuned_dob_deployable.json"
 
 
-def _evaluate(cfg: dict, files: list[str], include_paper: bool) -> dict[str, Any]:
+def evaluate_gain_sets(cfg: dict, files: list[str], include_paper: bool) -> dict[str, Any]:
+    """Per gain set (the paper's first when ``include_paper``): scenarios, divergences, RMS
+    error statistics per axis, peak ``|u|`` and mean saturated fraction under ``cfg``."""
     sets = evaluate.load_gain_sets(files, "dob", include_paper=include_paper)
     doc = evaluate.evaluate(cfg, sets, None, plots=False)
     out = {}
@@ -68,9 +71,16 @@ def _evaluate(cfg: dict, files: list[str], include_paper: bool) -> dict[str, Any
 def table_study(scenarios: int) -> dict[str, Any]:
     """The gain sets of the table on the ideal loop and under the deployable config."""
     ev = {"evaluation": {"scenarios": scenarios}}
-    loops = {"ideal": cfglib.load(None, ev), "deployable": cfglib.load(DEPLOYABLE, ev)}
+    loops = {
+        "ideal": cfglib.load(None, ev),
+        "deployable": cfglib.load(DEPLOYABLE, ev),
+        "deployable, no anti-windup": cfglib.load(
+            DEPLOYABLE, {**ev, "actuator": {"anti_windup": False}}
+        ),
+    }
     return {
-        name: _evaluate(cfg, [IDEAL_GAINS, DEPLOYABLE_GAINS], True) for name, cfg in loops.items()
+        name: evaluate_gain_sets(cfg, [IDEAL_GAINS, DEPLOYABLE_GAINS], True)
+        for name, cfg in loops.items()
     }
 
 
@@ -104,7 +114,7 @@ def sweep_study(
             gainset.write(path, doc)
             tune.checkpoint_path(path).unlink(missing_ok=True)
         retune = json.loads(path.read_text())
-        res = _evaluate(cfg, [IDEAL_GAINS] if p == 0 else [IDEAL_GAINS, str(path)], False)
+        res = evaluate_gain_sets(cfg, [IDEAL_GAINS] if p == 0 else [IDEAL_GAINS, str(path)], False)
         rows[f"{p:g}{tag}"] = {
             "period_ms": p,
             "start": "paper" if init is None else init,
@@ -197,17 +207,18 @@ def figure(doc: dict[str, Any], path: Path) -> Path:
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     table = doc["table"]
     labels = list(next(iter(table.values())))
-    width = 0.2
+    width = 0.8 / (2 * len(table))
 
     def stat(m, key, a):
         return np.nan if m.get(key) is None else m[key][a]
 
     for j, (loop, res) in enumerate(table.items()):
         for a, axis in enumerate(("phi", "l")):
-            x = np.arange(len(labels)) + (2 * j + a - 1.5) * width
+            x = np.arange(len(labels)) + (2 * j + a - (2 * len(table) - 1) / 2) * width
             med = [stat(res[k], "rms_error_p50", a) for k in labels]
             mean = [stat(res[k], "rms_error_mean", a) for k in labels]
-            ax1.bar(x, med, width, label=f"{loop} loop, {axis}", hatch="//" if j else None)
+            hatch = (None, "//", "..")[j % 3]
+            ax1.bar(x, med, width, label=f"{loop}, {axis}", hatch=hatch)
             ax1.plot(x, mean, "k.", label="mean" if j == a == 0 else None)
     ax1.set_xticks(np.arange(len(labels)), labels)
     ax1.set_yscale("log")
