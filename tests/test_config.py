@@ -66,7 +66,9 @@ def test_file_then_overrides_are_merged(tmp_path):
     }  # fmt: skip
     assert config.load(overrides={"simulation": {"dt": 5e-4}})["simulation"]["dt"] == 5e-4
     zeros = dict.fromkeys(("phi", "dphi", "l", "dl"), 0.0)
-    assert cfg["training"] == {"batch": 2, "heldout_batch": 64, "measurement_noise": zeros}
+    assert cfg["training"] == {
+        "batch": 2, "heldout_batch": 64, "measurement_noise": zeros, "continuation": False,
+    }  # fmt: skip
     assert cfg["seed"] == 4
 
 
