@@ -1,8 +1,10 @@
 """Tests of tuning.config: defaults, merging, and one-line errors that name the offending key."""
 
 import copy
+import dataclasses
 import json
 import math
+from pathlib import Path
 
 import pytest
 
@@ -10,6 +12,7 @@ from dobjax import simulation
 from dobjax.sampling import Range
 from tuning import config
 from tuning.config import ConfigError
+from tuning.schema import Config
 
 
 def error_of(overrides=None, path=None) -> str:
@@ -38,10 +41,10 @@ def _without_dt(cfg):
 
 def test_defaults_validate():
     cfg = config.load()
-    assert cfg is not config.DEFAULTS
-    assert _without_dt(cfg) == _without_dt(config.DEFAULTS)
-    assert cfg["simulation"]["dt"] == 1e-3  # the DOB's step
-    assert _without_dt(config.validate(copy.deepcopy(config.DEFAULTS))) == _without_dt(cfg)
+    assert isinstance(cfg, Config)
+    assert _without_dt(cfg.to_dict()) == _without_dt(config.DEFAULTS)
+    assert cfg.simulation.dt == 1e-3  # the DOB's step
+    assert config.validate(copy.deepcopy(config.DEFAULTS)) == cfg
     d = config.distribution(cfg)
     assert Range(1.3, 1.7, False) == d.params.M
     assert d.params.alpha_m == Range(0.25, 0.5, True)
@@ -60,14 +63,14 @@ def test_load_does_not_modify_the_defaults(tmp_path):
 def test_file_then_overrides_are_merged(tmp_path):
     p = write(tmp_path, json.dumps({"simulation": {"horizon": 0.5}, "training": {"batch": 3}}))
     cfg = config.load(p, {"training": {"batch": 2}, "seed": 4})
-    assert cfg["simulation"] == {
+    assert cfg.simulation.to_dict() == {
         "horizon": 0.5, "dt": 1e-3, "checkpoint": "auto", "control_period": None,
         "control_delay": 0,
     }  # fmt: skip
-    assert config.load(overrides={"simulation": {"dt": 5e-4}})["simulation"]["dt"] == 5e-4
+    assert config.load(overrides={"simulation": {"dt": 5e-4}}).simulation.dt == 5e-4
     zeros = dict.fromkeys(("phi", "dphi", "l", "dl"), 0.0)
-    assert cfg["training"] == {"batch": 2, "heldout_batch": 64, "measurement_noise": zeros}
-    assert cfg["seed"] == 4
+    assert cfg.training.to_dict() == {"batch": 2, "heldout_batch": 64, "measurement_noise": zeros}
+    assert cfg.seed == 4
 
 
 def test_range_forms():
@@ -93,13 +96,13 @@ def test_horizon_that_is_a_whole_number_of_steps_in_floating_point_is_accepted()
     coarse = {"constraints": {"max_pole": 2.0}}  # dt = 0.1 resolves no pole beyond 2 1/s
     for dt, steps in ((0.1, 3), (1e-3, 300)):  # 0.3 / 0.1 is 2.9999999999999996
         cfg = config.load(overrides={"simulation": {"horizon": 0.3, "dt": dt}, **coarse})
-        assert cfg["simulation"]["horizon"] == 0.3 and cfg["simulation"]["dt"] == dt
+        assert cfg.simulation.horizon == 0.3 and cfg.simulation.dt == dt
         assert simulation.num_steps(0.3, dt) == steps
 
 
 def test_the_step_must_resolve_the_pole_bound():
     """max_pole dt <= 0.2, whatever the controller: the bound is in 1/s, apart from the step."""
-    assert config.load()["constraints"]["max_pole"] == 200.0
+    assert config.load().constraints.max_pole == 200.0
     config.load(overrides={"simulation": {"dt": 1e-3}})  # 200 x 1e-3 = 0.2: resolved
     config.load(overrides={"simulation": {"dt": 5e-4}})
     with pytest.raises(config.ConfigError, match=r"simulation.dt.*constraints.max_pole.*0.4"):
@@ -290,7 +293,7 @@ def test_file_that_is_not_utf8(tmp_path):
 
 def test_evaluation_defaults_and_noise():
     cfg = config.load()
-    assert cfg["evaluation"]["scenarios"] == 1024 and cfg["evaluation"]["include_paper"] is True
+    assert cfg.evaluation.scenarios == 1024 and cfg.evaluation.include_paper is True
     assert config.noise_distribution(cfg) is None  # all zero: the noise-free loop
     cfg = config.load(
         overrides={
@@ -337,3 +340,76 @@ def test_evaluation_defaults_and_noise():
 def test_evaluation_errors(overrides, key, words):
     msg = error_of(overrides)
     assert f"'{key}'" in msg and words in msg, msg
+
+
+# ----------------------------------------------------------------------------- the typed config
+
+
+def test_the_config_is_typed_and_frozen():
+    cfg = config.load(overrides={"distribution": {"params": {"M": [1.3, 1.5]}}})
+    assert cfg.simulation.horizon == 5.0 and cfg.optimizer.method == "lbfgs"
+    assert cfg.objective.error_weights == (1.0, 1.0)
+    assert cfg.distribution.params["M"] == (1.3, 1.5)
+    assert cfg.distribution.params["alpha_m"] == {"low": 0.25, "high": 0.5, "log": True}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 1  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.simulation.dt = 1e-4  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        cfg.distribution.params["M"] = 1.0  # type: ignore[index]
+    assert hash(cfg) == hash(config.load(overrides={"distribution": {"params": {"M": [1.3, 1.5]}}}))
+
+
+def test_to_dict_is_the_validated_json_form(tmp_path):
+    """What files record: the values as written (ints stay ints, a range keeps its form), the
+    keys in the defaults' order, the dt of the controller and whole numbers as ints filled in."""
+    text = json.dumps({
+        "simulation": {"horizon": 1},
+        "training": {"batch": 4.0},
+        "actuator": {"limit": [1500, 1200.5]},
+        "distribution": {"params": {"M": [1, 2], "k_m": {"low": 0.25, "high": 0.5}}, "bias": 0},
+        "evaluation": {"measurement_noise": {"phi": [0, 0.01]}},
+    })  # fmt: skip
+    p = write(tmp_path, text)
+    merged = config._merge(config.defaults(), json.loads(text), "")
+    merged["simulation"]["dt"] = 1e-3
+    merged["training"]["batch"] = 4
+    cfg = config.load(p)
+    d = cfg.to_dict()
+    assert d == merged
+    assert json.dumps(d) == json.dumps(merged)  # types and key order too
+    assert isinstance(d["simulation"]["horizon"], int) and isinstance(d["training"]["batch"], int)
+    assert "log" not in d["distribution"]["params"]["k_m"]
+    assert Config.from_dict(d) == cfg
+    assert config.validate(copy.deepcopy(d)) == cfg
+    d["seed"] = 99  # a fresh dict: the config does not change with it
+    assert cfg.seed == 0 and cfg.to_dict()["seed"] == 0
+
+
+def _within_config(recorded: dict, full: dict) -> bool:
+    """Every key of ``recorded`` in ``full``, with the same value."""
+    return all(
+        k in full and (_within_config(v, full[k]) if isinstance(v, dict) and not
+                       config._is_range_dict(v) else v == full[k])
+        for k, v in recorded.items()
+    )  # fmt: skip
+
+
+def test_a_recorded_config_loads_back():
+    """The config of every file of results/ (those of older versions lack the keys added since)
+    loads back, its values kept and the rest at the defaults; the loaded config's JSON form
+    loads back as the same config."""
+    files = sorted((Path(__file__).parents[1] / "results").glob("*.json"))
+    recorded = [d["config"] for d in (json.loads(p.read_text()) for p in files) if "config" in d]
+    assert len(recorded) >= 10
+    for r in recorded:
+        cfg = config.load(None, r)
+        assert _within_config(r, cfg.to_dict())
+        assert config.load(None, cfg.to_dict()) == cfg
+
+
+def test_from_dict_wants_every_key():
+    d = config.load().to_dict()
+    del d["evaluation"]["seed"]
+    with pytest.raises(ValueError, match=r"EvaluationConfig.*missing keys \['seed'\]"):
+        Config.from_dict(d)

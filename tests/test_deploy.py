@@ -179,7 +179,7 @@ def _error(over) -> str:
 
 def test_config_checks_the_deployment_keys():
     cfg = config.load(path="configs/deployable.json")
-    assert cfg["simulation"]["control_period"] == 0.001 and cfg["actuator"]["limit"] == [1500, 1200]
+    assert cfg.simulation.control_period == 0.001 and cfg.actuator.limit == (1500, 1200)
     assert config.rollout_options(config.load())["control_period"] is None
     assert config.training_noise_distribution(config.load()) is None
     assert "whole number of steps" in _error({"simulation": {"control_period": 1.5e-3}})

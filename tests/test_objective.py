@@ -145,7 +145,7 @@ def test_diverged_scenario_gets_the_penalty_and_is_counted(setup):
     """A diverged scenario's cost is replaced by divergence_penalty, with no gradient from it;
     it is counted in LossInfo.diverged and left out of rms_error."""
     cfg, _, z0, scenarios, loss, value_and_grad = setup
-    penalty = cfg["objective"]["divergence_penalty"]
+    penalty = cfg.objective.divergence_penalty
     mixed = diverging(scenarios, 1)
     (cost, info), g = value_and_grad(z0, mixed)
     assert int(info.diverged) == 1
@@ -190,7 +190,7 @@ def test_all_diverged_batch(setup):
     both = diverging(diverging(scenarios, 0), 1)
     cost, info = loss(z0, both)
     assert int(info.diverged) == 2
-    np.testing.assert_array_equal(info.per_scenario, [cfg["objective"]["divergence_penalty"]] * 2)
+    np.testing.assert_array_equal(info.per_scenario, [cfg.objective.divergence_penalty] * 2)
     assert np.all(np.isfinite(np.asarray(info.rms_error)))
     np.testing.assert_array_equal(info.rms_error, [0.0, 0.0])
     assert np.isfinite(float(cost))

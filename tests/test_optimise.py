@@ -35,7 +35,7 @@ def tuner():
     obj = make_objective(cfg, config.distribution(cfg))
     scenarios = obj.sample(jax.random.PRNGKey(0))
     optimizer = _optimizer()
-    constraints = cfg["constraints"]
+    constraints = cfg.constraints
     step = optimise.make_step(obj, optimizer, scenarios, constraints=constraints)
     z0 = obj.param.from_gains(pz.paper_gains("dob"))
 
@@ -51,8 +51,8 @@ def tuner():
 
     def slack(z):
         return float(
-            pz.slack(obj.param, z, max_pole=constraints["max_pole"],
-                     min_margin=constraints["min_margin"])
+            pz.slack(obj.param, z, max_pole=constraints.max_pole,
+                     min_margin=constraints.min_margin)
         )  # fmt: skip
 
     return dict(cfg=cfg, obj=obj, optimizer=optimizer, scenarios=scenarios, step=step, z0=z0,
@@ -90,7 +90,7 @@ def test_step_keeps_the_state_types(tuner):
     x64, which the step returned as int32, so every tuning run compiled the step twice.
     """
     cfg, obj = tuner["cfg"], tuner["obj"]
-    optimizer = optimise.make_optimizer(cfg["optimizer"])
+    optimizer = optimise.make_optimizer(cfg.optimizer)
     step = optimise.make_step(obj, optimizer, tuner["scenarios"], constraints=tuner["constraints"])
     state = optimise.init_state(tuner["z0"], optimizer)
     out, _ = jax.eval_shape(step, state)

@@ -116,8 +116,8 @@ def test_adaptive_refuses_another_plant_and_the_config_says_so():
 
 def test_two_link_config_is_complete_and_checks_its_parameters():
     cfg = config.load(overrides={"plant": "two_link"})
-    assert set(cfg["distribution"]["params"]) == set(two_link.TwoLinkParams._fields)
-    assert set(cfg["evaluation"]["measurement_noise"]) == {"q1", "dq1", "q2", "dq2"}
+    assert set(cfg.distribution.params) == set(two_link.TwoLinkParams._fields)
+    assert set(cfg.evaluation.measurement_noise) == {"q1", "dq1", "q2", "dq2"}
     dist = config.distribution(cfg)
     assert type(dist.params) is two_link.TwoLinkParams
     with pytest.raises(config.ConfigError, match=r"unknown config key 'distribution\.params\.M'"):

@@ -43,9 +43,9 @@ SCRIPT = textwrap.dedent(
     out["value"] = [v2, v1]
     out["grad_rel"] = float(np.max(np.abs(g2 - g1)) / np.max(np.abs(g1)))
 
-    optimizer = optimise.make_optimizer(cfg["optimizer"])
+    optimizer = optimise.make_optimizer(cfg.optimizer)
     state = optimise.init_state(z0, optimizer)
-    step = optimise.make_step(obj, optimizer, train, constraints=cfg["constraints"])
+    step = optimise.make_step(obj, optimizer, train, constraints=cfg.constraints)
     key = {"program": "spread test"}
     compiles = []
     handler = logging.Handler()

@@ -263,7 +263,7 @@ def test_tune_writes_a_gain_set(work, tuned):
     assert doc["format"] == gainset.FORMAT
     assert doc["controller"] == "dob"
     assert doc["seed"] == 0
-    assert doc["config"] == config.load(cfg)
+    assert doc["config"] == config.load(cfg).to_dict()
     assert {"python", "jax", "numpy", "optax"} <= set(doc["versions"])
     assert np.asarray(doc["derived"]["P"]).shape == (2, 2, 2)
     assert np.asarray(doc["derived"]["K_o"]).shape == (2, 2)

@@ -215,9 +215,9 @@ def test_whole_floats_are_integers_in_the_config():
         "evaluation": {"scenarios": 16.0, "seed": 2.0, "chunk": 8.0},
         "cmaes": {"popsize": 8.0}, "optimizer": {"steps": 1e2}, "lbfgs": {"starts": 2.0},
     })  # fmt: skip
-    for v in (cfg["seed"], cfg["training"]["batch"], cfg["evaluation"]["scenarios"],
-              cfg["evaluation"]["chunk"], cfg["cmaes"]["popsize"], cfg["optimizer"]["steps"],
-              cfg["lbfgs"]["starts"], cfg["evaluation"]["seed"]):  # fmt: skip
+    for v in (cfg.seed, cfg.training.batch, cfg.evaluation.scenarios,
+              cfg.evaluation.chunk, cfg.cmaes.popsize, cfg.optimizer.steps,
+              cfg.lbfgs.starts, cfg.evaluation.seed):  # fmt: skip
         assert type(v) is int
 
 
@@ -230,8 +230,8 @@ def test_whole_float_flags_are_integers():
 
 def test_seed_limit_leaves_room_for_derived_seeds():
     cfg = config.load(overrides={"seed": limits.SEED_LIMIT - 1})
-    tune._keys(cfg["seed"])  # seed + 1 must not overflow
-    assert cfg["seed"] + 1 < 2**31
+    tune._keys(cfg.seed)  # seed + 1 must not overflow
+    assert cfg.seed + 1 < 2**31
     with pytest.raises(limits.SizeError, match="seed"):
         config.load(overrides={"seed": limits.SEED_LIMIT})
 

@@ -95,7 +95,7 @@ def cmd_tune(args) -> int:
         overrides["lbfgs"] = {"starts": args.starts}
     cfg = config.load(args.config, overrides)  # the config's own budget checked too
     if args.steps is not None:  # the budget of the method the config and flags chose
-        section, key = config.budget_key(cfg["optimizer"]["method"])
+        section, key = config.budget_key(cfg.optimizer.method)
         cfg = config.load(args.config, {**overrides, section: {
             **overrides.get(section, {}), key: args.steps}})  # fmt: skip
     out = io.check_out_path(args.out)
@@ -105,11 +105,10 @@ def cmd_tune(args) -> int:
     init_z = None
     if args.init is not None:
         _, init_z, _, _ = gainset.read(
-            args.init, expect_controller=cfg["controller"], expect_plant=cfg["plant"]
+            args.init, expect_controller=cfg.controller, expect_plant=cfg.plant
         )
-    method = cfg["optimizer"]["method"]
-    section, key = config.budget_key(method)
-    total = cfg[section][key] * (cfg["training"]["batch"] if method == "cmaes" else 1)
+    method = cfg.optimizer.method
+    total = config.budget(cfg) * (cfg.training.batch if method == "cmaes" else 1)
     # nothing exists yet: the folder is made at the first checkpoint, and on an error of the
     # user's (an infeasible start, found after the compile) what this run made is removed
     made = io.missing_folders(out.parent)
@@ -117,7 +116,7 @@ def cmd_tune(args) -> int:
     had_checkpoint = ckpt.exists()
     from dobjax.design import DesignError
 
-    bar = Progress(total, f"tune {cfg['controller']} ({method})")
+    bar = Progress(total, f"tune {cfg.controller} ({method})")
     try:
         doc = tune.tune(
             cfg, init_z=init_z, out=out, resume=args.resume,
@@ -199,13 +198,13 @@ def cmd_evaluate(args) -> int:
         overrides["evaluation"] = ev
     cfg = config.load(args.config, overrides)
     sets = evaluate.load_gain_sets(
-        args.gains, cfg["controller"], include_paper=cfg["evaluation"]["include_paper"],
-        plant=cfg["plant"],
+        args.gains, cfg.controller, include_paper=cfg.evaluation.include_paper,
+        plant=cfg.plant,
     )  # fmt: skip
     limits.check_evaluate(cfg, len(sets))
     made = io.missing_folders(out)
     out = io.prepare_out_dir(out)  # after every input has been checked
-    bar = Progress(1, f"evaluate {cfg['controller']}")
+    bar = Progress(1, f"evaluate {cfg.controller}")
 
     def progress(done, total, text):
         bar.total = total
@@ -219,7 +218,7 @@ def cmd_evaluate(args) -> int:
         raise
     bar.close()
     print(evaluate.comparison_table(doc))
-    n, ex = cfg["evaluation"]["scenarios"], doc["execution"]
+    n, ex = cfg.evaluation.scenarios, doc["execution"]
     print(
         f"\n{n} scenarios x {len(sets)} gain sets on {len(ex['devices'])} device(s), chunk "
         f"{ex['chunk']}; wrote {len(doc.get('written', []))} files to {out} in "

@@ -18,6 +18,7 @@ from jax.flatten_util import ravel_pytree
 from tuning import parameterisation as pz
 from tuning.errors import UserError
 from tuning.objective import Objective
+from tuning.schema import ConstraintsConfig
 
 
 class MissingDependencyError(UserError, ValueError):
@@ -26,7 +27,7 @@ class MissingDependencyError(UserError, ValueError):
 
 def run_cmaes(
     objective: Objective, z0, scenarios, *, budget: int, popsize: int, sigma0: float,
-    seed: int, constraints: dict, progress=None,
+    seed: int, constraints: ConstraintsConfig, progress=None,
 ) -> tuple[Any, list[dict[str, Any]], float]:  # fmt: skip
     """Minimises the batch loss from ``z0`` with at most ``budget`` rollouts.
 
@@ -45,8 +46,8 @@ def run_cmaes(
 
     def slack_of(x):
         return pz.slack(
-            objective.param, unravel(x), max_pole=constraints["max_pole"],
-            min_margin=constraints["min_margin"],
+            objective.param, unravel(x), max_pole=constraints.max_pole,
+            min_margin=constraints.min_margin,
         )  # fmt: skip
 
     slacks = jax.jit(jax.vmap(slack_of))

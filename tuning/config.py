@@ -1,8 +1,10 @@
 """Job configuration: embedded defaults, a JSON file merged over them, and strict validation.
 
-Every problem is a :class:`ConfigError` whose one-line message names the offending key. A range
-is written as a number (fixed), ``[low, high]`` (uniform) or ``{"low": .., "high": .., "log":
-true}`` (log-uniform).
+:func:`load` returns the typed, frozen :class:`~tuning.schema.Config`; the defaults and what
+files record are its JSON form (:meth:`~tuning.schema.Config.to_dict`). Every problem is a
+:class:`ConfigError` whose one-line message names the offending key. A range is written as a
+number (fixed), ``[low, high]`` (uniform) or ``{"low": .., "high": .., "log": true}``
+(log-uniform).
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +21,7 @@ from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
 from tuning import io, limits, plants, registry
 from tuning.errors import UserError
 from tuning.parameterisation import MAX_POLE_PERIOD, MAX_POLE_STEP
+from tuning.schema import Config, to_json
 
 CONTROLLERS = registry.NAMES
 AGGREGATES = ("mean", "cvar", "max")
@@ -218,8 +222,10 @@ def parse_range(v, key: str, *, positive=False, nonneg=False) -> Range:
     return Range(low, high, log)
 
 
-def validate(cfg: dict) -> dict:
-    """Checks every value of a merged config; returns it unchanged or raises ConfigError."""
+def validate(cfg: dict) -> Config:
+    """Checks every value of a merged config (its JSON form, which it completes in place: the
+    controller's dt, whole numbers as ints); returns it as a :class:`Config` or raises
+    ConfigError."""
     _choice(cfg["plant"], "plant", plants.names())
     spec = plants.get(cfg["plant"])
     _choice(cfg["controller"], "controller", CONTROLLERS)
@@ -306,7 +312,7 @@ def validate(cfg: dict) -> dict:
     _number(k["min_margin"], "constraints.min_margin", nonneg=True)
     _number(k["barrier"], "constraints.barrier", nonneg=True)
     _validate_deployment(cfg, spec, max_pole)
-    distribution(cfg)  # validates the ranges
+    _scenario_distribution(cfg["plant"], cfg["distribution"])  # validates the ranges
     e = cfg["evaluation"]
     _whole(e, "scenarios", "evaluation.scenarios", positive=True)
     _whole(e, "seed", "evaluation.seed", nonneg=True)
@@ -316,9 +322,10 @@ def validate(cfg: dict) -> dict:
     _number(e["memory_budget_mib"], "evaluation.memory_budget_mib", positive=True)
     if not isinstance(e["include_paper"], bool):
         raise ConfigError("config key 'evaluation.include_paper' must be true or false")
-    noise_distribution(cfg)  # validates the noise ranges
-    check_simulable(cfg)
-    return cfg
+    _evaluation_noise(cfg["plant"], e["measurement_noise"])  # validates the noise ranges
+    config = Config.from_dict(cfg)
+    check_simulable(config)
+    return config
 
 
 def _validate_deployment(cfg: dict, spec, max_pole: float) -> None:
@@ -360,33 +367,41 @@ def _validate_deployment(cfg: dict, spec, max_pole: float) -> None:
             )  # fmt: skip
         for i, v in enumerate(lim):
             _number(v, f"actuator.limit[{i}]", positive=True)
-    training_noise_distribution(cfg)  # validates the training noise ranges
+    _training_noise(cfg["plant"], cfg["training"]["measurement_noise"])  # validates the ranges
 
 
-def rollout_options(cfg: dict) -> dict[str, Any]:
-    """The rollout keywords of the sampled-data controller and the actuator of a validated
-    config (:func:`dobjax.simulation.rollout_summary`)."""
-    s, lim = cfg["simulation"], cfg["actuator"]["limit"]
+def rollout_options(cfg: Config) -> dict[str, Any]:
+    """The rollout keywords of the sampled-data controller and the actuator of a config
+    (:func:`dobjax.simulation.rollout_summary`)."""
+    s, lim = cfg.simulation, cfg.actuator.limit
     return {
-        "control_period": None if s["control_period"] is None else float(s["control_period"]),
-        "control_delay": int(s["control_delay"]),
+        "control_period": None if s.control_period is None else float(s.control_period),
+        "control_delay": int(s.control_delay),
         "input_limit": None if lim is None else tuple(float(v) for v in lim),
     }
 
 
-def training_noise_distribution(cfg: dict) -> NoiseDistribution | None:
+def training_noise_distribution(cfg: Config) -> NoiseDistribution | None:
     """The training (and held-out) measurement-noise distribution; None when every deviation
     is fixed at 0 (then the rollouts run without noise, exactly as before)."""
-    n = cfg["training"]["measurement_noise"]
+    return _training_noise(cfg.plant, to_json(cfg.training.measurement_noise))
+
+
+def _training_noise(plant: str, n) -> NoiseDistribution | None:
     if not isinstance(n, dict):
         raise ConfigError("config key 'training.measurement_noise' must be an object")
+    components = plants.get(plant).components
     std = tuple(
         parse_range(n.get(k, 0.0), f"training.measurement_noise.{k}", nonneg=True)
-        for k in plants.get(cfg["plant"]).components
+        for k in components
     )
-    unknown = set(n) - set(plants.get(cfg["plant"]).components)
+    unknown = set(n) - set(components)
     if unknown:
         raise ConfigError(f"unknown config key 'training.measurement_noise.{sorted(unknown)[0]}'")
+    return _noise_or_none(std)
+
+
+def _noise_or_none(std: tuple[Range, ...]) -> NoiseDistribution | None:
     if all(r.low == 0.0 and r.high == 0.0 for r in std):
         return None
     return NoiseDistribution(std)
@@ -397,24 +412,33 @@ def budget_key(method: str) -> tuple[str, str]:
     return ("lbfgs", "iterations") if method == "lbfgs" else ("optimizer", "steps")
 
 
-def noise_distribution(cfg: dict) -> NoiseDistribution | None:
+def budget(cfg: Config) -> int:
+    """The budget of the config's method (:func:`budget_key`)."""
+    section, key = budget_key(cfg.optimizer.method)
+    return getattr(getattr(cfg, section), key)
+
+
+def noise_distribution(cfg: Config) -> NoiseDistribution | None:
     """The evaluation's measurement-noise distribution; None when every deviation is fixed at 0
     (then the rollout runs without noise, exactly as before)."""
-    n = cfg["evaluation"]["measurement_noise"]
-    std = tuple(
+    return _evaluation_noise(cfg.plant, to_json(cfg.evaluation.measurement_noise))
+
+
+def _evaluation_noise(plant: str, n: dict) -> NoiseDistribution | None:
+    return _noise_or_none(tuple(
         parse_range(n[k], f"evaluation.measurement_noise.{k}", nonneg=True)
-        for k in plants.get(cfg["plant"]).components
-    )
-    if all(r.low == 0.0 and r.high == 0.0 for r in std):
-        return None
-    return NoiseDistribution(std)
+        for k in plants.get(plant).components
+    ))  # fmt: skip
 
 
-def distribution(cfg: dict) -> ScenarioDistribution:
+def distribution(cfg: Config) -> ScenarioDistribution:
     """The scenario distribution of a config, centred on the plant's default scenario (the
     paper's, for the arm)."""
-    spec = plants.get(cfg["plant"])
-    d = cfg["distribution"]
+    return _scenario_distribution(cfg.plant, cfg.distribution.to_dict())
+
+
+def _scenario_distribution(plant: str, d: dict) -> ScenarioDistribution:
+    spec = plants.get(plant)
     fields = type(spec.nominal)._fields
     params = type(spec.nominal)(
         *(
@@ -446,11 +470,14 @@ def distribution(cfg: dict) -> ScenarioDistribution:
     )
 
 
-def load(path: str | Path | None = None, overrides: dict | None = None) -> dict:
-    """Defaults, merged with the JSON file at ``path`` and then ``overrides``; validated.
+def load(path: str | Path | None = None, overrides: Mapping | None = None) -> Config:
+    """Defaults, merged with the JSON file at ``path`` and then ``overrides`` (JSON forms, as a
+    file or the command line writes them); validated.
 
     The defaults are those of the plant the file or the overrides name (``"plant"``; the arm
-    if neither does), so that ``{"plant": "two_link"}`` alone is a complete config.
+    if neither does), so that ``{"plant": "two_link"}`` alone is a complete config. A config a
+    file recorded (``Config.to_dict()``, or one from before a key was added) loads back as
+    ``load(None, recorded)``.
     """
     user = None
     if path is not None:
@@ -494,41 +521,37 @@ def _within(r: Range, key: str, low: float, high: float, why: str) -> None:
             raise ConfigError(f"config key '{key}' = {v:g} is outside [{low:g}, {high:g}]: {why}")
 
 
-def check_simulable(cfg: dict) -> None:
+def check_simulable(cfg: Config) -> None:
     """Every quantity within a range a float64 rollout can simulate, and every size within
     what the machine can run (:mod:`tuning.limits`; a step count beyond
     :data:`tuning.limits.MAX_STEPS` is refused, not run for hours)."""
-    d = cfg["distribution"]
-    spec = plants.get(cfg["plant"])
+    spec = plants.get(cfg.plant)
+    dist = distribution(cfg)
+    noise = noise_distribution(cfg)
     why = "beyond it a float64 rollout overflows or loses all precision"
-    for f in type(spec.nominal)._fields:
-        key = f"distribution.params.{f}"
-        r = parse_range(d["params"][f], key)
+    for f, r in zip(type(spec.nominal)._fields, dist.params, strict=True):
         low = PHYSICAL_MIN if f in spec.positive else 0.0
-        _within(r, key, low, PHYSICAL_MAX, why)
+        _within(r, f"distribution.params.{f}", low, PHYSICAL_MAX, why)
     for key in ("amplitude_scale", "frequency_scale", "phase", "bias"):
         low = PHYSICAL_MIN if key == "frequency_scale" else -PHYSICAL_MAX
-        _within(parse_range(d[key], f"distribution.{key}"), f"distribution.{key}", low,
-                PHYSICAL_MAX, why)  # fmt: skip
-    for k in spec.components:
+        _within(getattr(dist, key), f"distribution.{key}", low, PHYSICAL_MAX, why)
+    for i, k in enumerate(spec.components):
         key = f"distribution.initial_offset.{k}"
-        _within(parse_range(d["initial_offset"][k], key), key, -PHYSICAL_MAX, PHYSICAL_MAX, why)
-        key = f"evaluation.measurement_noise.{k}"
-        n = cfg["evaluation"]["measurement_noise"][k]
-        _within(parse_range(n, key), key, 0.0, PHYSICAL_MAX, why)
+        _within(dist.initial_offset[i], key, -PHYSICAL_MAX, PHYSICAL_MAX, why)
+        if noise is not None:  # None: every deviation 0
+            _within(noise.std[i], f"evaluation.measurement_noise.{k}", 0.0, PHYSICAL_MAX, why)
     # the arm's initial length, the reference's l_d(0) plus the offset: a range of which every
     # draw starts the arm out of bounds diverges in every scenario at t = 0 (a range partly out
     # of bounds is a way to test the divergence path: tests/test_evaluate.py)
-    if cfg["plant"] == "arm":
-        _check_arm_length(d)
+    if cfg.plant == "arm":
+        _check_arm_length(dist.initial_offset[spec.components.index("l")])
     _check_weights_and_budgets(cfg)
 
 
-def _check_arm_length(d: dict) -> None:
+def _check_arm_length(off: Range) -> None:
     from dobjax.scenario import initial_state
 
     l_ref = float(initial_state(plants.get("arm").scenario())[2])
-    off = parse_range(d["initial_offset"]["l"], "distribution.initial_offset.l")
     if not l_ref + off.high > MIN_LENGTH:
         raise ConfigError(
             f"config key 'distribution.initial_offset.l' = {off.high:g} starts the arm at "
@@ -543,33 +566,35 @@ def _check_arm_length(d: dict) -> None:
         )
 
 
-def _check_weights_and_budgets(cfg: dict) -> None:
-    o = cfg["objective"]
+def _check_weights_and_budgets(cfg: Config) -> None:
+    o = cfg.objective
     why = "the cost of a batch and its gradient would overflow float64"
-    for i, w in enumerate(o["error_weights"]):
+    for i, w in enumerate(o.error_weights):
         key = f"objective.error_weights[{i}]"
         _within(Range(w, w, False), key, 0.0, WEIGHT_MAX, why)
     for k in ("control_weight", "smoothness_weight", "divergence_penalty"):
-        _within(Range(o[k], o[k], False), f"objective.{k}", 0.0, WEIGHT_MAX, why)
-    b = cfg["constraints"]["barrier"]
+        v = getattr(o, k)
+        _within(Range(v, v, False), f"objective.{k}", 0.0, WEIGHT_MAX, why)
+    b = cfg.constraints.barrier
     _within(Range(b, b, False), "constraints.barrier", 0.0, WEIGHT_MAX, why)
     why = "a standard deviation of the logarithmic gains; e^100 is beyond any gain"
-    _within(Range(cfg["cmaes"]["sigma0"], cfg["cmaes"]["sigma0"], False), "cmaes.sigma0", 0.0,
-            SPREAD_MAX, why)  # fmt: skip
-    sp = cfg["lbfgs"]["start_spread"]
+    sigma = cfg.cmaes.sigma0
+    _within(Range(sigma, sigma, False), "cmaes.sigma0", 0.0, SPREAD_MAX, why)
+    sp = cfg.lbfgs.start_spread
     _within(Range(sp, sp, False), "lbfgs.start_spread", 0.0, SPREAD_MAX, why)
-    for key, v in (("optimizer.steps", cfg["optimizer"]["steps"]),
-                   ("lbfgs.iterations", cfg["lbfgs"]["iterations"])):  # fmt: skip
+    for key, v in (("optimizer.steps", cfg.optimizer.steps),
+                   ("lbfgs.iterations", cfg.lbfgs.iterations)):  # fmt: skip
         if v > MAX_ITERATIONS:
             raise ConfigError(
                 f"config key '{key}' = {v:g} is beyond the limit of {MAX_ITERATIONS:g} (the "
                 "history keeps a row per step)"
             )
-    q = cfg["lbfgs"]
+    q = cfg.lbfgs
     for key, why in (("memory", "the pairs of vectors L-BFGS keeps, allocated up front"),
                      ("linesearch_steps", "the trials of one line search")):  # fmt: skip
-        if q[key] > MAX_LBFGS:
+        v = getattr(q, key)
+        if v > MAX_LBFGS:
             raise ConfigError(
-                f"config key 'lbfgs.{key}' = {q[key]:g} is beyond the limit of {MAX_LBFGS} ({why})"
+                f"config key 'lbfgs.{key}' = {v:g} is beyond the limit of {MAX_LBFGS} ({why})"
             )
     limits.check_counts(cfg)

@@ -108,7 +108,7 @@ def sweep_study(
         rows[f"{p:g}{tag}"] = {
             "period_ms": p,
             "start": "paper" if init is None else init,
-            "max_pole": cfg["constraints"]["max_pole"],
+            "max_pole": cfg.constraints.max_pole,
             "retuned_file": str(path),
             "retune_iterations": retune["history"].get("iterations"),
             "retune_reason": retune["history"].get("reason"),
@@ -129,7 +129,7 @@ def steady_peaks(n: int = 64) -> str:
     from tuning.registry import controller
 
     cfg = cfglib.load()
-    scenarios = sample_scenarios(cfglib.distribution(cfg), tune._keys(cfg["seed"])[1], n)
+    scenarios = sample_scenarios(cfglib.distribution(cfg), tune._keys(cfg.seed)[1], n)
     gains = gainset.read(IDEAL_GAINS)[2]
     ctl = controller("dob", plant="arm")
     run = jax.jit(jax.vmap(lambda sc: simulation.rollout(ctl, gains, sc, horizon=5.0).u))

@@ -48,9 +48,12 @@ whole, and resuming repeats the uninterrupted run bit for bit.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from tuning.schema import LbfgsConfig
 
 #: Why a start stopped; ``None`` while it runs.
 REASONS = (
@@ -116,8 +119,9 @@ class Settings(NamedTuple):
     stall_iterations: int = 5
 
     @classmethod
-    def from_config(cls, c: dict) -> Settings:
-        return cls(**{k: c[k] for k in cls._fields if k in c})
+    def from_config(cls, c: LbfgsConfig) -> Settings:
+        """The settings of the config's ``lbfgs`` section (the rest at their defaults)."""
+        return cls(**{k: getattr(c, k) for k in cls._fields if hasattr(c, k)})
 
 
 def new_start(x, ev: Evaluation, c, J, settings: Settings) -> Start:

@@ -20,8 +20,12 @@ from __future__ import annotations
 
 import math
 import os
+from typing import TYPE_CHECKING
 
 from tuning.errors import UserError
+
+if TYPE_CHECKING:
+    from tuning.schema import Config
 
 #: Seeds are whole numbers in ``0 <= seed < SEED_LIMIT``: the held-out batch of ``tune`` uses
 #: ``seed + 1`` and CMA-ES ``seed + 1``, which then stay below 2^31 (a signed 32-bit integer,
@@ -135,78 +139,78 @@ def gradient_bytes_per_scenario(policy, n: int) -> float:
     return 2 * STEP_CARRY_BYTES * math.ceil(math.sqrt(n))
 
 
-def tune_bytes(cfg: dict) -> float:
+def tune_bytes(cfg: Config) -> float:
     """The memory ``dobjax tune`` plans for a validated config: the training and held-out
     batches, and per parallel point (L-BFGS's starts, CMA-ES's population) the batch's
     gradient carries (Adam, L-BFGS) or its forward rollouts (CMA-ES)."""
     from tuning.checkpointing import checkpoint_policy
 
-    sim, t = cfg["simulation"], cfg["training"]
-    n = steps(sim["horizon"], sim["dt"])
-    batch, heldout = t["batch"], t["heldout_batch"]
-    method = cfg["optimizer"]["method"]
+    sim, t = cfg.simulation, cfg.training
+    n = steps(sim.horizon, sim.dt)
+    batch, heldout = t.batch, t.heldout_batch
+    method = cfg.optimizer.method
     base = (batch + heldout) * SCENARIO_BYTES
     if method == "cmaes":
-        return base + cfg["cmaes"]["popsize"] * batch * SCENARIO_BYTES
-    points = cfg["lbfgs"]["starts"] if method == "lbfgs" else 1
-    policy = checkpoint_policy(sim["checkpoint"], batch, sim["horizon"], sim["dt"])
+        return base + cfg.cmaes.popsize * batch * SCENARIO_BYTES
+    points = cfg.lbfgs.starts if method == "lbfgs" else 1
+    policy = checkpoint_policy(sim.checkpoint, batch, sim.horizon, sim.dt)
     per = gradient_bytes_per_scenario(policy, n) + SCENARIO_BYTES
     return base + points * batch * per
 
 
-def evaluate_bytes(cfg: dict, gain_sets: int) -> float:
+def evaluate_bytes(cfg: Config, gain_sets: int) -> float:
     """The memory ``dobjax evaluate`` plans: one chunk's rollouts (the chunk as given, at most
     the scenarios; by default it fits ``memory_budget_mib``), the host's statistics of every
     scenario and gain set, and the full trajectory of the worst scenario of each."""
-    e, sim = cfg["evaluation"], cfg["simulation"]
-    n = e["scenarios"]
-    chunk = min(n, e["chunk"]) if e["chunk"] is not None else 0
+    e, sim = cfg.evaluation, cfg.simulation
+    n = e.scenarios
+    chunk = min(n, e.chunk) if e.chunk is not None else 0
     device = max(chunk * SCENARIO_BYTES, 0)
     host = n * gain_sets * EVALUATE_HOST_BYTES
-    trajectories = 2 * steps(sim["horizon"], sim["dt"]) * TRAJECTORY_BYTES_PER_STEP
+    trajectories = 2 * steps(sim.horizon, sim.dt) * TRAJECTORY_BYTES_PER_STEP
     return device + host + trajectories
 
 
-def check_counts(cfg: dict) -> None:
+def check_counts(cfg: Config) -> None:
     """Batch, held-out batch, population, starts, scenarios and chunk within :data:`MAX_COUNT`
     (their memory is checked by :func:`check_tune` and :func:`check_evaluate`)."""
     for key, v in (
-        ("training.batch", cfg["training"]["batch"]),
-        ("training.heldout_batch", cfg["training"]["heldout_batch"]),
-        ("cmaes.popsize", cfg["cmaes"]["popsize"]),
-        ("lbfgs.starts", cfg["lbfgs"]["starts"]),
-        ("evaluation.scenarios", cfg["evaluation"]["scenarios"]),
-        ("evaluation.chunk", cfg["evaluation"]["chunk"]),
+        ("training.batch", cfg.training.batch),
+        ("training.heldout_batch", cfg.training.heldout_batch),
+        ("cmaes.popsize", cfg.cmaes.popsize),
+        ("lbfgs.starts", cfg.lbfgs.starts),
+        ("evaluation.scenarios", cfg.evaluation.scenarios),
+        ("evaluation.chunk", cfg.evaluation.chunk),
     ):
         if v is not None and v > MAX_COUNT:
             raise SizeError(f"config key '{key}' = {v:.3g} is beyond the limit of {MAX_COUNT:g}")
 
 
-def check_tune(cfg: dict) -> None:
+def check_tune(cfg: Config) -> None:
     """The step count and the memory of ``dobjax tune`` for a validated config."""
-    sim = cfg["simulation"]
-    n = steps(sim["horizon"], sim["dt"])
+    sim = cfg.simulation
+    n = steps(sim.horizon, sim.dt)
     check_steps(
         f"tune's held-out check at a quarter of the step, 4 x simulation.horizon / "
-        f"simulation.dt = 4 x {sim['horizon']:g} / {sim['dt']:g},", 4 * n
+        f"simulation.dt = 4 x {sim.horizon:g} / {sim.dt:g},", 4 * n
     )  # fmt: skip
-    t = cfg["training"]
-    method = cfg["optimizer"]["method"]
-    par = {"lbfgs": f", {cfg['lbfgs']['starts']} starts", "adam": "",
-           "cmaes": f", population {cfg['cmaes']['popsize']}"}[method]  # fmt: skip
+    t = cfg.training
+    method = cfg.optimizer.method
+    par = {"lbfgs": f", {cfg.lbfgs.starts} starts", "adam": "",
+           "cmaes": f", population {cfg.cmaes.popsize}"}[method]  # fmt: skip
     check_memory(
-        f"tune ({method}, batch {t['batch']}, held-out {t['heldout_batch']}{par}, {n} steps)",
+        f"tune ({method}, batch {t.batch}, held-out {t.heldout_batch}{par}, {n} steps)",
         tune_bytes(cfg),
     )
 
 
-def check_evaluate(cfg: dict, gain_sets: int) -> None:
-    sim, e = cfg["simulation"], cfg["evaluation"]
-    n = steps(sim["horizon"], sim["dt"])
-    check_steps(f"simulation.horizon / simulation.dt = {sim['horizon']:g} / {sim['dt']:g}", n)
-    chunk = "" if e["chunk"] is None else f", chunk {e['chunk']}"
+def check_evaluate(cfg: Config, gain_sets: int) -> None:
+    sim, e = cfg.simulation, cfg.evaluation
+    n = steps(sim.horizon, sim.dt)
+    check_steps(f"simulation.horizon / simulation.dt = {sim.horizon:g} / {sim.dt:g}", n)
+    chunk = "" if e.chunk is None else f", chunk {e.chunk}"
     check_memory(
-        f"evaluate ({e['scenarios']} scenarios x {gain_sets} gain sets{chunk}, {n} steps)",
+        f"evaluate ({e.scenarios} scenarios x {gain_sets} gain sets{chunk}, {n} steps)",
         evaluate_bytes(cfg, gain_sets),
     )
 

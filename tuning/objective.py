@@ -44,6 +44,7 @@ from tuning.checkpointing import (  # noqa: F401 - read from here by the bench a
     STEPS_BUDGET_BYTES,
     checkpoint_policy,
 )
+from tuning.schema import Config
 from tuning.sharding import spread_batch
 
 
@@ -109,20 +110,20 @@ class Objective(NamedTuple):
     param: pz.Parameterisation
 
 
-def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None = None):
+def make_objective(cfg: Config, dist: ScenarioDistribution, *, batch: int | None = None):
     """The objective of a validated config (see :mod:`tuning.config`)."""
-    name, plant = cfg["controller"], cfg["plant"]
+    name, plant = cfg.controller, cfg.plant
     controller = controller_for(name, plant)
     param = pz.for_controller(name, plant)
     plant_value = plants.get(plant).plant
-    sim, obj = cfg["simulation"], cfg["objective"]
-    batch = cfg["training"]["batch"] if batch is None else batch
+    sim, obj = cfg.simulation, cfg.objective
+    batch = cfg.training.batch if batch is None else batch
     options = cfglib.rollout_options(cfg)
     noise_dist = cfglib.training_noise_distribution(cfg)
 
     def summary(gains, scenario, checkpoint, noise):
         return rollout_summary(
-            controller, gains, scenario, horizon=sim["horizon"], dt=sim["dt"],
+            controller, gains, scenario, horizon=sim.horizon, dt=sim.dt,
             checkpoint=checkpoint, plant=plant_value, noise=noise, **options,
         )  # fmt: skip
 
@@ -137,20 +138,20 @@ def make_objective(cfg: dict, dist: ScenarioDistribution, *, batch: int | None =
         # of at every step (value_and_grad 1.63 s -> 1.17 s at batch 1024, 1 s; README).
         n = jax.tree.leaves(scenarios)[0].shape[0]
         gains = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), gains)
-        checkpoint = checkpoint_policy(sim["checkpoint"], n, sim["horizon"], sim["dt"])
+        checkpoint = checkpoint_policy(sim.checkpoint, n, sim.horizon, sim.dt)
         if noise is None:
             s = jax.vmap(lambda g, sc: summary(g, sc, checkpoint, None))(gains, scenarios)
         else:
             s = jax.vmap(lambda g, sc, nz: summary(g, sc, checkpoint, nz))(gains, scenarios, noise)
         J = jax.vmap(
-            lambda si: scenario_cost(si, obj["error_weights"], obj["control_weight"],
-                                     obj["smoothness_weight"])
+            lambda si: scenario_cost(si, obj.error_weights, obj.control_weight,
+                                     obj.smoothness_weight)
         )(s)  # fmt: skip
         # A diverged scenario costs the constant penalty and gives no gradient: its cost as
         # simulated (state frozen at the divergence) can be astronomically large and would
         # swamp the direction of every other scenario.
-        J = jnp.where(s.diverged, jnp.asarray(obj["divergence_penalty"], J.dtype), J)
-        cost = aggregate(J, obj["aggregate"], obj["cvar_alpha"])
+        J = jnp.where(s.diverged, jnp.asarray(obj.divergence_penalty, J.dtype), J)
+        cost = aggregate(J, obj.aggregate, obj.cvar_alpha)
         ok = (~s.diverged).astype(J.dtype)[:, None]
         rms = jnp.sum(ok * jnp.sqrt(s.sq_error / s.horizon[:, None]), axis=0) / jnp.maximum(
             jnp.sum(ok), 1.0

@@ -30,6 +30,7 @@ from jax import Array
 
 from tuning import parameterisation as pz
 from tuning.objective import Objective
+from tuning.schema import ConstraintsConfig, OptimizerConfig
 
 BACKTRACK = 10
 
@@ -56,20 +57,20 @@ class StepInfo(NamedTuple):
     rms_error: Array  # (2,) batch-mean per-axis RMS tracking error at z
 
 
-def make_optimizer(opt: dict) -> optax.GradientTransformation:
+def make_optimizer(opt: OptimizerConfig) -> optax.GradientTransformation:
     """Gradient clipping then Adam, with a constant or warmup-cosine learning rate."""
-    lr = opt["learning_rate"]
-    if opt["schedule"] == "cosine":
+    lr = opt.learning_rate
+    if opt.schedule == "cosine":
         schedule = optax.warmup_cosine_decay_schedule(
             init_value=0.1 * lr,
             peak_value=lr,
-            warmup_steps=max(1, opt["warmup_steps"]),
-            decay_steps=max(opt["steps"], opt["warmup_steps"] + 1, 2),
+            warmup_steps=max(1, opt.warmup_steps),
+            decay_steps=max(opt.steps, opt.warmup_steps + 1, 2),
             end_value=0.05 * lr,
         )
     else:
         schedule = lr
-    return optax.chain(optax.clip_by_global_norm(opt["clip_norm"]), optax.adam(schedule))
+    return optax.chain(optax.clip_by_global_norm(opt.clip_norm), optax.adam(schedule))
 
 
 def _select(pred, a, b):
@@ -91,12 +92,12 @@ def init_state(z0, optimizer: optax.GradientTransformation) -> TuneState:
     )  # fmt: skip
 
 
-def make_step(objective: Objective, optimizer, scenarios, *, constraints: dict):
+def make_step(objective: Objective, optimizer, scenarios, *, constraints: ConstraintsConfig):
     """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch."""
     param = objective.param
 
-    limits = dict(max_pole=constraints["max_pole"], min_margin=constraints["min_margin"])
-    mu = constraints["barrier"]
+    limits = dict(max_pole=constraints.max_pole, min_margin=constraints.min_margin)
+    mu = constraints.barrier
 
     def slack(z):
         return pz.slack(param, z, **limits)

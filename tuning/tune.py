@@ -30,6 +30,7 @@ from tuning import gainset, io, lbfgs, optimise, plants, programs
 from tuning import parameterisation as pz
 from tuning.errors import UserError
 from tuning.objective import NoisyBatch, controller_for, make_objective, sample_noise
+from tuning.schema import Config
 
 
 class InfeasibleStart(UserError, ValueError):  # noqa: N818 - reads as the message
@@ -41,22 +42,22 @@ def _keys(seed: int):
     return jax.random.PRNGKey(seed), jax.random.fold_in(jax.random.PRNGKey(seed + 1), 1)
 
 
-def check_start(param, z, cfg) -> None:
+def check_start(param, z, cfg: Config) -> None:
     """Raises :class:`InfeasibleStart` naming the violated constraint."""
-    c = cfg["constraints"]
+    c = cfg.constraints
     if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(z)):
         raise InfeasibleStart("starting gains are not finite")
     pole = float(param.fastest_pole(z))
-    if not pole < c["max_pole"]:
+    if not pole < c.max_pole:
         raise InfeasibleStart(
             f"starting gains have a pole at {pole:.4g} 1/s, beyond constraints.max_pole = "
-            f"{c['max_pole']:g} 1/s"
+            f"{c.max_pole:g} 1/s"
         )
     margin = float(param.margin(z))
-    if not margin > c["min_margin"]:
+    if not margin > c.min_margin:
         raise InfeasibleStart(
             "starting gains have no usable correction gain K_o: Eq. (5) margin "
-            f"{margin:.3g} <= constraints.min_margin = {c['min_margin']}"
+            f"{margin:.3g} <= constraints.min_margin = {c.min_margin}"
         )
     try:
         param.to_gains(z)
@@ -125,8 +126,10 @@ def heldout_metrics(
     }
 
 
-def _fingerprint(cfg, z0) -> str:
-    blob = json.dumps({"config": cfg, "z0": gainset.variables_to_json(z0)}, sort_keys=True)
+def _fingerprint(cfg: Config, z0) -> str:
+    blob = json.dumps(
+        {"config": cfg.to_dict(), "z0": gainset.variables_to_json(z0)}, sort_keys=True
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -199,7 +202,7 @@ def checkpoint_path(out: Path) -> Path:
 
 
 def tune(
-    cfg: dict,
+    cfg: Config,
     *,
     init_z=None,
     out: Path,
@@ -212,22 +215,22 @@ def tune(
     ``stop_after`` ends the run after that many steps without writing a result (as an
     interruption would, leaving the checkpoint): for testing ``--resume``.
     """
-    name, plant = cfg["controller"], cfg["plant"]
-    sim, opt_cfg = cfg["simulation"], cfg["optimizer"]
+    name, plant = cfg.controller, cfg.plant
+    sim = cfg.simulation
     dist = cfglib.distribution(cfg)
     objective = make_objective(cfg, dist)
     param = objective.param
     z0 = param.from_gains(pz.paper_gains(name, plant)) if init_z is None else init_z
     check_start(param, z0, cfg)
-    train_key, heldout_key = _keys(cfg["seed"])
+    train_key, heldout_key = _keys(cfg.seed)
     train = objective.sample(train_key)
-    n_heldout = cfg["training"]["heldout_batch"]
+    n_heldout = cfg.training.heldout_batch
     heldout = sample_scenarios(dist, heldout_key, n_heldout)
     noise_dist = cfglib.training_noise_distribution(cfg)
     if noise_dist is not None:  # fresh draws: the held-out batch's own key
         heldout = NoisyBatch(heldout, sample_noise(noise_dist, heldout_key, n_heldout))
     t0 = time.perf_counter()
-    method = opt_cfg["method"]
+    method = cfg.optimizer.method
     run = {"lbfgs": _run_lbfgs, "adam": _run_adam, "cmaes": _run_cmaes}[method]
     z, history, summary = run(
         cfg, objective, z0, train, out=out, resume=resume, progress=progress,
@@ -238,7 +241,7 @@ def tune(
     wall = time.perf_counter() - t0
     gains = param.to_gains(z)
     gains0 = param.to_gains(z0)
-    h, dt = sim["horizon"], sim["dt"]
+    h, dt = sim.horizon, sim.dt
     kw = dict(plant=plant, **cfglib.rollout_options(cfg))
     start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt, **kw)
     tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt, **kw)
@@ -254,11 +257,11 @@ def tune(
         **({} if plant == "arm" else {"plant": plant}),
         **gainset.describe_gains(name, gains, plant),
         "variables": gainset.variables_to_json(z),
-        "seed": cfg["seed"],
-        "config": cfg,
+        "seed": cfg.seed,
+        "config": cfg.to_dict(),
         "history": {**summary, "wall_s": wall, "per_step": history},
         "heldout": {
-            "seed": cfg["seed"] + 1,
+            "seed": cfg.seed + 1,
             "start": start,
             "tuned": tuned,
             "tuned_quarter_step": fine,
@@ -268,13 +271,13 @@ def tune(
     return doc
 
 
-def _run_cmaes(cfg, objective, z0, train, *, out, resume, progress, stop_after):
+def _run_cmaes(cfg: Config, objective, z0, train, *, out, resume, progress, stop_after):
     from tuning import cmaes
 
-    budget = cfg["optimizer"]["steps"] * cfg["training"]["batch"]
+    budget = cfg.optimizer.steps * cfg.training.batch
     z, history, compile_s = cmaes.run_cmaes(
-        objective, z0, train, budget=budget, popsize=cfg["cmaes"]["popsize"],
-        sigma0=cfg["cmaes"]["sigma0"], seed=cfg["seed"], constraints=cfg["constraints"],
+        objective, z0, train, budget=budget, popsize=cfg.cmaes.popsize,
+        sigma0=cfg.cmaes.sigma0, seed=cfg.seed, constraints=cfg.constraints,
         progress=None if progress is None else lambda r, b, c: progress(r, b, f"cost {c:.4g}"),
     )  # fmt: skip
     summary = {
@@ -288,21 +291,21 @@ def _run_cmaes(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     return z, history, summary
 
 
-def adam_step(cfg, objective, train, z0):
+def adam_step(cfg: Config, objective, train, z0):
     """Adam's jitted step (:func:`tuning.optimise.make_step`) through the program cache, and
     its initial state."""
-    optimizer = optimise.make_optimizer(cfg["optimizer"])
+    optimizer = optimise.make_optimizer(cfg.optimizer)
     state = optimise.init_state(z0, optimizer)
-    step = optimise.make_step(objective, optimizer, train, constraints=cfg["constraints"])
+    step = optimise.make_step(objective, optimizer, train, constraints=cfg.constraints)
     step = programs.cached_jit(
-        step, (state,), key={"program": "tune_step", "config": cfg},
+        step, (state,), key={"program": "tune_step", "config": cfg.to_dict()},
         compiler_options=programs.quick_compile_options(),
     )  # fmt: skip
     return step, state
 
 
-def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
-    opt_cfg = cfg["optimizer"]
+def _run_adam(cfg: Config, objective, z0, train, *, out, resume, progress, stop_after):
+    opt_cfg = cfg.optimizer
     step, state = adam_step(cfg, objective, train, z0)
     ckpt = checkpoint_path(out)
     fingerprint = _fingerprint(cfg, z0)
@@ -312,11 +315,11 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     tc = time.perf_counter()
     step.compile(state)
     compile_s = time.perf_counter() - tc
-    total = opt_cfg["steps"]
-    every = opt_cfg["checkpoint_every"]
+    total = opt_cfg.steps
+    every = opt_cfg.checkpoint_every
     done = int(state.step)
     t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
-    batch = cfg["training"]["batch"]
+    batch = cfg.training.batch
     while done < total:
         state, info = step(state)
         done = int(state.step)
@@ -343,7 +346,7 @@ def _run_adam(cfg, objective, z0, train, *, out, resume, progress, stop_after):
     summary = {
         "method": "adam",
         "steps": total,
-        "rollouts": total * cfg["training"]["batch"],
+        "rollouts": total * cfg.training.batch,
         "initial_cost": valid[0]["cost"] if valid else None,
         "final_cost": float(state.best_cost) if valid else None,
         "rejected_steps": sum(not r["valid"] for r in history),
@@ -364,15 +367,15 @@ def _rejection(row: dict, good_diverged: int) -> str:
     return "the cost is not finite"
 
 
-def lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):
+def lbfgs_programs(cfg: Config, objective, train, x0, unravel, starts: int):
     """The two programs of :mod:`tuning.lbfgs` for a stack of ``starts`` points, through the
     program cache: ``constraints(X) -> (C, J)`` and ``evaluate(X) -> (cost, grad, diverged,
     rms_error)``; and a stack ``X`` of zeros of the right shape. ``dobjax bench`` times the
     compile of ``evaluate``, the tuning step of the default method."""
-    param, c = objective.param, cfg["constraints"]
+    param, c = objective.param, cfg.constraints
 
     def con(x):
-        return pz.constraints(param, unravel(x), max_pole=c["max_pole"], min_margin=c["min_margin"])
+        return pz.constraints(param, unravel(x), max_pole=c.max_pole, min_margin=c.min_margin)
 
     def loss(x):
         cost, info = objective.batch_loss(unravel(x), train)
@@ -388,7 +391,7 @@ def lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):
         return cost, g, info.diverged, info.rms_error
 
     X = jnp.zeros((starts, x0.size), x0.dtype)
-    key = {"config": cfg, "starts": starts}
+    key = {"config": cfg.to_dict(), "starts": starts}
     constraints = programs.cached_jit(
         constraints, (X,), key={"program": "lbfgs_constraints", **key}
     )
@@ -399,16 +402,16 @@ def lbfgs_programs(cfg, objective, train, x0, unravel, starts: int):
     return constraints, evaluate, X
 
 
-def _start_points(x0, cfg, constraints_fn) -> np.ndarray:
+def _start_points(x0, cfg: Config, constraints_fn) -> np.ndarray:
     """``lbfgs.starts`` feasible starting points: ``x0``, then seeded perturbations of it by
     ``start_spread`` standard deviations in the unconstrained variables (halved until
     feasible)."""
-    q = cfg["lbfgs"]
-    n = q["starts"]
+    q = cfg.lbfgs
+    n = q.starts
     X = np.tile(np.asarray(x0), (n, 1))
-    rng = np.random.default_rng([cfg["seed"], 0x5EED])
+    rng = np.random.default_rng([cfg.seed, 0x5EED])
     for i in range(1, n):
-        spread = q["start_spread"]
+        spread = q.start_spread
         for _ in range(30):
             trial = np.asarray(x0) + spread * rng.standard_normal(x0.size)
             X[i] = trial
@@ -463,11 +466,11 @@ def _load_starts_data(data, path: Path, count: int, fingerprint: str):
     return starts, meta["history"], meta["extra"]
 
 
-def _run_lbfgs(cfg, objective, z0, train, *, out, resume, progress, stop_after):
-    q, batch = cfg["lbfgs"], cfg["training"]["batch"]
+def _run_lbfgs(cfg: Config, objective, z0, train, *, out, resume, progress, stop_after):
+    q, batch = cfg.lbfgs, cfg.training.batch
     settings = lbfgs.Settings.from_config(q)
     x0, unravel = ravel_pytree(z0)
-    n_starts = q["starts"]
+    n_starts = q.starts
     constraints, evaluate, X = lbfgs_programs(cfg, objective, train, x0, unravel, n_starts)
     tc = time.perf_counter()
     constraints.compile(X)
@@ -501,7 +504,7 @@ def _run_lbfgs(cfg, objective, z0, train, *, out, resume, progress, stop_after):
         rollouts += n_starts * batch
         return _evaluations(evaluate(jnp.asarray(Xs)))
 
-    every = cfg["optimizer"]["checkpoint_every"]
+    every = cfg.optimizer.checkpoint_every
     total = settings.iterations
     while any(st.reason is None for st in starts):
         starts, rows = lbfgs.run_iteration(starts, settings, constraint_fn, evaluate_fn)

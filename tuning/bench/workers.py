@@ -95,8 +95,8 @@ def _worker_compile_tune_step(p: dict) -> dict:
         },
     )
     objective = make_objective(cfg, config.distribution(cfg))
-    z0 = objective.param.from_gains(pz.paper_gains(cfg["controller"]))
-    train = objective.sample(jax.random.PRNGKey(cfg["seed"]))
+    z0 = objective.param.from_gains(pz.paper_gains(cfg.controller))
+    train = objective.sample(jax.random.PRNGKey(cfg.seed))
     x0, unravel = ravel_pytree(z0)
     _block(train)
     t0 = time.perf_counter()

@@ -66,6 +66,7 @@ from tuning.evaluate.engine import (
 )
 from tuning.evaluate.outputs import TableWriter, comparison_table, figures, metric_columns
 from tuning.evaluate.statistics import influence, spearman, summarise, worst_index
+from tuning.schema import Config
 
 __all__ = [
     "PER_AXIS",
@@ -131,19 +132,19 @@ def _strong(tree):
     return jax.tree.map(lambda v: jnp.asarray(np.asarray(v, dtype=float)), tree)
 
 
-def make_engine(cfg: dict, *, devices=None) -> Engine:
+def make_engine(cfg: Config, *, devices=None) -> Engine:
     """The :class:`Engine` of a validated config."""
-    sim = cfg["simulation"]
+    sim = cfg.simulation
     return Engine(
-        cfg["controller"], cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
-        horizon=sim["horizon"], dt=sim["dt"], error_weights=cfg["objective"]["error_weights"],
-        seed=cfg["evaluation"]["seed"], devices=devices, plant=cfg["plant"],
+        cfg.controller, cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
+        horizon=sim.horizon, dt=sim.dt, error_weights=cfg.objective.error_weights,
+        seed=cfg.evaluation.seed, devices=devices, plant=cfg.plant,
         **cfglib.rollout_options(cfg),
     )  # fmt: skip
 
 
 def evaluate(
-    cfg: dict,
+    cfg: Config,
     sets: list[GainSet],
     out: Path | None,
     *,
@@ -158,7 +159,7 @@ def evaluate(
     ``engine`` (default: :func:`make_engine` of the config) may be passed to reuse its compiled
     programs.
     """
-    e = cfg["evaluation"]
+    e = cfg.evaluation
     engine = make_engine(cfg, devices=devices) if engine is None else engine
     writes = out is not None and jax.process_index() == 0
     table = (
@@ -167,7 +168,7 @@ def evaluate(
     before = set(Path(out).iterdir()) if writes else set()
     try:
         res = run(
-            engine, sets, e["scenarios"], chunk=e["chunk"], budget_mib=e["memory_budget_mib"],
+            engine, sets, e.scenarios, chunk=e.chunk, budget_mib=e.memory_budget_mib,
             table=table, progress=progress,
         )  # fmt: skip
         doc = _document(cfg, engine, sets, res)
@@ -196,12 +197,13 @@ def _axis_labels(engine: Engine) -> list[str]:
     return [f"{a} [rad]" if engine.plant_name == "two_link" else a for a in engine.axes]
 
 
-def _document(cfg: dict, engine: Engine, sets, res: Results) -> dict[str, Any]:
-    e, sim = cfg["evaluation"], cfg["simulation"]
+def _document(cfg: Config, engine: Engine, sets, res: Results) -> dict[str, Any]:
+    c = cfg.to_dict()  # the values as the config wrote them
+    e, sim = c["evaluation"], c["simulation"]
     return {
         "format": FORMAT,
-        "controller": cfg["controller"],
-        "plant": cfg["plant"],
+        "controller": c["controller"],
+        "plant": c["plant"],
         "scenarios": e["scenarios"],
         "seed": e["seed"],
         "horizon": sim["horizon"],
@@ -209,7 +211,7 @@ def _document(cfg: dict, engine: Engine, sets, res: Results) -> dict[str, Any]:
         "measurement_noise": engine.noise is not None,
         "control_period": sim["control_period"],
         "control_delay": sim["control_delay"],
-        "actuator_limit": cfg["actuator"]["limit"],
+        "actuator_limit": c["actuator"]["limit"],
         "axes": {"error": _axis_labels(engine), "control": list(engine.controls)},
         "execution": {
             "devices": [str(d) for d in engine.devices],
@@ -221,6 +223,6 @@ def _document(cfg: dict, engine: Engine, sets, res: Results) -> dict[str, Any]:
         },
         "influence_sample": min(e["scenarios"], INFLUENCE_SAMPLE),
         "gain_sets": summarise(res, sets),
-        "config": cfg,
+        "config": c,
         "versions": gainset.versions(),
     }
