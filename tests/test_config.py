@@ -413,3 +413,11 @@ def test_from_dict_wants_every_key():
     del d["evaluation"]["seed"]
     with pytest.raises(ValueError, match=r"EvaluationConfig.*missing keys \['seed'\]"):
         Config.from_dict(d)
+
+
+def test_anti_windup():
+    assert config.load().actuator.anti_windup is True
+    assert config.load(overrides={"actuator": {"anti_windup": False}}).actuator.anti_windup is False
+    for value in (1, 0, "true", None, [True]):
+        msg = error_of({"actuator": {"anti_windup": value}})
+        assert "'actuator.anti_windup'" in msg and "true or false" in msg, msg

@@ -57,8 +57,9 @@ _BASE: dict[str, Any] = {
         "control_period": None,
         "control_delay": 0,
     },
-    # limit: None, or one positive bound per input (the plant gets clip(u, -limit, limit))
-    "actuator": {"limit": None},
+    # limit: None, or one positive bound per input (the plant gets clip(u, -limit, limit));
+    # anti_windup: whether the controller guards against winding up at the limit (the DOB's)
+    "actuator": {"limit": None, "anti_windup": True},
     "objective": {
         "error_weights": None,  # per axis, from the plant
         "control_weight": 0.0,
@@ -367,6 +368,11 @@ def _validate_deployment(cfg: dict, spec, max_pole: float) -> None:
             )  # fmt: skip
         for i, v in enumerate(lim):
             _number(v, f"actuator.limit[{i}]", positive=True)
+    if not isinstance(cfg["actuator"]["anti_windup"], bool):
+        raise ConfigError(
+            "config key 'actuator.anti_windup' must be true or false, got "
+            + _show(cfg["actuator"]["anti_windup"])
+        )
     _training_noise(cfg["plant"], cfg["training"]["measurement_noise"])  # validates the ranges
 
 

@@ -106,6 +106,7 @@ class SimulationConfig(Section):
 @dataclass(frozen=True)
 class ActuatorConfig(Section):
     limit: tuple[float, ...] | None  # one positive bound per input
+    anti_windup: bool
 
 
 @dataclass(frozen=True)
