@@ -183,7 +183,7 @@ def test_anti_windup_changes_nothing_below_the_limit():
 
 def test_config_anti_windup_reaches_the_controller():
     cfg = config.load("configs/deployable.json", {})
-    assert config.observer_limit(cfg) == tuple(cfg["actuator"]["limit"])
+    assert config.observer_limit(cfg) == tuple(cfg.actuator.limit)
     off = config.load("configs/deployable.json", {"actuator": {"anti_windup": False}})
     assert config.observer_limit(off) is None
     assert config.observer_limit(config.load(None, {})) is None
@@ -235,7 +235,7 @@ def _error(over) -> str:
 
 def test_config_checks_the_deployment_keys():
     cfg = config.load(path="configs/deployable.json")
-    assert cfg["simulation"]["control_period"] == 0.001 and cfg["actuator"]["limit"] == [1500, 1200]
+    assert cfg.simulation.control_period == 0.001 and cfg.actuator.limit == (1500, 1200)
     assert config.rollout_options(config.load())["control_period"] is None
     assert config.training_noise_distribution(config.load()) is None
     assert "whole number of steps" in _error({"simulation": {"control_period": 1.5e-3}})
@@ -272,6 +272,7 @@ def test_continuation_tunes_the_ideal_loop_first_and_resumes_bit_for_bit(tmp_pat
     """``training.continuation``: the first stage is a tune of the ideal loop written beside
     the result, the second starts from it under the config, the held-out ``start`` is the job's
     start; an interrupted first or second stage resumes to the uninterrupted result."""
+    import dataclasses
     import json
 
     from tuning import gainset, tune
@@ -279,13 +280,14 @@ def test_continuation_tunes_the_ideal_loop_first_and_resumes_bit_for_bit(tmp_pat
     cfg = config.load(None, SMALL_DEPLOYABLE)
     doc = tune.tune(cfg, out=tmp_path / "a.json")
     stage = json.loads(tune.stage_path(tmp_path / "a.json").read_text())
-    assert stage["config"] == config.ideal_loop(cfg)
+    assert stage["config"] == config.ideal_loop(cfg).to_dict()
     assert stage["config"]["actuator"]["limit"] is None
     assert stage["config"]["simulation"]["control_period"] is None
-    assert doc["config"] == cfg and doc["history"]["continuation"]["file"] == "a.ideal.json"
+    assert doc["config"] == cfg.to_dict()
+    assert doc["history"]["continuation"]["file"] == "a.ideal.json"
     # the second stage starts where the first ended
     _, ideal_end, _, _ = gainset.read(tune.stage_path(tmp_path / "a.json"))
-    plain = dict(cfg, training={**cfg["training"], "continuation": False})
+    plain = dataclasses.replace(cfg, training=dataclasses.replace(cfg.training, continuation=False))
     from_stage = tune.tune(plain, init_z=ideal_end, out=tmp_path / "c.json")
     assert from_stage["variables"] == doc["variables"]
     # the held-out start is the paper's gains under the deployable loop, not the stage's end

@@ -41,13 +41,14 @@ configure_jax()  # as the command line does, before JAX is imported
 from tuning import config as cfglib  # noqa: E402
 from tuning import evaluate, gainset, io, tune  # noqa: E402
 from tuning.parameterisation import MAX_POLE_PERIOD  # noqa: E402
+from tuning.schema import Config  # noqa: E402
 
 DEPLOYABLE = "configs/deployable.json"
 IDEAL_GAINS = "results/tuned_dob.json"
 DEPLOYABLE_GAINS = "results/tuned_dob_deployable.json"
 
 
-def evaluate_gain_sets(cfg: dict, files: list[str], include_paper: bool) -> dict[str, Any]:
+def evaluate_gain_sets(cfg: Config, files: list[str], include_paper: bool) -> dict[str, Any]:
     """Per gain set (the paper's first when ``include_paper``): scenarios, divergences, RMS
     error statistics per axis, peak ``|u|`` and mean saturated fraction under ``cfg``."""
     sets = evaluate.load_gain_sets(files, "dob", include_paper=include_paper)
@@ -84,7 +85,7 @@ def table_study(scenarios: int) -> dict[str, Any]:
     }
 
 
-def period_config(period_ms: float, scenarios: int, iterations: int | None) -> dict:
+def period_config(period_ms: float, scenarios: int, iterations: int | None) -> Config:
     """The ideal loop with a control period of ``period_ms`` (0: the continuous loop)."""
     period = period_ms * 1e-3
     over: dict[str, Any] = {"evaluation": {"scenarios": scenarios}}
@@ -118,7 +119,7 @@ def sweep_study(
         rows[f"{p:g}{tag}"] = {
             "period_ms": p,
             "start": "paper" if init is None else init,
-            "max_pole": cfg["constraints"]["max_pole"],
+            "max_pole": cfg.constraints.max_pole,
             "retuned_file": str(path),
             "retune_iterations": retune["history"].get("iterations"),
             "retune_reason": retune["history"].get("reason"),
@@ -139,7 +140,7 @@ def steady_peaks(n: int = 64) -> str:
     from tuning.registry import controller
 
     cfg = cfglib.load()
-    scenarios = sample_scenarios(cfglib.distribution(cfg), tune._keys(cfg["seed"])[1], n)
+    scenarios = sample_scenarios(cfglib.distribution(cfg), tune._keys(cfg.seed)[1], n)
     gains = gainset.read(IDEAL_GAINS)[2]
     ctl = controller("dob", plant="arm")
     run = jax.jit(jax.vmap(lambda sc: simulation.rollout(ctl, gains, sc, horizon=5.0).u))
