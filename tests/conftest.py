@@ -29,13 +29,17 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 EXPENSIVE_FILES = {
     "test_bench.py",
     "test_cli.py",
+    "test_deploy.py",
     "test_evaluate.py",
+    "test_fuzz.py",
     "test_gradients.py",
     "test_multihost.py",
     "test_objective.py",
     "test_optimise.py",
+    "test_regression.py",
     "test_spread.py",
     "test_tune_cli.py",
+    "test_validation.py",
 }
 EXPENSIVE_TESTS = {
     "test_adaptive_input_gain_estimates_respect_the_floor",
@@ -67,6 +71,29 @@ EXPENSIVE_TESTS = {
     "test_summary_checkpoint_gives_the_same_value_and_gradient",
     "test_summary_metrics_equal_trajectory_metrics",
     "test_vmap_over_scenarios_equals_loop",
+    # 4 s or more in the everyday subset's run on the final tree of the deployment work
+    "test_computed_torque_steady_error_is_bias_over_kp",
+    "test_constraints_are_one_entry_per_pole_group_and_margin",
+    "test_correction_gain_random",
+    "test_indexed_draws_do_not_depend_on_the_batch",
+    "test_integrated_K_o_converges_from_half",
+    "test_margin_gradient_matches_finite_differences",
+    "test_metric_is_accurate_on_a_coarse_grid",
+    "test_noise_draws",
+    "test_order_on_dob_closed_loop",
+    "test_same_key_same_draws",
+    "test_slack_is_positive_at_the_paper_gains",
+    "test_the_tuner_next_to_the_pole_bound_rolls_out_only_feasible_gains",
+    "test_vmap_over_batch_of_params_equals_loop",
+    "test_vmapped_rollout_over_a_sampled_batch",
+}
+
+#: Whole-command runs of a minute or more, moved out of the default run into ``-m slow``
+#: (which ``.ci/run`` runs as a step of its own), so that the default run stays short.
+SLOW_TESTS = {
+    "test_continuation_tunes_the_ideal_loop_first_and_resumes_bit_for_bit",
+    "test_fuzz_fast",
+    "test_whole_floats_run_end_to_end",
 }
 
 
@@ -77,3 +104,5 @@ def pytest_collection_modifyitems(config, items):
         name = getattr(item, "originalname", None) or item.name
         if item.path.name in EXPENSIVE_FILES or name in EXPENSIVE_TESTS:
             item.add_marker(pytest.mark.expensive)
+        if name in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
