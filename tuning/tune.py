@@ -235,7 +235,7 @@ def tune(
         start = init_z
         if start is None:
             start = pz.for_controller(name, plant).from_gains(pz.paper_gains(name, plant))
-        done = cfglib.budget(cfg) * (cfg.training.batch if cfg.optimizer.method == "cmaes" else 1)
+        done = progress_steps(cfg)
         later = None if progress is None else (lambda d, t, text: progress(done + d, t, text))
         doc = _tune(
             dataclasses.replace(
@@ -250,6 +250,12 @@ def tune(
         return doc
     return _tune(cfg, init_z=init_z, out=out, resume=resume, progress=progress,
                  stop_after=stop_after)  # fmt: skip
+
+
+def progress_steps(cfg) -> int:
+    """The steps one stage reports to ``progress``: iterations, Adam's steps, or CMA-ES's
+    evaluations (a generation counts its batch)."""
+    return cfglib.budget(cfg) * (cfg.training.batch if cfg.optimizer.method == "cmaes" else 1)
 
 
 def stage_path(out: Path) -> Path:
