@@ -317,16 +317,95 @@ def test_unknown_controller():
 
 
 @pytest.mark.parametrize("name", ["dob", "sliding_mode", "adaptive", "computed_torque"])
-def test_constraints_are_one_entry_per_pole_group_and_margin(name):
-    """slack is the smallest entry of constraints; fastest_pole and margin the extremes of
-    poles and margins; each entry is 1 - pole / max_pole or margin - min_margin."""
+def test_constraints_are_the_pole_slacks_then_the_margins(name):
+    """constraints is pole_slacks then ``margin - min_margin``; slack its smallest entry;
+    fastest_pole and margin the extremes of poles and margins; its Jacobian is finite."""
     param, z = paper_z(name)
     c = np.asarray(pz.constraints(param, z, max_pole=MAX_POLE, min_margin=MIN_MARGIN))
+    ps = np.asarray(param.pole_slacks(z, MAX_POLE))
     poles, margins = np.asarray(param.poles(z)), np.asarray(param.margins(z))
-    assert c.shape == (poles.size + margins.size,)
-    np.testing.assert_allclose(c[: poles.size], 1.0 - poles / MAX_POLE, rtol=1e-14)
-    np.testing.assert_allclose(c[poles.size :], margins - MIN_MARGIN, rtol=1e-14)
+    assert c.shape == (ps.size + margins.size,)
+    np.testing.assert_allclose(c[: ps.size], ps, rtol=1e-14)
+    np.testing.assert_allclose(c[ps.size :], margins - MIN_MARGIN, rtol=1e-14)
     assert slack(param, z) == pytest.approx(c.min(), rel=1e-14)
     assert float(param.fastest_pole(z)) == pytest.approx(poles.max(), rel=1e-14)
     J = jax.jacfwd(lambda v: pz.constraints(param, v, max_pole=MAX_POLE, min_margin=MIN_MARGIN))(z)
     assert all(np.all(np.isfinite(np.asarray(j))) for j in jax.tree.leaves(J))
+
+
+def test_jury_conditions_agree_with_numpy_roots():
+    """quadratic_within and cubic_within are positive exactly when every root (numpy) lies in
+    the disc, for real and complex roots, drawn near the circle as well."""
+    rng = np.random.default_rng(3)
+    radius = 1.3
+    for _ in range(3000):
+        if rng.random() < 0.5:
+            re, im = rng.uniform(-2, 2), rng.uniform(0, 2)
+            roots = np.array([re + 1j * im, re - 1j * im, rng.uniform(-2, 2)])
+        else:
+            roots = rng.uniform(-2, 2, 3).astype(complex)
+        coefficients = np.real(np.poly(roots))[1:]
+        inside = np.max(np.abs(roots)) < radius
+        jury = np.asarray(pz.cubic_within(jnp.asarray(coefficients), radius))
+        assert bool(np.all(jury > 0)) == inside, roots
+    for _ in range(3000):
+        c0, c1 = np.exp(rng.uniform(-3, 3, 2))
+        inside = np.max(np.abs(np.roots([1.0, c1, c0]))) < 2.0
+        assert bool(np.all(np.asarray(pz.quadratic_within(c0, c1, 2.0)) > 0)) == inside
+
+
+def test_characteristic_cubic_is_numpys():
+    rng = np.random.default_rng(4)
+    H = rng.standard_normal((5, 3, 3))
+    expected = np.stack([np.poly(h)[1:] for h in H])
+    np.testing.assert_allclose(np.asarray(pz.characteristic_cubic(jnp.asarray(H))), expected,
+                               rtol=1e-12, atol=1e-12)  # fmt: skip
+
+
+@pytest.mark.parametrize("name", CONTROLLERS)
+def test_pole_slacks_are_positive_exactly_below_max_pole(name):
+    """Every pole slack is positive exactly when the fastest pole is below the bound, over wide
+    random gains (about half of them outside at this bound)."""
+    param, z0 = paper_z(name)
+    rng = np.random.default_rng(5)
+    bound = 60.0
+
+    @jax.jit
+    def both(z):
+        return param.fastest_pole(z), jnp.min(param.pole_slacks(z, bound))
+
+    inside = 0
+    for _ in range(300):
+        z = jax.tree.map(lambda v: v + rng.standard_normal(np.shape(v)), z0)
+        pole, least = (float(v) for v in both(z))
+        assert (pole < bound) == (least > 0), (pole, least)
+        inside += pole < bound
+    assert 30 < inside < 270
+
+
+def test_pole_slacks_are_smooth_where_two_roots_meet():
+    """At a double tracking root (k1^2 = 4 k2, the pole at the bound's half) ``1 - pole /
+    max_pole`` has a kink of unbounded slope; the Jury slacks are smooth: their derivative
+    matches central differences of either side's width."""
+    param = pz.for_controller("computed_torque")
+    k = np.array([40.0, 400.0, 40.0, 400.0])  # s^2 + 40 s + 400 = (s + 20)^2 per axis
+    z = param.from_gains(type(pz.paper_gains("computed_torque"))(jnp.asarray(k)))
+    e = jnp.zeros(4).at[1].set(-1.0)  # lower k2: two real roots, the faster one speeds up
+
+    def along(f, h):
+        return float(f(jax.tree.map(lambda v: v + h * e, z)))
+
+    def pole_slack(v):
+        return 1.0 - param.fastest_pole(v) / MAX_POLE
+
+    def jury(v):
+        return param.pole_slacks(v, MAX_POLE)[1]  # 1 - a1 + a0 of the first axis
+
+    for h in (1e-4, 1e-6):
+        right = (along(pole_slack, h) - along(pole_slack, 0.0)) / h
+        left = (along(pole_slack, 0.0) - along(pole_slack, -h)) / h
+        assert abs(right - left) > 1e-3 / np.sqrt(h)  # the kink: slopes apart like 1/sqrt(h)
+    slope = float(jax.jvp(jury, (z,), (jax.tree.map(lambda v: 0.0 * v, z)._replace(log_k=e),))[1])
+    h = 1e-5
+    fd = (along(jury, h) - along(jury, -h)) / (2 * h)
+    assert slope == pytest.approx(fd, rel=1e-8)

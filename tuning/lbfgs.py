@@ -10,9 +10,9 @@ so the quasi-Newton algebra runs on the host in numpy, around two compiled progr
   training scenario and point.
 
 Each iteration takes the L-BFGS direction ``d = -H g`` (two-loop recursion over the last
-``memory`` pairs ``s = x+ - x``, ``y = g+ - g``; the first iteration and every restart go along
-``-g``, scaled to the length ``first_step``) and searches along it for a step ``t`` that
-satisfies the strong Wolfe conditions
+``memory`` pairs ``s = x+ - x``, ``y = g+ - g``; the first iteration and every restart take
+``H = (first_step / |g|) I``, a step along ``-g`` of length ``first_step``) and searches along
+it, from ``t = 1``, for a step ``t`` that satisfies the strong Wolfe conditions
 
     f(x + t d) <= f(x) + c1 t g.d        (sufficient decrease)
     |g(x + t d).d| <= c2 |g.d|           (curvature)
@@ -28,11 +28,14 @@ survivors can exceed the divergence penalty), and the memory starts again beyond
 Constraints. A trial that violates one is rejected from its slack alone: it is never rolled
 out, so the tuner never evaluates, accepts or returns gains outside the feasible set (no
 barrier is involved), and the next trial aims inside the boundary rather than at it. The
-direction itself keeps every constraint closer than ``active`` to its bound, to first order
-(:func:`direction`, an active-set projection of the quasi-Newton step), so that the iterates
-slide along a bound instead of stalling against it. A search cut short by a constraint takes
-its first step with sufficient decrease. A pair enters the memory only when ``s.y > 0``, which
-keeps ``H`` positive definite.
+direction itself keeps every constraint, linearised, at least ``target`` from its bound
+(:func:`direction`, an active-set projection of the quasi-Newton step: the QP of a sequential
+quadratic programming step with the L-BFGS model), so that the iterates slide along a bound
+instead of stalling against it, and turn away from one they would cross. A constraint far from
+its bound binds only where the step would take it there: the margin of the DOB's correction
+gain falls from 1.05 to 0 within a step of 0.02 from the paper's gains. A search cut short by
+a constraint takes its first step with sufficient decrease. A pair enters the memory only when
+``s.y > 0``, which keeps ``H`` positive definite.
 
 The run ends, always with the best point evaluated and a reason, when the iterations are used
 up, the gradient norm falls below ``grad_tol``, the cost has fallen by less than a fraction
@@ -112,7 +115,7 @@ class Settings(NamedTuple):
     linesearch_steps: int = 20
     first_step: float = 0.1  # length of the first step along -g, in the variables
     grad_tol: float = 1e-10
-    active: float = 0.1  # constraints below this are kept by the direction
+    active: float = 0.1  # constraints below this count as active in the projected gradient
     target: float = 2e-3  # ... and may come down to this, no closer to their bound
     grad_growth: float = 1e6  # a trial whose gradient norm grew more than this is rejected
     stall_tol: float = 1e-4
@@ -163,11 +166,12 @@ def direction(
     constraints kept.
 
     Minimises the model ``g.d + d.B d / 2`` (``B = H^-1``) subject to ``c_j + J_j d >= r_j``
-    for every constraint with ``c_j < active``, where ``r_j = min(c_j, target)``: a constraint
-    may come down to ``target`` but no closer to its bound, and one already closer stays where
-    it is to first order. A small active-set loop: the equality-constrained step over a working
-    set ``W`` is ``d = H (J_W^T lam - g)`` with ``(J_W H J_W^T) lam = J_W H g + (r - c)_W``;
-    a constraint with ``lam < 0`` leaves ``W``, the most violated one joins it.
+    for every constraint with ``c_j < active`` (the tuner passes ``inf``: all of them), where
+    ``r_j = min(c_j, target)``: a constraint may come down to ``target`` but no closer to its
+    bound, and one already closer stays where it is to first order. A small active-set loop:
+    the equality-constrained step over a working set ``W`` is ``d = H (J_W^T lam - g)`` with
+    ``(J_W H J_W^T) lam = J_W H g + (r - c)_W``; a constraint with ``lam < 0`` leaves ``W``,
+    the most violated one joins it.
     """
     Hg = H(g)
     d = -Hg
@@ -306,11 +310,20 @@ def iterate(st: Start, settings: Settings):
     count = [0, 0]
     S, Y, pairs = st.S, st.Y, st.pairs
     while True:
+        if pairs:
 
-        def H(v, S=S, Y=Y, pairs=pairs):
-            return _two_loop(v, S, Y, pairs)
+            def H(v, S=S, Y=Y, pairs=pairs):
+                return _two_loop(v, S, Y, pairs)
+        else:  # along -g, scaled so that the model's step has the length ``first_step``
+            tau = settings.first_step / max(float(np.linalg.norm(st.g)), 1e-300)
 
-        d, pg = direction(st.g, H, st.c, st.J, active=settings.active, target=settings.target)
+            def H(v, tau=tau):
+                return tau * np.asarray(v, float)
+
+        # every constraint enters the model, linearised: a far one binds only where the step
+        # would take it below ``target`` (the margin of the DOB's correction gain falls from
+        # 1 to 0 within a step of 0.02 from the paper's gains)
+        d, pg = direction(st.g, H, st.c, st.J, active=np.inf, target=settings.target)
         if float(np.linalg.norm(pg)) <= settings.grad_tol:
             found = "converged"
             break
@@ -321,8 +334,7 @@ def iterate(st: Start, settings: Settings):
         if not float(st.g @ d) < 0.0:
             found = None  # the constraints leave no descent direction
             break
-        t0 = 1.0 if pairs else settings.first_step / max(float(np.linalg.norm(d)), 1e-300)
-        found = yield from _search(st, d, t0, settings, count)
+        found = yield from _search(st, d, 1.0, settings, count)
         if found is not None or pairs == 0:
             break
         # the quasi-Newton direction found no decrease: once more from a fresh memory

@@ -14,7 +14,12 @@ per axis and kind (positive = satisfied), and :func:`slack` is the smallest entr
 - no design pole (tracking error dynamics, observer, estimator error system, sliding layer) may
   be faster than ``max_pole`` [1/s], a bound in physical units. The simulation step must
   resolve it (``max_pole * dt <= MAX_POLE_STEP``, checked by the config), so the tuner cannot win
-  by exploiting integration error, and the bound does not move when the step does.
+  by exploiting integration error, and the bound does not move when the step does. It is
+  measured by the Jury conditions of each characteristic polynomial scaled by ``max_pole``
+  (:func:`quadratic_within`, :func:`cubic_within`): polynomials in the gains, positive exactly
+  where every root lies inside the disc ``|s| < max_pole``, and smooth across the gains where
+  two roots meet, where ``1 - |pole| / max_pole`` has a kink of infinite slope (a step the
+  line search linearises would cross it unseen).
 
 The tuners keep them: L-BFGS (:mod:`tuning.lbfgs`) inside its line search, Adam
 (:mod:`tuning.optimise`) by backtracking along each update, CMA-ES by ranking infeasible
@@ -54,6 +59,7 @@ class Parameterisation(NamedTuple):
     to_gains: Callable[[Any], Any]
     from_gains: Callable[[Any], Any]
     poles: Callable[[Any], Array]  # (k,) largest |pole| of each axis and part of the design [1/s]
+    pole_slacks: Callable[[Any, float], Array]  # (k',) > 0 exactly when every pole is < max_pole
     margins: Callable[[Any], Array]  # (j,) the correction-gain margin of each axis (j may be 0)
     names: Callable[[Any], dict[str, Any]]  # gains as named plain numbers, for files
 
@@ -88,6 +94,45 @@ def _quadratic_fastest(c0: Array, c1: Array) -> Array:
     # Double where: neither branch may see a sqrt at 0, or its gradient is NaN.
     real_root = 0.5 * (c1 + jnp.sqrt(jnp.where(real, disc, 1.0)))
     return jnp.where(real, real_root, jnp.sqrt(c0))
+
+
+def quadratic_within(c0: Array, c1: Array, radius) -> Array:
+    """(..., 2): positive exactly when both roots of ``s^2 + c1 s + c0`` (``c0, c1 > 0``) lie in
+    the disc ``|s| < radius``.
+
+    The Jury conditions of the scaled polynomial ``w^2 + a1 w + a0``, ``a1 = c1 / radius``,
+    ``a0 = c0 / radius^2``: ``1 - a0 > 0`` and ``1 - a1 + a0 > 0`` (the third, ``1 + a1 + a0 >
+    0``, holds for positive coefficients).
+    """
+    a1, a0 = c1 / radius, c0 / radius**2
+    return jnp.stack([1.0 - a0, 1.0 - a1 + a0], -1)
+
+
+def cubic_within(coefficients: Array, radius) -> Array:
+    """(..., 4): positive exactly when every root of ``s^3 + A2 s^2 + A1 s + A0``
+    (``coefficients = [A2, A1, A0]``, real) lies in the disc ``|s| < radius``.
+
+    The Jury conditions of the scaled polynomial ``w^3 + a2 w^2 + a1 w + a0``: ``P(1) > 0``,
+    ``-P(-1) > 0`` and ``1 - a0^2 > |a1 - a0 a2|`` (written as two smooth inequalities).
+    """
+    A2, A1, A0 = coefficients[..., 0], coefficients[..., 1], coefficients[..., 2]
+    a2, a1, a0 = A2 / radius, A1 / radius**2, A0 / radius**3
+    b = a1 - a0 * a2
+    return jnp.stack(
+        [1.0 + a2 + a1 + a0, 1.0 - a2 + a1 - a0, 1.0 - a0 * a0 - b, 1.0 - a0 * a0 + b], -1
+    )
+
+
+def characteristic_cubic(H: Array) -> Array:
+    """(..., 3) ``[A2, A1, A0]`` of ``det(s I - H) = s^3 + A2 s^2 + A1 s + A0``, ``H`` (..., 3, 3):
+    ``-tr H``, the sum of the principal 2x2 minors, ``-det H`` (smooth in ``H``)."""
+    tr = jnp.trace(H, axis1=-2, axis2=-1)
+    tr2 = jnp.trace(H @ H, axis1=-2, axis2=-1)
+    return jnp.stack([-tr, 0.5 * (tr * tr - tr2), -jnp.linalg.det(H)], -1)
+
+
+def _tracking_within(k: Array, radius) -> Array:
+    return quadratic_within(k[1::2], k[0::2], radius).reshape(-1)
 
 
 def _tracking_poles(k: Array) -> Array:
@@ -134,6 +179,18 @@ def _dob_poles(z: DOBVariables) -> Array:
     return jnp.concatenate([_tracking_poles(k), obs, est])
 
 
+def _dob_pole_slacks(z: DOBVariables, max_pole) -> Array:
+    """(2n + 2n + 4n,): :func:`_dob_poles`' groups as Jury conditions."""
+    k, c, A_k, P = _dob_matrices(z)
+    B = jnp.asarray(_B, A_k.dtype)
+    H = jax.vmap(lambda a, p: design.estimator_error_system(a, B, p))(A_k, P)
+    return jnp.concatenate([
+        _tracking_within(k, max_pole),
+        quadratic_within(c[:, 0], c[:, 1], max_pole).reshape(-1),
+        cubic_within(characteristic_cubic(H), max_pole).reshape(-1),
+    ])  # fmt: skip
+
+
 def _dob_margins(z: DOBVariables) -> Array:
     _, _, A_k, P = _dob_matrices(z)
     B = jnp.asarray(_B, A_k.dtype)
@@ -171,6 +228,11 @@ def _smc_poles(z):
     return jnp.concatenate([g.lam, g.kappa / (g.lam * g.boundary)])
 
 
+def _smc_pole_slacks(z, max_pole):
+    """(2n,): first-order poles, ``1 - pole / max_pole`` (smooth in the variables)."""
+    return 1.0 - _smc_poles(z) / max_pole
+
+
 class AdaptiveVariables(NamedTuple):
     log_k: Array  # (4,)
     log_observer: Array  # (2, 2)
@@ -192,6 +254,13 @@ def _ad_poles(z):
     g = _ad_to_gains(z)
     observer = _quadratic_fastest(g.observer[:, 0], g.observer[:, 1])
     return jnp.concatenate([_tracking_poles(g.k), observer])
+
+
+def _ad_pole_slacks(z, max_pole):
+    """(8,): :func:`_ad_poles`' groups as Jury conditions."""
+    g = _ad_to_gains(z)
+    observer = quadratic_within(g.observer[:, 0], g.observer[:, 1], max_pole).reshape(-1)
+    return jnp.concatenate([_tracking_within(g.k, max_pole), observer])
 
 
 class ComputedTorqueVariables(NamedTuple):
@@ -216,18 +285,19 @@ def for_controller(name: str, plant: str = "arm") -> Parameterisation:
             _dob_to_gains,
             lambda g: _dob_from_design(g.k, g.observer, dob_weight(g)),
             _dob_poles,
+            _dob_pole_slacks,
             _dob_margins,
             _dob_names(axes),
         )
     if name == "sliding_mode":
         return Parameterisation(
-            name, _smc_to_gains, _smc_from_gains, _smc_poles, _no_margin,
+            name, _smc_to_gains, _smc_from_gains, _smc_poles, _smc_pole_slacks, _no_margin,
             lambda g: {"lambda": np.asarray(g.lam).tolist(), "kappa": np.asarray(g.kappa).tolist(),
                        "boundary": np.asarray(g.boundary).tolist()},
         )  # fmt: skip
     if name == "adaptive":
         return Parameterisation(
-            name, _ad_to_gains, _ad_from_gains, _ad_poles, _no_margin,
+            name, _ad_to_gains, _ad_from_gains, _ad_poles, _ad_pole_slacks, _no_margin,
             lambda g: {**_k_names(g), "observer_phi": np.asarray(g.observer[0]).tolist(),
                        "observer_l": np.asarray(g.observer[1]).tolist(),
                        "P_phi": np.asarray(g.P[0]).tolist(), "P_l": np.asarray(g.P[1]).tolist()},
@@ -238,6 +308,7 @@ def for_controller(name: str, plant: str = "arm") -> Parameterisation:
             lambda z: ctl.ComputedTorqueGains(jnp.exp(z.log_k)),
             lambda g: ComputedTorqueVariables(jnp.log(jnp.asarray(g.k))),
             lambda z: _tracking_poles(jnp.exp(z.log_k)),
+            lambda z, max_pole: _tracking_within(jnp.exp(z.log_k), max_pole),
             _no_margin,
             _k_names,
         )
@@ -252,12 +323,13 @@ def dob_weight(g):
 
 
 def constraints(param: Parameterisation, z, *, max_pole: float, min_margin: float) -> Array:
-    """(k + j,) the constraints of the module docstring, positive where satisfied; jit-safe.
+    """(k' + j,) the constraints of the module docstring, positive where satisfied; jit-safe.
 
-    One entry per pole group, ``1 - pole / max_pole``, then one per correction-gain margin,
-    ``margin - min_margin``; a non-finite entry (no design at ``z``) reads as ``-inf``.
+    The Jury conditions of every pole group within ``max_pole`` (``Parameterisation.pole_slacks``:
+    all positive exactly when ``max(poles(z)) < max_pole``), then one entry per correction-gain
+    margin, ``margin - min_margin``; a non-finite entry (no design at ``z``) reads as ``-inf``.
     """
-    c = jnp.concatenate([1.0 - param.poles(z) / max_pole, param.margins(z) - min_margin])
+    c = jnp.concatenate([param.pole_slacks(z, max_pole), param.margins(z) - min_margin])
     return jnp.where(jnp.isfinite(c), c, -jnp.inf)
 
 
