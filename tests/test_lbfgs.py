@@ -178,6 +178,30 @@ def test_direction_keeps_the_nearly_active_constraints(c):
     assert np.linalg.norm(pg) <= np.linalg.norm(g) + 1e-12
 
 
+def test_the_direction_turns_away_from_a_far_constraint_it_would_cross():
+    """A constraint far from its bound (slack 1) that the first step along ``-g`` would cross
+    (it falls by 20 per unit of ``x0``) enters the step's model: the first trial is the model's
+    step, feasible, of length at most ``first_step``, sliding along the linearised bound."""
+
+    def quadratic(x):
+        return 0.5 * float(np.sum((x - 1.0) ** 2)), x - 1.0
+
+    def wall(x):
+        return np.array([1.0 - 20.0 * x[0]]), np.array([[-20.0, 0.0]])
+
+    log = []
+    settings = SETTINGS._replace(iterations=1)
+    _, history = run([[0.0, 0.0]], quadratic, wall, settings=settings, log=log)
+    first = log[1]  # log[0] is the start; a first trial outside would not be rolled out
+    # the full step of the model (t = 1), on the linearised bound: along -g the step of length
+    # first_step would have crossed it (c = 1 - 20 * 0.0707 < 0)
+    assert wall(first)[0][0] == pytest.approx(settings.target, rel=1e-9)
+    assert np.linalg.norm(first) <= settings.first_step * (1 + 1e-12)
+    assert first[1] > first[0]  # the free coordinate takes the rest of the step
+    assert all(wall(x)[0][0] > 0 for x in log)
+    assert history[0][0]["cost"] < quadratic(np.zeros(2))[0]
+
+
 def test_the_tuner_next_to_the_pole_bound_rolls_out_only_feasible_gains(tmp_path, monkeypatch):
     """``tune`` from the paper's DOB gains under a pole bound just above their fastest pole
     (20 1/s): every point the tuner rolls out, and the point it returns, keeps the bound."""
