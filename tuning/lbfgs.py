@@ -116,7 +116,7 @@ class Settings(NamedTuple):
     first_step: float = 0.1  # length of the first step along -g, in the variables
     grad_tol: float = 1e-10
     active: float = 0.1  # constraints below this count as active in the projected gradient
-    target: float = 2e-3  # ... and may come down to this, no closer to their bound
+    target: float = 2e-3  # the direction lets a constraint come down to this, no closer
     grad_growth: float = 1e6  # a trial whose gradient norm grew more than this is rejected
     stall_tol: float = 1e-4
     stall_iterations: int = 5
@@ -322,7 +322,7 @@ def iterate(st: Start, settings: Settings):
 
         # every constraint enters the model, linearised: a far one binds only where the step
         # would take it below ``target`` (the margin of the DOB's correction gain falls from
-        # 1 to 0 within a step of 0.02 from the paper's gains)
+        # 1.05 to 0 within a step of 0.02 from the paper's gains)
         d, pg = direction(st.g, H, st.c, st.J, active=np.inf, target=settings.target)
         if float(np.linalg.norm(pg)) <= settings.grad_tol:
             found = "converged"

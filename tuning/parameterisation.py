@@ -169,11 +169,16 @@ def _dob_matrices(z: DOBVariables):
     return k, c, A_k, P
 
 
+def _estimator_systems(A_k: Array, P: Array) -> Array:
+    """(n, 3, 3) the estimator error system ``H`` of each axis (Eq. 5), for its poles."""
+    B = jnp.asarray(_B, A_k.dtype)
+    return jax.vmap(lambda a, p: design.estimator_error_system(a, B, p))(A_k, P)
+
+
 def _dob_poles(z: DOBVariables) -> Array:
     """(3n,): tracking, observer and estimator error system, per axis."""
     k, c, A_k, P = _dob_matrices(z)
-    B = jnp.asarray(_B, A_k.dtype)
-    H = jax.vmap(lambda a, p: design.estimator_error_system(a, B, p))(A_k, P)
+    H = _estimator_systems(A_k, P)
     est = jnp.max(jnp.abs(jnp.linalg.eigvals(H)), axis=-1)
     obs = _quadratic_fastest(c[:, 0], c[:, 1])
     return jnp.concatenate([_tracking_poles(k), obs, est])
@@ -182,8 +187,7 @@ def _dob_poles(z: DOBVariables) -> Array:
 def _dob_pole_slacks(z: DOBVariables, max_pole) -> Array:
     """(2n + 2n + 4n,): :func:`_dob_poles`' groups as Jury conditions."""
     k, c, A_k, P = _dob_matrices(z)
-    B = jnp.asarray(_B, A_k.dtype)
-    H = jax.vmap(lambda a, p: design.estimator_error_system(a, B, p))(A_k, P)
+    H = _estimator_systems(A_k, P)
     return jnp.concatenate([
         _tracking_within(k, max_pole),
         quadratic_within(c[:, 0], c[:, 1], max_pole).reshape(-1),
