@@ -73,7 +73,7 @@ EXPENSIVE_TESTS = {
     "test_vmap_over_scenarios_equals_loop",
     # 4 s or more in the everyday subset's run on the final tree of the deployment work
     "test_computed_torque_steady_error_is_bias_over_kp",
-    "test_constraints_are_one_entry_per_pole_group_and_margin",
+    "test_constraints_are_the_pole_slacks_then_the_margins",
     "test_correction_gain_random",
     "test_indexed_draws_do_not_depend_on_the_batch",
     "test_integrated_K_o_converges_from_half",

@@ -337,21 +337,20 @@ def test_jury_conditions_agree_with_numpy_roots():
     """quadratic_within and cubic_within are positive exactly when every root (numpy) lies in
     the disc, for real and complex roots, drawn near the circle as well."""
     rng = np.random.default_rng(3)
-    radius = 1.3
-    for _ in range(3000):
-        if rng.random() < 0.5:
-            re, im = rng.uniform(-2, 2), rng.uniform(0, 2)
-            roots = np.array([re + 1j * im, re - 1j * im, rng.uniform(-2, 2)])
-        else:
-            roots = rng.uniform(-2, 2, 3).astype(complex)
-        coefficients = np.real(np.poly(roots))[1:]
-        inside = np.max(np.abs(roots)) < radius
-        jury = np.asarray(pz.cubic_within(jnp.asarray(coefficients), radius))
-        assert bool(np.all(jury > 0)) == inside, roots
-    for _ in range(3000):
-        c0, c1 = np.exp(rng.uniform(-3, 3, 2))
-        inside = np.max(np.abs(np.roots([1.0, c1, c0]))) < 2.0
-        assert bool(np.all(np.asarray(pz.quadratic_within(c0, c1, 2.0)) > 0)) == inside
+    radius, n = 1.3, 3000
+    re, im = rng.uniform(-2, 2, n), rng.uniform(0, 2, n)
+    pair = np.stack([re + 1j * im, re - 1j * im, rng.uniform(-2, 2, n)], -1)
+    real = rng.uniform(-2, 2, (n, 3)).astype(complex)
+    roots = np.where((rng.random(n) < 0.5)[:, None], pair, real)
+    coefficients = np.stack([np.real(np.poly(r))[1:] for r in roots])
+    inside = np.max(np.abs(roots), axis=-1) < radius
+    jury = np.asarray(pz.cubic_within(jnp.asarray(coefficients), radius))
+    np.testing.assert_array_equal(np.all(jury > 0, axis=-1), inside)
+    c0, c1 = np.exp(rng.uniform(-3, 3, (2, n)))
+    roots = [np.roots([1.0, b, a]) for a, b in zip(c0, c1, strict=True)]
+    inside = np.array([np.max(np.abs(r)) < 2.0 for r in roots])
+    jury = np.asarray(pz.quadratic_within(jnp.asarray(c0), jnp.asarray(c1), 2.0))
+    np.testing.assert_array_equal(np.all(jury > 0, axis=-1), inside)
 
 
 def test_characteristic_cubic_is_numpys():
