@@ -16,6 +16,8 @@ from tuning import cli
 from tuning.bench import agreement, cases, harness, workers
 from tuning.bench import baselines as bl
 
+pytestmark = pytest.mark.expensive
+
 ROOT = Path(__file__).resolve().parents[1]
 H, DT = 0.03, 1e-3  # 30 steps
 

@@ -11,6 +11,8 @@ from tuning.config import ConfigError
 from tuning.errors import UsageError
 from tuning.gainset import GainSetError
 
+pytestmark = pytest.mark.expensive
+
 
 def run_cli(*args, cwd=None):
     return subprocess.run(

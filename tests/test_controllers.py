@@ -76,6 +76,7 @@ def constant_bias_runs():
     return sc, out
 
 
+@pytest.mark.expensive
 def test_computed_torque_steady_error_is_bias_over_kp(constant_bias_runs):
     _, runs = constant_bias_runs
     traj = runs["computed_torque"]
@@ -148,6 +149,7 @@ VARIANTS = (
 )
 
 
+@pytest.mark.expensive
 def test_dob_variants_run_and_differ():
     sc = paper.scenario()
     trajs = {}
@@ -163,6 +165,7 @@ def test_dob_variants_run_and_differ():
         assert diff > 1e-4, (a, b, diff)
 
 
+@pytest.mark.expensive
 def test_integrated_K_o_stays_at_the_steady_solution():
     g = paper.dob_gains()
     integrated = SETUPS["dob_integrated_K_o"].controller  # its own gains start at K_o / 2
@@ -174,6 +177,7 @@ def test_integrated_K_o_stays_at_the_steady_solution():
     np.testing.assert_allclose(y[1].d_hat_o, y_steady[1].d_hat_o, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.expensive
 def test_integrated_K_o_converges_from_half():
     g = paper.dob_gains()
     K_star = np.asarray(g.K_o)
@@ -215,6 +219,7 @@ def test_dob_rejects_unknown_options():
 # ----------------------------------------------------------------------------- adaptive
 
 
+@pytest.mark.expensive
 def test_adaptive_input_gain_estimates_respect_the_floor():
     setup = SETUPS["adaptive"]
     floor = 0.1  # the factory's default, used by paper.setups()
@@ -297,6 +302,7 @@ def test_sliding_surface_obeys_the_reaching_law(inside):
         np.testing.assert_allclose(s_dot, want, rtol=1e-10, atol=1e-10 * np.max(np.abs(KAPPA)))
 
 
+@pytest.mark.expensive
 def test_sliding_surface_along_a_rollout():
     """From outside the layer: S falls linearly at rate kappa, then decays at kappa / (lambda b)."""
     offset = np.array([0.0, 2.0, 0.0, -1.0])  # S(0) = (2, -1): outside both layers

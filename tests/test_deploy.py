@@ -23,6 +23,8 @@ from tuning import config
 from tuning.config import ConfigError
 from tuning.objective import NoisyBatch, make_objective
 
+pytestmark = pytest.mark.expensive
+
 CONTROLLER = SETUPS["dob"].controller
 GAINS = SETUPS["dob"].gains
 SCENARIO = paper.scenario()
@@ -267,6 +269,7 @@ SMALL_DEPLOYABLE = {
 }  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.expensive
 def test_continuation_tunes_the_ideal_loop_first_and_resumes_bit_for_bit(tmp_path):
     """``training.continuation``: the first stage is a tune of the ideal loop written beside

@@ -164,6 +164,7 @@ def test_flow_a6_from_zero_escapes():
     assert sol.y[1, -1] < -1e5
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("m", [1, 2])
 @pytest.mark.parametrize("n", [2, 3, 4])
 def test_correction_gain_random(m, n):
@@ -234,6 +235,7 @@ def _gain_cases():
             return
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("case", list(_gain_cases()), ids=["paper", "random_n3_m2"])
 def test_correction_gain_derivatives_match_finite_differences(case):
     A_k, B, P = case
@@ -260,6 +262,7 @@ def test_correction_gain_derivatives_match_finite_differences(case):
             assert rel_err(np.sum(np.asarray(grads[i]) * d), fd) < 1e-5
 
 
+@pytest.mark.expensive
 def test_end_to_end_gradient_through_lyapunov_and_gain():
     """d K_o / d(coefficients, q) through P = lyap(A_k, q I), forward and reverse."""
 
@@ -278,6 +281,7 @@ def test_end_to_end_gradient_through_lyapunov_and_gain():
         assert rel_err(Jf[..., i], fd) < 1e-5
 
 
+@pytest.mark.expensive
 def test_margin_gradient_matches_finite_differences():
     def margin(theta):
         A_k = observer_error_matrix(theta[:2])
@@ -291,6 +295,7 @@ def test_margin_gradient_matches_finite_differences():
         assert abs(g[i] - fd) < 1e-5 * max(1.0, abs(fd))
 
 
+@pytest.mark.expensive
 def test_jit_and_vmap():
     P = lyapunov(A_PAPER, Q_PAPER)
     K = correction_gain(A_PAPER, B_AXIS, P)

@@ -30,6 +30,8 @@ from dobjax.simulation import rollout_summary
 from tuning import cli, config, evaluate, gainset
 from tuning.objective import controller_for
 
+pytestmark = pytest.mark.expensive
+
 ROOT = Path(__file__).resolve().parents[1]
 TUNED = str(ROOT / "results" / "tuned_dob.json")
 N, CHUNK = 10, 4  # three chunks, the last one padded

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.expensive
+
 hypothesis = pytest.importorskip("hypothesis")
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
@@ -340,6 +342,7 @@ COMMON = {"deadline": None, "database": None, "print_blob": True,
           "suppress_health_check": list(HealthCheck)}  # fmt: skip
 
 
+@pytest.mark.slow
 @settings(max_examples=FAST_EXAMPLES, derandomize=True, **COMMON)
 @given(arguments())
 def test_fuzz_fast(argv_files):

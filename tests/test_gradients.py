@@ -15,6 +15,8 @@ from helpers import SETUPS
 from dobjax import compute_metrics, paper, rollout
 from dobjax.controllers import make_dob_gains
 
+pytestmark = pytest.mark.expensive
+
 HORIZON, DT = 0.3, 1e-3
 CONTROLLER = SETUPS["dob"].controller
 K0, OBS0, Q0 = (np.asarray(v) for v in paper.dob_design())

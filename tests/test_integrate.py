@@ -128,6 +128,7 @@ def dob_closed_loop_errors():
     return out
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", list(ORDERS))
 def test_order_on_dob_closed_loop(name, dob_closed_loop_errors):
     dts, errs = dob_closed_loop_errors[name]

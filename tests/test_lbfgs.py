@@ -202,6 +202,7 @@ def test_the_direction_turns_away_from_a_far_constraint_it_would_cross():
     assert history[0][0]["cost"] < quadratic(np.zeros(2))[0]
 
 
+@pytest.mark.expensive
 def test_the_tuner_next_to_the_pole_bound_rolls_out_only_feasible_gains(tmp_path, monkeypatch):
     """``tune`` from the paper's DOB gains under a pole bound just above their fastest pole
     (20 1/s): every point the tuner rolls out, and the point it returns, keeps the bound."""

@@ -158,6 +158,7 @@ def test_closed_forms_are_consistent():
     np.testing.assert_allclose(tv, total_variation_control(), rtol=1e-8)
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", list(EXACT))
 def test_metric_is_accurate_on_a_coarse_grid(name, errors):
     err = errors[name]

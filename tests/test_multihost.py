@@ -17,8 +17,11 @@ import textwrap
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tuning import cli
+
+pytestmark = pytest.mark.expensive
 
 ROOT = Path(__file__).resolve().parents[1]
 TUNED = str(ROOT / "results" / "tuned_dob.json")

@@ -15,6 +15,8 @@ from tuning import config
 from tuning import parameterisation as pz
 from tuning.objective import aggregate, make_objective, scenario_cost
 
+pytestmark = pytest.mark.expensive
+
 HORIZON = 0.3
 OVERRIDES = {"simulation": {"horizon": HORIZON, "dt": 1e-3}, "training": {"batch": 2}}
 

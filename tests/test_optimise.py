@@ -19,6 +19,8 @@ from tuning import config, optimise
 from tuning import parameterisation as pz
 from tuning.objective import LossInfo, Objective, make_objective
 
+pytestmark = pytest.mark.expensive
+
 DT = 1e-3
 OVERRIDES = {"simulation": {"horizon": 0.3, "dt": DT}, "training": {"batch": 2}}
 

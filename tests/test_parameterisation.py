@@ -168,6 +168,7 @@ def test_dob_correction_gain_solves_eq5_whenever_the_margin_is_positive():
 # ----------------------------------------------------------------------------- constraints
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", CONTROLLERS)
 def test_slack_is_positive_at_the_paper_gains(name):
     param, z = paper_z(name)
@@ -299,6 +300,7 @@ def test_paper_fastest_poles():
     assert float(param.fastest_pole(z)) == pytest.approx(25.0 / (8.0 * 0.02), rel=1e-12)
 
 
+@pytest.mark.expensive
 def test_parameterisation_is_differentiable():
     """to_gains, fastest_pole, margin and slack have finite gradients at the paper's point."""
     for name in CONTROLLERS:
@@ -316,6 +318,7 @@ def test_unknown_controller():
         pz.for_controller("pid")
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", ["dob", "sliding_mode", "adaptive", "computed_torque"])
 def test_constraints_are_the_pole_slacks_then_the_margins(name):
     """constraints is pole_slacks then ``margin - min_margin``; slack its smallest entry;

@@ -108,6 +108,7 @@ def test_input_gain_and_drift_split_the_dynamics():
     np.testing.assert_allclose(f, np_arm_accel(p, np.asarray(x), [0, 0], [0, 0]), rtol=1e-13)
 
 
+@pytest.mark.expensive
 def test_vmap_over_batch_of_params_equals_loop():
     rng = np.random.RandomState(7)
     plist = [random_params(rng) for _ in range(5)]

@@ -90,6 +90,7 @@ def test_two_link_inverse_gives_the_commanded_acceleration():
         )  # fmt: skip
 
 
+@pytest.mark.expensive
 def test_dob_on_the_two_link_arm_rejects_the_disturbance_better_than_computed_torque():
     sc = two_link.scenario()
     plant = two_link.PLANT
@@ -163,6 +164,7 @@ def pendulum(tmp_path_factory):
     return ns
 
 
+@pytest.mark.expensive
 def test_pendulum_rollout_matches_a_python_loop_of_rk4_steps(pendulum):
     """The closed loop advanced by hand, one RK4 step at a time, on ``closed_loop``'s field."""
     from dobjax.integrate import rk4
@@ -182,6 +184,7 @@ def test_pendulum_rollout_matches_a_python_loop_of_rk4_steps(pendulum):
     np.testing.assert_allclose(np.asarray(y[0]), np.asarray(traj.x[200]), rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.expensive
 def test_pendulum_gradient_matches_finite_differences(pendulum):
     ns = pendulum
     k = np.asarray(ns["gains"].k)
@@ -195,6 +198,7 @@ def test_pendulum_gradient_matches_finite_differences(pendulum):
         assert g[i] == pytest.approx(fd, rel=1e-6), i
 
 
+@pytest.mark.expensive
 def test_pendulum_tune_lowers_its_cost_and_held_out_error(pendulum):
     doc = pendulum["doc"]
     per_step = doc["history"]["per_step"]

@@ -13,6 +13,7 @@ def _cast(tree, dtype):
     return jax.tree.map(lambda a: jnp.asarray(a, dtype), tree)
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", ["dob", "computed_torque"])
 def test_float32_rollout_stays_float32_and_matches_float64(name):
     s = paper.setups()[name]

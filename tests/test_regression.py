@@ -16,6 +16,8 @@ from dobjax import paper, simulation
 from dobjax.plant import ArmParams
 from dobjax.scenario import Disturbance, Reference, Scenario
 
+pytestmark = pytest.mark.expensive
+
 DATA = np.load(Path(__file__).parent / "data" / "pre_speedup.npz")
 HORIZON = 1.0
 SETUPS = paper.setups()

@@ -62,6 +62,7 @@ def test_sampling_under_rank_promotion_raise(dist):
     assert s.disturbance.frequency.shape == (3, 2, 2)
 
 
+@pytest.mark.expensive
 def test_same_key_same_draws(dist):
     key = jax.random.PRNGKey(7)
     a, b = sample_scenarios(dist, key, N), sample_scenarios(dist, key, N)
@@ -195,6 +196,7 @@ def test_default_distribution_fixed_leaves(dist):
     np.testing.assert_array_equal(s.initial_offset, np.zeros((N, 4)))
 
 
+@pytest.mark.expensive
 def test_vmapped_rollout_over_a_sampled_batch(dist):
     n, horizon, dt = 3, 0.2, 1e-3
     s = sample_scenarios(dist, jax.random.PRNGKey(4), n)
@@ -215,6 +217,7 @@ def test_vmapped_rollout_over_a_sampled_batch(dist):
 # ----------------------------------------------------------------------------- per-index draws
 
 
+@pytest.mark.expensive
 def test_indexed_draws_do_not_depend_on_the_batch(dist):
     """Scenario i is the same wherever it sits in the batch and whatever else is drawn with it."""
     from dobjax.sampling import sample_scenarios_at
@@ -236,6 +239,7 @@ def test_indexed_draws_do_not_depend_on_the_batch(dist):
     np.testing.assert_array_equal(np.asarray(a.params.g), 9.81)
 
 
+@pytest.mark.expensive
 def test_noise_draws():
     from dobjax.sampling import NoiseDistribution, sample_noise_at
 

@@ -42,6 +42,7 @@ def three_scenarios():
 # ----------------------------------------------------------------------------- scan vs loop
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", ["dob", "adaptive"])
 def test_rollout_equals_python_loop_of_rk4_steps(name):
     setup = SETUPS[name]
@@ -86,6 +87,7 @@ def test_u_dot_is_the_time_derivative_of_u():
     assert rel_err(fd, u_dot[2:-2]) < 1e-6
 
 
+@pytest.mark.expensive
 def test_vmap_over_scenarios_equals_loop():
     scs = three_scenarios()
     horizon, dt = 0.2, 1e-3
@@ -105,6 +107,7 @@ def test_vmap_over_scenarios_equals_loop():
 # ----------------------------------------------------------------------------- solve_ivp
 
 
+@pytest.mark.expensive
 def test_dob_agrees_with_solve_ivp_dop853():
     setup = SETUPS["dob"]
     sc = paper.scenario()
@@ -144,6 +147,7 @@ def _bad_scenario():
     return scenario(paper.NOMINAL_PARAMS, bias=(0.0, 1000.0), sinusoids=False)
 
 
+@pytest.mark.expensive
 def test_divergence_is_flagged_and_frozen():
     traj = run("computed_torque", _bad_scenario(), 1.0, 1e-3)
     assert bool(traj.diverged)
@@ -161,12 +165,14 @@ def test_divergence_is_flagged_and_frozen():
     assert bool(m.diverged)
 
 
+@pytest.mark.expensive
 def test_no_divergence_flag_on_paper_scenario():
     traj = run("computed_torque", paper.scenario(), 1.0, 1e-3)
     assert not bool(traj.diverged)
     assert float(traj.diverged_at) == np.inf
 
 
+@pytest.mark.expensive
 def test_only_the_bad_scenario_is_flagged_in_a_batch():
     good = scenario(paper.NOMINAL_PARAMS, bias=(0.0, 5.0), sinusoids=False)
     scs = [
@@ -187,6 +193,7 @@ def test_only_the_bad_scenario_is_flagged_in_a_batch():
     assert float(trajs.diverged_at[1]) == float(single.diverged_at)
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", ["dob", "adaptive"])
 def test_rollout_final_is_the_trajectory_end(name):
     """The end state alone is the trajectory's last sample, under vmap, with its flags."""
@@ -223,6 +230,7 @@ def test_rollout_final_flags_divergence():
     np.testing.assert_array_equal(final.x, traj.x[-1])  # frozen at the last valid state
 
 
+@pytest.mark.expensive
 def test_length_limits_trigger_at_the_first_crossing():
     """The arm's min_length and max_length (dobjax.plants.arm.plant) flag at the first step
     whose state crosses them."""
@@ -244,6 +252,7 @@ def test_length_limits_trigger_at_the_first_crossing():
         assert np.all(x[k:] == x[k - 1])
 
 
+@pytest.mark.expensive
 def test_nonfinite_state_is_flagged():
     """A velocity offset that throws l through zero within the first steps: NaN never escapes."""
     sc = scenario(paper.NOMINAL_PARAMS, sinusoids=False, initial_offset=(0.0, 0.0, 0.0, -500.0))
@@ -256,6 +265,7 @@ def test_nonfinite_state_is_flagged():
 # ----------------------------------------------------------------------------- step convergence
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", ["computed_torque", "dob", "dob_uncorrected"])
 def test_default_step_is_converged(name):
     sc = paper.scenario()
@@ -340,6 +350,7 @@ def _assert_summaries_close(online, offline, rtol=1e-12):
         assert float(np.max(np.abs(a - b))) <= rtol * scale, (field, a, b)
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize("name", ["dob", "sliding_mode"])
 def test_summary_metrics_equal_trajectory_metrics(name):
     """from_summary(rollout_summary(...)) == compute_metrics(rollout(...)), to 1e-12 relative."""
@@ -365,6 +376,7 @@ def test_summary_metrics_equal_trajectory_metrics(name):
     assert float(online.settle_span) == pytest.approx(horizon - SETTLE, rel=1e-12)
 
 
+@pytest.mark.expensive
 @pytest.mark.parametrize(
     ("offset", "at_zero"),
     [((0.0, 0.0, 0.0, -500.0), False), ((0.0, 0.0, -2.0, 0.0), True)],
@@ -383,6 +395,7 @@ def test_summary_and_trajectory_agree_on_divergence(offset, at_zero):
     assert bool(from_summary(online).diverged) and bool(compute_metrics(traj).diverged)
 
 
+@pytest.mark.expensive
 def test_summary_checkpoint_gives_the_same_value_and_gradient():
     setup = SETUPS["dob"]
     sc = paper.scenario()
@@ -412,6 +425,7 @@ def test_an_unknown_checkpoint_policy_is_refused():
                         checkpoint="every")  # fmt: skip
 
 
+@pytest.mark.expensive
 def test_checkpoint_segments_cover_any_step_count():
     """sqrt(n) segments or blocks plus a remainder: 0.307 s is 307 steps = 17 x 18 + 1 = 30 x
     10 + 7 (307 is prime)."""
@@ -437,6 +451,7 @@ def test_segment_and_block_lengths_divide_the_steps_where_they_can():
 # ----------------------------------------------------------------------------- noise
 
 
+@pytest.mark.expensive
 def test_measurement_noise():
     from dobjax.scenario import MeasurementNoise
 

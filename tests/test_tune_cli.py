@@ -24,6 +24,8 @@ from dobjax import paper
 from tuning import cli, config, gainset, lbfgs
 from tuning import parameterisation as pz
 
+pytestmark = pytest.mark.expensive
+
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = {
     "simulation": {"horizon": 0.3},

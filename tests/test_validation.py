@@ -17,6 +17,8 @@ import pytest
 from tuning import cli, config, gainset, io, limits, registry, tune
 from tuning import parameterisation as pz
 
+pytestmark = pytest.mark.expensive
+
 TINY = {
     "simulation": {"horizon": 0.02},
     "training": {"batch": 1, "heldout_batch": 1},
@@ -353,6 +355,7 @@ def test_resume_from_a_truncated_checkpoint_is_one_line(work, capsys):
     assert ckpt.exists() and not (work / "t.json").exists()
 
 
+@pytest.mark.slow
 def test_whole_floats_run_end_to_end(work, capsys):
     """``"seed": 1.0``, ``"batch": 1.0`` and ``--steps 1.0`` run (they crashed inside JAX)."""
     cfg = {**TINY, "seed": 1.0, "training": {"batch": 1.0, "heldout_batch": 1.0}}
