@@ -3,11 +3,17 @@
 Nothing here reuses the code under test except where a test says so: the numpy arm model is
 written from the paper's implicit form (docs/conventions.md#arm-model), and the fixed-step loop
 only uses the integrator steps and the closed-loop vector field that the tests check separately.
+The environment of the suite's subprocesses (:func:`cli_env`) and the command line as one
+(:func:`run_cli`) are here too, so that every test starts a process the same way.
 """
 
 from __future__ import annotations
 
 import functools
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +22,48 @@ import numpy as np
 from dobjax import integrate, paper, rollout
 from dobjax.scenario import Disturbance, initial_state, reference_at
 from dobjax.simulation import closed_loop
+
+#: The repository's root folder.
+ROOT = Path(__file__).resolve().parents[1]
+
+#: ``dobjax`` as a process: this interpreter running :mod:`tuning.cli`.
+DOBJAX = (sys.executable, "-m", "tuning.cli")
+
+
+def cli_env(devices: int | None = None, **variables) -> dict[str, str]:
+    """The environment of a test's subprocess: this process's, with the repository first on
+    ``PYTHONPATH``, so that the subprocess imports this checkout from any folder.
+
+    ``devices`` puts JAX on the CPU with that many devices (``JAX_PLATFORMS`` and
+    ``XLA_FLAGS``, which must be set before the subprocess imports JAX); each keyword sets that
+    variable, and a value of ``None`` removes it. JAX's persistent compilation cache of the
+    session (``conftest.py``) is inherited.
+    """
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    if devices is not None:
+        env["JAX_PLATFORMS"] = "cpu"
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    for name, value in variables.items():
+        if value is None:
+            env.pop(name, None)
+        else:
+            env[name] = str(value)
+    return env
+
+
+def run_cli(*args, cwd=None, env=None, timeout=600) -> subprocess.CompletedProcess:
+    """``dobjax ARGS`` as a subprocess in ``cwd`` (the repository by default) with
+    :func:`cli_env`'s environment unless ``env`` is given; its exit code and text output."""
+    return subprocess.run(
+        [*DOBJAX, *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT if cwd is None else cwd,
+        env=cli_env() if env is None else env,
+        timeout=timeout,
+    )
+
 
 #: One set of the paper's controllers for the whole suite, so that jitted rollouts are shared
 #: between test modules (compilation dominates the suite's time).

@@ -2,14 +2,11 @@
 refused), and ``--quick`` writes every key of the document. No timing is asserted."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import cli_env, run_cli
 
 from dobjax import paper
 from tuning import cli
@@ -18,7 +15,6 @@ from tuning.bench import baselines as bl
 
 pytestmark = pytest.mark.expensive
 
-ROOT = Path(__file__).resolve().parents[1]
 H, DT = 0.03, 1e-3  # 30 steps
 
 
@@ -114,14 +110,9 @@ def test_grad_split_gives_the_gradient_of_value_and_grad():
 
 @pytest.mark.slow
 def test_bench_quick_writes_every_key(tmp_path):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    env["DOBJAX_CACHE_DIR"] = str(tmp_path / "cache")
     out = tmp_path / "sub" / "bench.json"
-    proc = subprocess.run(
-        [sys.executable, "-m", "tuning.cli", "bench", "--quick", "--out", str(out)],
-        capture_output=True, text=True, cwd=tmp_path, env=env,
-    )  # fmt: skip
+    env = cli_env(DOBJAX_CACHE_DIR=tmp_path / "cache")
+    proc = run_cli("bench", "--quick", "--out", out, cwd=tmp_path, env=env, timeout=None)
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(out.read_text())
     assert not [p for p in out.parent.iterdir() if p.name.endswith(".tmp")]

@@ -1,10 +1,18 @@
-"""The command line end to end: outputs, and one-line errors with exit code 2."""
+"""The command line end to end: outputs, and one-line errors with exit code 2.
 
+The commands run in-process through ``cli.main``; two smoke tests start a real ``dobjax``
+process: ``--help`` through the installed entry point, and a one-line error with exit code 2.
+"""
+
+import contextlib
+import io
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+from helpers import cli_env, run_cli
 
 from tuning import cli
 from tuning.config import ConfigError
@@ -14,16 +22,14 @@ from tuning.gainset import GainSetError
 pytestmark = pytest.mark.expensive
 
 
-def run_cli(*args, cwd=None):
-    return subprocess.run(
-        [sys.executable, "-m", "tuning.cli", *args], capture_output=True, text=True, cwd=cwd
-    )
-
-
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
+    """``dobjax reproduce`` in-process: its exit code, stdout and stderr, and its folder."""
     out = tmp_path_factory.mktemp("rep")
-    proc = run_cli("reproduce", "--out", str(out), "--horizon", "1.2", "--no-step-check")
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        code = cli.main(["reproduce", "--out", str(out), "--horizon", "1.2", "--no-step-check"])
+    proc = subprocess.CompletedProcess(["reproduce"], code, stdout.getvalue(), stderr.getvalue())
     return proc, out
 
 
@@ -61,6 +67,7 @@ def test_reproduce_writes_every_output(reproduced):
 
 
 def test_out_is_a_file_gives_one_line_error(tmp_path):
+    """A real ``dobjax`` process (the smoke test of the error path): one line, exit code 2."""
     f = tmp_path / "taken"
     f.write_text("x")
     proc = run_cli("reproduce", "--out", str(f))
@@ -69,6 +76,18 @@ def test_out_is_a_file_gives_one_line_error(tmp_path):
     assert len(lines) == 1 and "not a folder" in lines[0]
     assert "Traceback" not in proc.stderr
     assert f.read_text() == "x"
+
+
+def test_the_installed_entry_point_prints_its_help():
+    """``dobjax --help`` through the console script that ``pip install`` wrote beside Python."""
+    script = Path(sys.executable).with_name("dobjax")
+    proc = subprocess.run(
+        [str(script), "--help"], capture_output=True, text=True, env=cli_env(), timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.startswith("usage: dobjax")
+    for command in ("reproduce", "tune", "evaluate", "bench"):
+        assert command in proc.stdout
 
 
 def test_bad_horizon_is_rejected(tmp_path, capsys):

@@ -13,16 +13,15 @@ import csv
 import io
 import json
 import math
-import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import ROOT, cli_env
 
 from dobjax.metrics import from_summary
 from dobjax.sampling import sample_noise_at, sample_scenarios_at
@@ -32,7 +31,6 @@ from tuning.objective import controller_for
 
 pytestmark = pytest.mark.expensive
 
-ROOT = Path(__file__).resolve().parents[1]
 TUNED = str(ROOT / "results" / "tuned_dob.json")
 N, CHUNK = 10, 4  # three chunks, the last one padded
 CONFIG = {
@@ -64,15 +62,12 @@ TWO_DEVICE_CHUNK = 6  # two chunks of 6 (3 per device), the last padded by 2
 def two_devices():
     """The main run's config on two forced CPU devices, another chunk size; started at once,
     collected by the test that needs it."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-    env["JAX_PLATFORMS"] = "cpu"
     cfg = json.loads(json.dumps(CONFIG))
     cfg["evaluation"]["chunk"] = TWO_DEVICE_CHUNK
     return subprocess.Popen(
         [sys.executable, "-c", DEVICE_SCRIPT, json.dumps(cfg), TUNED],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+        env=cli_env(devices=2),
     )  # fmt: skip
 
 

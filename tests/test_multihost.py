@@ -9,7 +9,6 @@ the same summary. Every subprocess has a bounded timeout, so the test cannot han
 """
 
 import json
-import os
 import socket
 import subprocess
 import sys
@@ -18,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ROOT, cli_env
 
 from tuning import cli
 
 pytestmark = pytest.mark.expensive
 
-ROOT = Path(__file__).resolve().parents[1]
 TUNED = str(ROOT / "results" / "tuned_dob.json")
 N, CHUNK = 64, 24  # three chunks of 12 per process, the last padded by 8
 CONFIG = {"simulation": {"horizon": 0.2}, "evaluation": {"seed": 5}}
@@ -61,10 +60,7 @@ def start(tmp: Path):
     """The two processes, started at once (they compile while this process runs its own)."""
     cfg = tmp / "config.json"
     cfg.write_text(json.dumps(CONFIG))
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    env.update(JAX_PLATFORMS="cpu", DOBJAX_CPU_DEVICES="1", DOBJAX_CACHE_DIR="")
-    env.pop("XLA_FLAGS", None)
+    env = cli_env(JAX_PLATFORMS="cpu", DOBJAX_CPU_DEVICES=1, DOBJAX_CACHE_DIR="", XLA_FLAGS=None)
     address = f"localhost:{free_port()}"
     procs = []
     for i in range(2):

@@ -4,18 +4,15 @@ and the exported step (``tuning.programs``) loads, runs and feeds its state back
 second compile."""
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import ROOT, cli_env
 
 pytestmark = pytest.mark.expensive
-
-ROOT = Path(__file__).resolve().parents[1]
 
 SCRIPT = textwrap.dedent(
     """
@@ -79,14 +76,10 @@ SCRIPT = textwrap.dedent(
 
 @pytest.fixture(scope="module")
 def result(tmp_path_factory):
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
-    env["JAX_PLATFORMS"] = "cpu"
     folder = tmp_path_factory.mktemp("programs")
     proc = subprocess.run(
         [sys.executable, "-c", SCRIPT, str(folder)],
-        capture_output=True, text=True, cwd=ROOT, env=env, timeout=600,
+        capture_output=True, text=True, cwd=ROOT, env=cli_env(devices=2), timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = [s for s in proc.stdout.splitlines() if s.startswith("RESULT ")][-1]
