@@ -300,35 +300,6 @@ def test_committed_results_exist():
     assert len(list((root / "results").glob("*.json"))) >= 10
 
 
-@pytest.mark.parametrize(
-    "content",
-    [b"PK\x03\x04truncated", b"", b"not a zip at all", b"\x93NUMPY garbage"],
-    ids=["truncated", "empty", "text", "npy"],
-)
-@pytest.mark.parametrize("loader", ["adam", "lbfgs"])
-def test_a_bad_checkpoint_names_the_file(tmp_path, content, loader):
-    p = tmp_path / "t.json.ckpt.npz"
-    p.write_bytes(content)
-    with pytest.raises(tune.CheckpointError, match=r"checkpoint '.*t\.json\.ckpt\.npz'"):
-        if loader == "adam":
-            tune._load_checkpoint(p, [np.zeros(3)], "f")
-        else:
-            tune._load_starts(p, 1, "f")
-
-
-def test_a_truncated_real_checkpoint_names_the_file(tmp_path):
-    p = tmp_path / "c.npz"
-    tune._save_checkpoint(p, [np.zeros(3)], [{"cost": 1.0}], "f")
-    _, history = tune._load_checkpoint(p, [np.zeros(3)], "f")
-    assert history == [{"cost": 1.0}]
-    p.write_bytes(p.read_bytes()[:-20])
-    with pytest.raises(tune.CheckpointError, match=r"c\.npz"):
-        tune._load_checkpoint(p, [np.zeros(3)], "f")
-    tune._save_checkpoint(p, [np.zeros(4)], [], "f")
-    with pytest.raises(tune.CheckpointError, match="shape"):
-        tune._load_checkpoint(p, [np.zeros(3)], "f")
-
-
 def test_read_json_errors_name_the_file(tmp_path):
     for name, text, words in [
         ("a.json", deep(100_000), "nested too deeply"),

@@ -3,104 +3,170 @@
 Same objective, same parameterisation, same training batch and the same rollout budget as the
 gradient tuner: candidates that violate the constraints are ranked last without a rollout, and
 each feasible candidate costs one rollout per training scenario.
+
+:class:`Tuner` is the method as :mod:`tuning.driver` runs it, one generation a step. The
+strategy draws from a random generator of its own (seeded from the config's seed, as ``cma``
+seeds numpy's global one), so that its state, pickled into the checkpoint with the strategy,
+is the whole of the run's randomness: a resumed run repeats the uninterrupted one exactly.
 """
 
 from __future__ import annotations
 
-import time
-from typing import Any
+import pickle
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from tuning import driver
 from tuning import parameterisation as pz
 from tuning.errors import UserError
 from tuning.objective import Objective
 from tuning.schema import ConstraintsConfig
+
+#: Generations without a feasible candidate after which a run gives up (reason
+#: ``"no_feasible"``) rather than loop forever.
+MAX_INFEASIBLE_GENERATIONS = 1000
 
 
 class MissingDependencyError(UserError, ValueError):
     pass
 
 
-def run_cmaes(
-    objective: Objective, z0, scenarios, *, budget: int, popsize: int, sigma0: float,
-    seed: int, constraints: ConstraintsConfig, progress=None,
-) -> tuple[Any, list[dict[str, Any]], float]:  # fmt: skip
-    """Minimises the batch loss from ``z0`` with at most ``budget`` rollouts.
+class State(NamedTuple):
+    """The driver's state of a CMA-ES run after a generation. ``es`` is the
+    ``cma.CMAEvolutionStrategy`` (with its random generator), which a step updates in place."""
 
-    Returns the best variables found, a history with one row per generation (``cost`` is the
-    best so far; ``wall_s`` counts from after the compile, as for every method) and the
-    seconds spent compiling.
+    es: Any
+    generations: int
+    rollouts: int
+    best_cost: float  # the best cost of a rolled-out candidate (inf: none yet)
+    best_x: np.ndarray  # its variables (the start until there is one)
+    feasible: bool  # whether the last generation had a feasible candidate
+
+
+class Tuner:
+    """CMA-ES as a :class:`tuning.driver.Method`: one generation a step, within ``budget``
+    rollouts.
+
+    History rows: ``cost`` is the best so far (``None`` before a feasible candidate was rolled
+    out), ``diverged`` the diverged training scenarios of the generation's best candidate;
+    :attr:`total` and the progress count rollouts. Needs the ``cma`` package (a one-line
+    :class:`MissingDependencyError` without it).
     """
-    try:
-        import cma
-    except ImportError:
-        raise MissingDependencyError(
-            "--method cmaes needs the 'cma' package: pip install -e '.[cmaes]'"
-        ) from None
-    x0, unravel = ravel_pytree(z0)
-    batch = jax.tree.leaves(scenarios)[0].shape[0]
 
-    def slack_of(x):
-        return pz.slack(
-            objective.param, unravel(x), max_pole=constraints.max_pole,
-            min_margin=constraints.min_margin,
+    name = "cmaes"
+
+    def __init__(
+        self, objective: Objective, z0, scenarios, *, budget: int, popsize: int, sigma0: float,
+        seed: int, constraints: ConstraintsConfig,
+    ):  # fmt: skip
+        try:
+            import cma
+        except ImportError:
+            raise MissingDependencyError(
+                "--method cmaes needs the 'cma' package: pip install -e '.[cmaes]'"
+            ) from None
+        self._cma = cma
+        self.total, self.popsize, self.sigma0, self.seed = budget, popsize, sigma0, seed
+        self.x0, self._unravel = ravel_pytree(z0)
+        self.batch = jax.tree.leaves(scenarios)[0].shape[0]
+        self._objective, self._scenarios, self._constraints = objective, scenarios, constraints
+
+    def compile(self) -> None:
+        objective, scenarios, unravel = self._objective, self._scenarios, self._unravel
+        c = self._constraints
+
+        def slack_of(x):
+            return pz.slack(objective.param, unravel(x), max_pole=c.max_pole,
+                            min_margin=c.min_margin)  # fmt: skip
+
+        slacks = jax.jit(jax.vmap(slack_of))
+
+        @jax.jit
+        def evaluate(X, run):
+            """Rolls out the candidates where ``run`` holds (one after the other); NaN elsewhere."""
+
+            def one(args):
+                x, r = args
+
+                def rollout():
+                    cost, info = objective.batch_loss(unravel(x), scenarios)
+                    return cost, info.diverged.astype(jnp.int32)
+
+                def skip():
+                    return jnp.asarray(jnp.nan, x.dtype), jnp.zeros((), jnp.int32)
+
+                return jax.lax.cond(r, rollout, skip)
+
+            return jax.lax.map(one, (X, run))
+
+        X0 = jnp.tile(jnp.asarray(self.x0), (self.popsize, 1))
+        self._slacks = slacks.lower(X0).compile()
+        self._evaluate = evaluate.lower(X0, jnp.zeros(self.popsize, bool)).compile()
+
+    def init(self) -> State:
+        # cma seeds numpy's global generator with "seed" and draws from it; the same draws from
+        # a generator of the strategy's own, which pickles with it
+        rng = np.random.RandomState(self.seed + 1)
+        es = self._cma.CMAEvolutionStrategy(
+            np.asarray(self.x0), self.sigma0,
+            {"popsize": self.popsize, "seed": np.nan, "randn": rng.randn, "verbose": -9},
         )  # fmt: skip
+        return State(es, 0, 0, np.inf, np.asarray(self.x0), True)
 
-    slacks = jax.jit(jax.vmap(slack_of))
+    def done(self, state: State) -> str | None:
+        if state.rollouts + self.batch > self.total:
+            return "budget"
+        if not state.feasible and state.generations > MAX_INFEASIBLE_GENERATIONS:
+            return "no_feasible"
+        return None
 
-    @jax.jit
-    def evaluate(X, run):
-        """Rolls out the candidates where ``run`` holds (one after the other); NaN elsewhere."""
-
-        def one(args):
-            x, r = args
-
-            def rollout():
-                cost, info = objective.batch_loss(unravel(x), scenarios)
-                return cost, info.diverged.astype(jnp.int32)
-
-            def skip():
-                return jnp.asarray(jnp.nan, x.dtype), jnp.zeros((), jnp.int32)
-
-            return jax.lax.cond(r, rollout, skip)
-
-        return jax.lax.map(one, (X, run))
-
-    X0 = jnp.tile(jnp.asarray(x0), (popsize, 1))
-    tc = time.perf_counter()
-    slacks = slacks.lower(X0).compile()
-    evaluate = evaluate.lower(X0, jnp.zeros(popsize, bool)).compile()
-    compile_s = time.perf_counter() - tc
-    es = cma.CMAEvolutionStrategy(
-        np.asarray(x0), sigma0, {"popsize": popsize, "seed": seed + 1, "verbose": -9}
-    )
-    history, rollouts, best = [], 0, (np.inf, np.asarray(x0))
-    t0 = time.perf_counter()
-    while rollouts + batch <= budget:
+    def step(self, state: State) -> tuple[State, driver.Step]:
+        es, rollouts, batch = state.es, state.rollouts, self.batch
         X = np.asarray(es.ask())
-        slack = np.asarray(slacks(jnp.asarray(X)))
+        slack = np.asarray(self._slacks(jnp.asarray(X)))
         feasible = slack > 0
         # Roll out feasible candidates while the budget lasts; the rest rank last, unevaluated.
-        allowed = (budget - rollouts) // batch
+        allowed = (self.total - rollouts) // batch
         run = feasible & (np.cumsum(feasible) <= allowed)
-        cost, diverged = (np.asarray(v) for v in evaluate(jnp.asarray(X), jnp.asarray(run)))
+        cost, diverged = (np.asarray(v) for v in self._evaluate(jnp.asarray(X), jnp.asarray(run)))
         rollouts += int(run.sum()) * batch
         f = np.where(run & np.isfinite(cost), cost, 1e6 + np.maximum(-slack, 0.0))
         es.tell(list(X), list(f))
         i = int(np.argmin(f))
-        if f[i] < best[0] and run[i]:
-            best = (float(f[i]), X[i])
-        history.append({
-            "generation": len(history), "rollouts": rollouts,
-            "cost": best[0] if np.isfinite(best[0]) else None,
-            "wall_s": time.perf_counter() - t0, "diverged": int(diverged[i]),
-        })  # fmt: skip
-        if progress is not None:
-            progress(rollouts, budget, best[0])
-        if not feasible.any() and len(history) > 1000:
-            break  # no feasible candidate for a long time: give up rather than loop forever
-    return unravel(jnp.asarray(best[1])), history, compile_s
+        best_cost, best_x = state.best_cost, state.best_x
+        if f[i] < best_cost and run[i]:
+            best_cost, best_x = float(f[i]), X[i]
+        row = {
+            "generation": state.generations, "rollouts": rollouts,
+            "cost": best_cost if np.isfinite(best_cost) else None, "diverged": int(diverged[i]),
+        }  # fmt: skip
+        new = State(es, state.generations + 1, rollouts, best_cost, best_x, bool(feasible.any()))
+        return new, driver.Step(row, new.generations, rollouts, f"cost {best_cost:.4g}")
+
+    def result(self, state: State) -> tuple[Any, dict[str, Any]]:
+        summary = {
+            "method": "cmaes",
+            "generations": state.generations,
+            "rollouts": state.rollouts,
+            "initial_cost": None,
+            "final_cost": state.best_cost if np.isfinite(state.best_cost) else None,
+        }
+        return self._unravel(jnp.asarray(state.best_x)), summary
+
+    def save(self, state: State) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        blob = np.frombuffer(pickle.dumps(state.es), np.uint8)
+        meta = {"generations": state.generations, "rollouts": state.rollouts,
+                "best_cost": state.best_cost, "feasible": state.feasible}  # fmt: skip
+        return {"es": blob, "best_x": np.asarray(state.best_x)}, meta
+
+    def load(self, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> State:
+        # the checkpoint is the run's own file (its fingerprint was checked): unpickling it is
+        # as safe as the folder it sits in
+        es = pickle.loads(arrays["es"].tobytes())
+        best_x = np.array(driver.array(arrays, "best_x", self.x0))
+        return State(es, int(meta["generations"]), int(meta["rollouts"]),
+                     float(meta["best_cost"]), best_x, bool(meta["feasible"]))  # fmt: skip

@@ -109,21 +109,43 @@ class Start(NamedTuple):
     reason: str | None  # why it stopped; None while running
 
 
+#: Constraints below this count as active in the projected gradient.
+ACTIVE = 0.1
+#: The direction lets a constraint come down to this, no closer.
+TARGET = 2e-3
+#: A trial whose gradient norm grew more than this is rejected.
+GRAD_GROWTH = 1e6
+
+
+def _config_defaults() -> LbfgsConfig:
+    """The config's ``lbfgs`` section at its defaults: the one set of defaults."""
+    from tuning import config
+
+    return config.load().lbfgs
+
+
+_DEFAULT = _config_defaults()
+
+
 class Settings(NamedTuple):
-    iterations: int = 100
-    memory: int = 10
-    linesearch_steps: int = 20
-    first_step: float = 0.1  # length of the first step along -g, in the variables
-    grad_tol: float = 1e-10
-    active: float = 0.1  # constraints below this count as active in the projected gradient
-    target: float = 2e-3  # the direction lets a constraint come down to this, no closer
-    grad_growth: float = 1e6  # a trial whose gradient norm grew more than this is rejected
-    stall_tol: float = 1e-4
-    stall_iterations: int = 5
+    """The algorithm's settings: those of the config's ``lbfgs`` section (their defaults are
+    the config's, :func:`from_config` takes a section), and three constants that are not config
+    keys (:data:`ACTIVE`, :data:`TARGET`, :data:`GRAD_GROWTH`)."""
+
+    iterations: int = _DEFAULT.iterations
+    memory: int = _DEFAULT.memory
+    linesearch_steps: int = _DEFAULT.linesearch_steps
+    first_step: float = _DEFAULT.first_step  # length of the first step along -g
+    grad_tol: float = _DEFAULT.grad_tol
+    active: float = ACTIVE
+    target: float = TARGET
+    grad_growth: float = GRAD_GROWTH
+    stall_tol: float = _DEFAULT.stall_tol
+    stall_iterations: int = _DEFAULT.stall_iterations
 
     @classmethod
     def from_config(cls, c: LbfgsConfig) -> Settings:
-        """The settings of the config's ``lbfgs`` section (the rest at their defaults)."""
+        """The settings of a config's ``lbfgs`` section (the constants at their values)."""
         return cls(**{k: getattr(c, k) for k in cls._fields if hasattr(c, k)})
 
 
@@ -437,3 +459,129 @@ def run_iteration(
                 out[i], rows[i] = stop.value
         pending = nxt
     return out, rows
+
+
+class State(NamedTuple):
+    """The driver's state of an L-BFGS run, at an iteration boundary: every start, the rollouts
+    spent, the starts' initial costs and each start's newest history row (``None`` before its
+    first iteration)."""
+
+    starts: list[Start]
+    rollouts: int
+    initial: list[float]
+    last: list[dict | None]
+
+
+class Tuner:
+    """L-BFGS as a :class:`tuning.driver.Method`: one :func:`run_iteration` of every start a step.
+
+    ``constraint_fn`` and ``evaluate_fn`` are those of :func:`run_iteration`; ``points()`` the
+    stack of starting points (called by ``init``, after ``compile``); ``unravel(x)`` the
+    variables of a point; ``batch`` the rollouts of one evaluation of one point; ``compile()``
+    compiles the programs behind the functions.
+    The history row of an iteration is the best start's (every method's rows hold its cost and
+    gradient norm), with every start's cost and reason.
+    """
+
+    name = "lbfgs"
+
+    def __init__(
+        self, settings: Settings, *, constraint_fn, evaluate_fn, points, unravel, batch: int,
+        compile=None,
+    ):  # fmt: skip
+        self.settings, self.batch, self._unravel = settings, batch, unravel
+        self.total = settings.iterations
+        self._constraints, self._evaluate = constraint_fn, evaluate_fn
+        self._points, self._compile = points, compile
+
+    def compile(self) -> None:
+        if self._compile is not None:
+            self._compile()
+
+    def init(self) -> State:
+        from tuning.driver import InfeasibleStart
+
+        X0 = np.asarray(self._points())
+        n = X0.shape[0]
+        C, Jc = (np.asarray(a) for a in self._constraints(X0))
+        evs = self._evaluate(X0)
+        starts = [new_start(X0[i], evs[i], C[i], Jc[i], self.settings) for i in range(n)]
+        bad = [i for i, ev in enumerate(evs) if not ev.finite]
+        if bad:
+            raise InfeasibleStart(f"the cost or its gradient is not finite at start {bad[0]}")
+        return State(starts, n * self.batch, [st.f for st in starts], [None] * n)
+
+    def done(self, state: State) -> str | None:
+        if any(st.reason is None for st in state.starts):
+            return None
+        return state.starts[_best(state.starts)].reason
+
+    def step(self, state: State):
+        from tuning.driver import Step
+
+        n = len(state.starts)
+        calls = [0]
+
+        def evaluate(X):
+            calls[0] += 1
+            return self._evaluate(X)
+
+        starts, rows = run_iteration(state.starts, self.settings, self._constraints, evaluate)
+        rollouts = state.rollouts + calls[0] * n * self.batch
+        last = [r if r is not None else old for r, old in zip(rows, state.last, strict=True)]
+        best = _best(starts)
+        done = max(st.iteration for st in starts)
+        row = {
+            **last[best], "iteration": done, "start": best, "costs": [st.f for st in starts],
+            "reasons": [st.reason for st in starts], "rollouts": rollouts,
+        }  # fmt: skip
+        text = f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}"
+        return State(starts, rollouts, state.initial, last), Step(row, done, done, text)
+
+    def result(self, state: State):
+        starts = state.starts
+        best = _best(starts)
+        summary = {
+            "method": "lbfgs",
+            "iterations": max((st.iteration for st in starts), default=0),
+            "evaluations": sum(st.evaluations for st in starts),
+            "infeasible_trials": sum(st.infeasible for st in starts),
+            "rollouts": state.rollouts,
+            "starts": len(starts),
+            "best_start": best,
+            "reason": starts[best].reason,
+            "reasons": [st.reason for st in starts],
+            "initial_cost": state.initial[0],
+            "initial_costs": state.initial,
+            "final_cost": starts[best].f,
+            "final_costs": [st.f for st in starts],
+        }
+        return self._unravel(starts[best].x), summary
+
+    def save(self, state: State):
+        arrays = {}
+        for i, st in enumerate(state.starts):
+            for k, v in st._asdict().items():
+                if k != "reason":
+                    arrays[f"s{i}_{k}"] = np.asarray(v)
+        meta = {"reasons": [st.reason for st in state.starts], "rollouts": state.rollouts,
+                "initial": state.initial, "last": state.last}  # fmt: skip
+        return arrays, meta
+
+    def load(self, arrays, meta) -> State:
+        starts = []
+        for i, reason in enumerate(meta["reasons"]):
+            fields = {}
+            for k in Start._fields:
+                if k == "reason":
+                    fields[k] = reason
+                    continue
+                v = arrays[f"s{i}_{k}"]
+                fields[k] = v.item() if v.ndim == 0 else np.array(v)
+            starts.append(Start(**fields))
+        return State(starts, int(meta["rollouts"]), list(meta["initial"]), list(meta["last"]))
+
+
+def _best(starts: list[Start]) -> int:
+    """The start with the lowest cost (the first of equals)."""
+    return min(range(len(starts)), key=lambda i: starts[i].f)

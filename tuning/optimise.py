@@ -17,6 +17,7 @@ and compared are the plain tracking cost.
 
 The result is the best valid point seen (lowest training cost). The state is a pytree of arrays,
 so a checkpoint is the state itself and resuming is bit-for-bit the uninterrupted run.
+:class:`Tuner` is the method as :mod:`tuning.driver` runs it.
 """
 
 from __future__ import annotations
@@ -25,9 +26,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jax import Array
 
+from tuning import driver
 from tuning import parameterisation as pz
 from tuning.objective import Objective
 from tuning.schema import ConstraintsConfig, OptimizerConfig
@@ -148,3 +151,96 @@ def make_step(objective: Objective, optimizer, scenarios, *, constraints: Constr
         return new_state, step_info
 
     return step
+
+
+class State(NamedTuple):
+    """The driver's state of an Adam run: the step's state and what the summary needs of the
+    steps taken (the first valid cost, the rejected evaluations)."""
+
+    tune: TuneState
+    initial_cost: float | None
+    rejected: int
+
+
+class Tuner:
+    """Adam as a :class:`tuning.driver.Method`: one jitted step (:func:`make_step`) a step.
+
+    ``step`` is that function, to be compiled by its ``compile(state)`` (as
+    :func:`tuning.programs.cached_jit` returns it); ``start`` its state at ``z0``
+    (:func:`init_state`); ``steps`` the budget (``optimizer.steps``), ``batch`` the training
+    batch.
+    """
+
+    name = "adam"
+
+    def __init__(self, step, start: TuneState, z0, *, steps: int, batch: int):
+        self._step, self._start, self.z0, self.total, self.batch = step, start, z0, steps, batch
+
+    def compile(self) -> None:
+        self._step.compile(self._start)
+
+    def init(self) -> State:
+        return State(self._start, None, 0)
+
+    def done(self, state: State) -> str | None:
+        return "steps" if int(state.tune.step) >= self.total else None
+
+    def step(self, state: State) -> tuple[State, driver.Step]:
+        tune, info = self._step(state.tune)
+        done = int(tune.step)
+        row = {
+            "step": done, "cost": float(info.cost), "grad_norm": float(info.grad_norm),
+            "valid": bool(info.valid), "diverged": int(info.diverged),
+            "backtracks": int(info.backtracks), "slack": float(info.slack),
+            "rms_error": np.asarray(info.rms_error).tolist(), "rollouts": done * self.batch,
+        }  # fmt: skip
+        if not row["valid"]:  # the file writes its cost (NaN) as null: say why
+            row["rejected"] = _rejection(row, int(tune.good_diverged))
+        initial = state.initial_cost
+        if initial is None and row["valid"]:
+            initial = row["cost"]
+        new = State(tune, initial, state.rejected + (not row["valid"]))
+        text = f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}"
+        return new, driver.Step(row, done, done, text)
+
+    def result(self, state: State) -> tuple[Any, dict[str, Any]]:
+        tune, valid = state.tune, state.initial_cost is not None
+        # host arrays: the step's outputs are committed to a device, and gains made from them
+        # would be another signature to the held-out evaluation than the start's (a second
+        # compile)
+        z = jax.tree.map(np.asarray, tune.best_z if np.isfinite(float(tune.best_cost)) else self.z0)
+        summary = {
+            "method": "adam",
+            "steps": self.total,
+            "rollouts": self.total * self.batch,
+            "initial_cost": state.initial_cost,
+            "final_cost": float(tune.best_cost) if valid else None,
+            "rejected_steps": state.rejected,
+        }
+        return z, summary
+
+    def save(self, state: State) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        leaves = jax.tree.leaves(state.tune)
+        arrays = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(leaves)}
+        return arrays, {"initial_cost": state.initial_cost, "rejected": state.rejected}
+
+    def load(self, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> State:
+        leaves, treedef = jax.tree.flatten(self._start)
+        if len(arrays) != len(leaves):
+            raise ValueError(f"{len(arrays)} arrays, expected {len(leaves)}")
+        new = [jnp.asarray(driver.array(arrays, f"leaf_{i}", t), dtype=t.dtype)
+               for i, t in enumerate(leaves)]  # fmt: skip
+        tune = jax.tree.unflatten(treedef, new)
+        return State(tune, meta["initial_cost"], int(meta["rejected"]))
+
+
+def _rejection(row: dict, good_diverged: int) -> str:
+    """Why the step rejected its evaluation (:func:`make_step`)."""
+    if row["diverged"] > good_diverged:
+        return (
+            f"{row['diverged']} training scenarios diverged, more than the {good_diverged} "
+            "of the last valid point"
+        )
+    if not np.isfinite(row["grad_norm"]):
+        return "the gradient is not finite"
+    return "the cost is not finite"

@@ -28,6 +28,7 @@ class PlantSpec(NamedTuple):
     positive: frozenset  # parameters whose range must be positive (the others non-negative)
     error_weights: tuple  # per-axis weights of the tuning cost (config objective.error_weights)
     description: str = ""
+    implied: bool = False  # what a gain file naming no plant means (the arm: files before plants)
 
     @property
     def axes(self) -> tuple[str, ...]:
@@ -72,6 +73,7 @@ ARM_SPEC = PlantSpec(
     # length error of 1 m, so weights (1 m^2/rad^2, 1) make the cost a tip displacement in m^2
     (1.0, 1.0),
     "the telescopic arm of Section 4.1",
+    implied=True,
 )
 
 TWO_LINK_SPEC = PlantSpec(

@@ -2,9 +2,11 @@
 
 :func:`tune` samples the training and held-out batches from the config's distribution, starts
 from the paper's gains (or a gain-set file), checks that the start is feasible, runs the
-gradient tuner (:mod:`tuning.optimise`) or CMA-ES (:mod:`tuning.cmaes`), checkpoints, and
-evaluates the starting and the tuned gains on the held-out batch, the tuned ones also at a
-quarter of the step. It returns the gain-set document; the caller writes it.
+config's method (:func:`make_method`: L-BFGS :mod:`tuning.lbfgs`, Adam :mod:`tuning.optimise`
+or CMA-ES :mod:`tuning.cmaes`) under the one driver (:mod:`tuning.driver`: checkpoints, resume,
+progress, history), and evaluates the starting and the tuned gains on the held-out batch, the
+tuned ones also at a quarter of the step. It returns the gain-set document; the caller writes
+it.
 """
 
 from __future__ import annotations
@@ -27,15 +29,11 @@ from dobjax.metrics import from_summary
 from dobjax.sampling import sample_scenarios
 from dobjax.simulation import rollout_summary
 from tuning import config as cfglib
-from tuning import gainset, io, lbfgs, optimise, plants, programs
+from tuning import driver, gainset, lbfgs, optimise, plants, programs
 from tuning import parameterisation as pz
-from tuning.errors import UserError
+from tuning.driver import CheckpointError, InfeasibleStart  # noqa: F401 - the errors of tune
 from tuning.objective import NoisyBatch, controller_for, make_objective, sample_noise
 from tuning.schema import Config
-
-
-class InfeasibleStart(UserError, ValueError):  # noqa: N818 - reads as the message
-    """The starting gains violate a constraint (no K_o, or a pole too fast for the step)."""
 
 
 def _keys(seed: int):
@@ -136,70 +134,6 @@ def _fingerprint(cfg: Config, z0) -> str:
         {"config": cfg.to_dict(), "z0": gainset.variables_to_json(z0)}, sort_keys=True
     )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
-
-
-def _write_npz(path: Path, meta: dict, arrays: dict) -> None:
-    """A checkpoint: ``meta`` as JSON beside the arrays, written atomically."""
-    import io as _io
-
-    buf = _io.BytesIO()
-    np.savez(buf, meta=np.asarray(json.dumps(meta)), **arrays)
-    io.write_bytes_atomic(path, buf.getvalue())
-
-
-def _save_checkpoint(path: Path, state, history, fingerprint: str) -> None:
-    leaves = jax.tree.leaves(state)
-    arrays = {f"leaf_{i}": np.asarray(v) for i, v in enumerate(leaves)}
-    _write_npz(path, {"fingerprint": fingerprint, "history": history}, arrays)
-
-
-class CheckpointError(UserError, ValueError):
-    """A checkpoint (``--resume``) that cannot be read; the message names the file."""
-
-
-def _read_npz(path: Path, read):
-    """``read(data)`` of the checkpoint at ``path``; a file that is not a readable checkpoint
-    (truncated, not a zip, missing entries) raises :class:`CheckpointError` naming it."""
-    import zipfile
-
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            return read(data)
-    except UserError:
-        raise
-    except (OSError, EOFError, ValueError, KeyError, TypeError, IndexError,
-            zipfile.BadZipFile, RecursionError) as e:  # fmt: skip
-        what = (str(e).strip().splitlines() or [""])[0][:120]
-        raise CheckpointError(
-            f"checkpoint '{path}' cannot be read ({type(e).__name__}: {what}): remove it or "
-            "drop --resume"
-        ) from None
-
-
-def _leaf(data, name: str, like, path: Path):
-    v = data[name]
-    if v.shape != np.shape(like):
-        raise CheckpointError(
-            f"checkpoint '{path}': {name} has shape {v.shape}, expected {np.shape(like)}: remove "
-            "it or drop --resume"
-        )
-    return v
-
-
-def _load_checkpoint(path: Path, template, fingerprint: str):
-    return _read_npz(path, lambda data: _load_checkpoint_data(data, path, template, fingerprint))
-
-
-def _load_checkpoint_data(data, path: Path, template, fingerprint: str):
-    meta = json.loads(str(data["meta"]))
-    if meta["fingerprint"] != fingerprint:
-        raise UserError(
-            f"checkpoint '{path}' belongs to another config or start: remove it or drop --resume"
-        )
-    leaves, treedef = jax.tree.flatten(template)
-    new = [jnp.asarray(_leaf(data, f"leaf_{i}", t, path), dtype=t.dtype)
-           for i, t in enumerate(leaves)]  # fmt: skip
-    return jax.tree.unflatten(treedef, new), meta["history"]
 
 
 def checkpoint_path(out: Path) -> Path:
@@ -321,14 +255,14 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
     if noise_dist is not None:  # fresh draws: the held-out batch's own key
         heldout = NoisyBatch(heldout, sample_noise(noise_dist, heldout_key, n_heldout))
     t0 = time.perf_counter()
-    method = cfg.optimizer.method
-    run = {"lbfgs": _run_lbfgs, "adam": _run_adam, "cmaes": _run_cmaes}[method]
-    z, history, summary = run(
-        cfg, objective, z0, train, out=out, resume=resume, progress=progress,
-        stop_after=stop_after,
+    outcome = driver.run(
+        make_method(cfg, objective, z0, train), checkpoint=checkpoint_path(out),
+        fingerprint=_fingerprint(cfg, z0), checkpoint_every=cfg.optimizer.checkpoint_every,
+        resume=resume, progress=progress, stop_after=stop_after,
     )  # fmt: skip
-    if z is None:
+    if outcome is None:
         return {}
+    z, history, summary = outcome.z, outcome.history, outcome.summary
     wall = time.perf_counter() - t0
     gains = param.to_gains(z)
     gains0 = param.to_gains(z_report)
@@ -345,7 +279,7 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
         )  # fmt: skip
     doc = {
         "controller": name,
-        **({} if plant == "arm" else {"plant": plant}),
+        **({} if plants.get(plant).implied else {"plant": plant}),
         **gainset.describe_gains(name, gains, plant),
         "variables": gainset.variables_to_json(z),
         "seed": cfg.seed,
@@ -362,26 +296,6 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
     return doc
 
 
-def _run_cmaes(cfg: Config, objective, z0, train, *, out, resume, progress, stop_after):
-    from tuning import cmaes
-
-    budget = cfg.optimizer.steps * cfg.training.batch
-    z, history, compile_s = cmaes.run_cmaes(
-        objective, z0, train, budget=budget, popsize=cfg.cmaes.popsize,
-        sigma0=cfg.cmaes.sigma0, seed=cfg.seed, constraints=cfg.constraints,
-        progress=None if progress is None else lambda r, b, c: progress(r, b, f"cost {c:.4g}"),
-    )  # fmt: skip
-    summary = {
-        "method": "cmaes",
-        "generations": len(history),
-        "rollouts": history[-1]["rollouts"] if history else 0,
-        "initial_cost": None,
-        "final_cost": history[-1]["cost"] if history else None,
-        "compile_s": compile_s,
-    }
-    return z, history, summary
-
-
 def adam_step(cfg: Config, objective, train, z0):
     """Adam's jitted step (:func:`tuning.optimise.make_step`) through the program cache, and
     its initial state."""
@@ -393,69 +307,6 @@ def adam_step(cfg: Config, objective, train, z0):
         compiler_options=programs.quick_compile_options(),
     )  # fmt: skip
     return step, state
-
-
-def _run_adam(cfg: Config, objective, z0, train, *, out, resume, progress, stop_after):
-    opt_cfg = cfg.optimizer
-    step, state = adam_step(cfg, objective, train, z0)
-    ckpt = checkpoint_path(out)
-    fingerprint = _fingerprint(cfg, z0)
-    history: list[dict[str, Any]] = []
-    if resume and ckpt.exists():
-        state, history = _load_checkpoint(ckpt, state, fingerprint)
-    tc = time.perf_counter()
-    step.compile(state)
-    compile_s = time.perf_counter() - tc
-    total = opt_cfg.steps
-    every = opt_cfg.checkpoint_every
-    done = int(state.step)
-    t0 = time.perf_counter() - (history[-1]["wall_s"] if history else 0.0)
-    batch = cfg.training.batch
-    while done < total:
-        state, info = step(state)
-        done = int(state.step)
-        row = {
-            "step": done, "cost": float(info.cost), "grad_norm": float(info.grad_norm),
-            "valid": bool(info.valid), "diverged": int(info.diverged),
-            "backtracks": int(info.backtracks), "slack": float(info.slack),
-            "rms_error": np.asarray(info.rms_error).tolist(),
-            "rollouts": done * batch, "wall_s": time.perf_counter() - t0,
-        }  # fmt: skip
-        if not row["valid"]:  # the file writes its cost (NaN) as null: say why
-            row["rejected"] = _rejection(row, int(state.good_diverged))
-        history.append(row)
-        if progress is not None:
-            progress(done, total, f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}")
-        if done % every == 0 or done == total:
-            _save_checkpoint(ckpt, state, history, fingerprint)
-        if stop_after is not None and done >= stop_after and done < total:
-            return None, history, {}
-    valid = [r for r in history if r["valid"]]
-    # host arrays: the step's outputs are committed to a device, and gains made from them
-    # would be another signature to the held-out evaluation than the start's (a second compile)
-    z = jax.tree.map(np.asarray, state.best_z if np.isfinite(float(state.best_cost)) else z0)
-    summary = {
-        "method": "adam",
-        "steps": total,
-        "rollouts": total * cfg.training.batch,
-        "initial_cost": valid[0]["cost"] if valid else None,
-        "final_cost": float(state.best_cost) if valid else None,
-        "rejected_steps": sum(not r["valid"] for r in history),
-        "compile_s": compile_s,
-    }
-    return z, history, summary
-
-
-def _rejection(row: dict, good_diverged: int) -> str:
-    """Why Adam's step rejected its evaluation (:func:`tuning.optimise.make_step`)."""
-    if row["diverged"] > good_diverged:
-        return (
-            f"{row['diverged']} training scenarios diverged, more than the {good_diverged} "
-            "of the last valid point"
-        )
-    if not np.isfinite(row["grad_norm"]):
-        return "the gradient is not finite"
-    return "the cost is not finite"
 
 
 def lbfgs_programs(cfg: Config, objective, train, x0, unravel, starts: int):
@@ -523,120 +374,48 @@ def _evaluations(raw) -> list:
     ]
 
 
-def _save_starts(path: Path, starts, history, extra, fingerprint: str) -> None:
-    arrays = {}
-    for i, st in enumerate(starts):
-        for k, v in st._asdict().items():
-            if k != "reason":
-                arrays[f"s{i}_{k}"] = np.asarray(v)
-    meta = {"fingerprint": fingerprint, "history": history, "extra": extra,
-            "reasons": [st.reason for st in starts]}  # fmt: skip
-    _write_npz(path, meta, arrays)
+def make_method(cfg: Config, objective, z0, train) -> driver.Method:
+    """The config's method (``optimizer.method``) on the objective, from ``z0``, on the
+    training batch, with its settings from the config: a :class:`tuning.driver.Method`."""
+    return _METHODS[cfg.optimizer.method](cfg, objective, z0, train)
 
 
-def _load_starts(path: Path, count: int, fingerprint: str):
-    return _read_npz(path, lambda data: _load_starts_data(data, path, count, fingerprint))
-
-
-def _load_starts_data(data, path: Path, count: int, fingerprint: str):
-    meta = json.loads(str(data["meta"]))
-    if meta["fingerprint"] != fingerprint or len(meta["reasons"]) != count:
-        raise UserError(
-            f"checkpoint '{path}' belongs to another config or start: remove it or drop --resume"
-        )
-    starts = []
-    for i, reason in enumerate(meta["reasons"]):
-        fields = {}
-        for k in lbfgs.Start._fields:
-            if k == "reason":
-                fields[k] = reason
-                continue
-            v = data[f"s{i}_{k}"]
-            fields[k] = v.item() if v.ndim == 0 else np.array(v)
-        starts.append(lbfgs.Start(**fields))
-    return starts, meta["history"], meta["extra"]
-
-
-def _run_lbfgs(cfg: Config, objective, z0, train, *, out, resume, progress, stop_after):
-    q, batch = cfg.lbfgs, cfg.training.batch
-    settings = lbfgs.Settings.from_config(q)
+def _lbfgs(cfg: Config, objective, z0, train) -> lbfgs.Tuner:
     x0, unravel = ravel_pytree(z0)
-    n_starts = q.starts
-    constraints, evaluate, X = lbfgs_programs(cfg, objective, train, x0, unravel, n_starts)
-    tc = time.perf_counter()
-    constraints.compile(X)
-    evaluate.compile(X)
-    compile_s = time.perf_counter() - tc
-    ckpt = checkpoint_path(out)
-    fingerprint = _fingerprint(cfg, z0)
-    t0 = time.perf_counter()
-    if resume and ckpt.exists():
-        starts, history, extra = _load_starts(ckpt, n_starts, fingerprint)
-        t0 -= extra["wall_s"]
-        rollouts, initial, last = extra["rollouts"], extra["initial"], extra["last"]
-    else:
-        X0 = _start_points(x0, cfg, constraints)
-        C, Jc = (np.asarray(a) for a in constraints(jnp.asarray(X0)))
-        evs = _evaluations(evaluate(jnp.asarray(X0)))
-        rollouts = n_starts * batch
-        starts = [lbfgs.new_start(X0[i], evs[i], C[i], Jc[i], settings) for i in range(n_starts)]
-        history = []
-        initial = [st.f for st in starts]
-        last = [None] * n_starts  # each start's newest history row
-        bad = [i for i, ev in enumerate(evs) if not ev.finite]
-        if bad:
-            raise InfeasibleStart(f"the cost or its gradient is not finite at start {bad[0]}")
+    constraints, evaluate, X = lbfgs_programs(cfg, objective, train, x0, unravel, cfg.lbfgs.starts)
+
+    def compile_programs():
+        constraints.compile(X)
+        evaluate.compile(X)
 
     def constraint_fn(Xs):
         return constraints(jnp.asarray(Xs))
 
-    def evaluate_fn(Xs):
-        nonlocal rollouts
-        rollouts += n_starts * batch
-        return _evaluations(evaluate(jnp.asarray(Xs)))
+    return lbfgs.Tuner(
+        lbfgs.Settings.from_config(cfg.lbfgs), constraint_fn=constraint_fn,
+        evaluate_fn=lambda Xs: _evaluations(evaluate(jnp.asarray(Xs))),
+        points=lambda: _start_points(x0, cfg, constraints),
+        unravel=lambda x: jax.tree.map(np.asarray, unravel(jnp.asarray(x))),
+        batch=cfg.training.batch, compile=compile_programs,
+    )  # fmt: skip
 
-    every = cfg.optimizer.checkpoint_every
-    total = settings.iterations
-    while any(st.reason is None for st in starts):
-        starts, rows = lbfgs.run_iteration(starts, settings, constraint_fn, evaluate_fn)
-        last = [r if r is not None else old for r, old in zip(rows, last, strict=True)]
-        best = min(range(n_starts), key=lambda i: starts[i].f)
-        done = max(st.iteration for st in starts)
-        # the row of the best start so far, as every method's rows: its cost and gradient norm
-        row = {
-            **last[best], "iteration": done, "start": best, "costs": [st.f for st in starts],
-            "reasons": [st.reason for st in starts], "rollouts": rollouts,
-            "wall_s": time.perf_counter() - t0,
-        }  # fmt: skip
-        history.append(row)
-        if progress is not None:
-            progress(done, total, f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}")
-        finished = all(st.reason is not None for st in starts)
-        if done % every == 0 or finished:
-            extra = {"wall_s": time.perf_counter() - t0, "rollouts": rollouts,
-                     "initial": initial, "last": last}  # fmt: skip
-            _save_starts(ckpt, starts, history, extra, fingerprint)
-        if stop_after is not None and done >= stop_after and not finished:
-            return None, history, {}
-    best = min(range(n_starts), key=lambda i: starts[i].f)
-    z = jax.tree.map(np.asarray, unravel(jnp.asarray(starts[best].x)))
-    summary = {
-        "method": "lbfgs",
-        "iterations": max((st.iteration for st in starts), default=0),
-        "evaluations": sum(st.evaluations for st in starts),
-        "infeasible_trials": sum(st.infeasible for st in starts),
-        "rollouts": rollouts,
-        "starts": n_starts,
-        "best_start": best,
-        "reason": starts[best].reason,
-        "reasons": [st.reason for st in starts],
-        "initial_cost": initial[0],
-        "initial_costs": initial,
-        "final_cost": starts[best].f,
-        "final_costs": [st.f for st in starts],
-        "compile_s": compile_s,
-    }
-    return z, history, summary
+
+def _adam(cfg: Config, objective, z0, train) -> optimise.Tuner:
+    step, state = adam_step(cfg, objective, train, z0)
+    return optimise.Tuner(step, state, z0, steps=cfg.optimizer.steps, batch=cfg.training.batch)
+
+
+def _cmaes(cfg: Config, objective, z0, train) -> driver.Method:
+    from tuning import cmaes
+
+    return cmaes.Tuner(
+        objective, z0, train, budget=cfg.optimizer.steps * cfg.training.batch,
+        popsize=cfg.cmaes.popsize, sigma0=cfg.cmaes.sigma0, seed=cfg.seed,
+        constraints=cfg.constraints,
+    )  # fmt: skip
+
+
+_METHODS = {"lbfgs": _lbfgs, "adam": _adam, "cmaes": _cmaes}
 
 
 def report(doc: dict[str, Any]) -> str:
