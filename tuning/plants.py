@@ -3,8 +3,9 @@
 Each :class:`PlantSpec` holds what the edge needs of a plant (:mod:`dobjax.plants`): the
 :class:`~dobjax.plants.Plant` itself, the nominal model the controllers are designed on, the
 default scenario at the centre of its distribution, the distribution's JSON defaults (so that
-``{"plant": "two_link"}`` alone is a complete config), which parameters must be positive, and
-the per-axis error weights of the tuning cost. :func:`register` adds a user's plant, after
+``{"plant": "two_link"}`` alone is a complete config), which parameters must be positive, the
+per-axis error weights of the tuning cost, the axes' units in reports and the plant's own checks
+of a config's distribution (the arm's initial length). :func:`register` adds a user's plant, after
 which ``tune``, ``evaluate`` and the Python API take it by name (docs/plants.md).
 """
 
@@ -29,6 +30,11 @@ class PlantSpec(NamedTuple):
     error_weights: tuple  # per-axis weights of the tuning cost (config objective.error_weights)
     description: str = ""
     implied: bool = False  # what a gain file naming no plant means (the arm: files before plants)
+    # the unit of each axis's error in reports (dobjax evaluate's labels); None: none shown
+    units: tuple[str, ...] | None = None
+    # checks of the config's distribution (a ScenarioDistribution, centred on the scenario):
+    # each returns None, or the one-line problem naming the config key
+    checks: tuple[Callable[[Any], str | None], ...] = ()
 
     @property
     def axes(self) -> tuple[str, ...]:
@@ -38,6 +44,41 @@ class PlantSpec(NamedTuple):
     def components(self) -> tuple[str, ...]:
         """Names of the state components ``[q1, dq1, ...]`` (the arm's phi, dphi, l, dl)."""
         return tuple(n for a in self.axes for n in (a, "d" + a))
+
+    @property
+    def axis_labels(self) -> list[str]:
+        """Each axis's name with its unit (``"phi [rad]"``), or the bare name without units."""
+        if self.units is None:
+            return list(self.axes)
+        return [f"{a} [{u}]" for a, u in zip(self.axes, self.units, strict=True)]
+
+
+#: The simulation's bounds on the arm length [m] (``dobjax.simulation.rollout``'s defaults): an
+#: arm at or below MIN_LENGTH, or beyond MAX_LENGTH, counts as diverged.
+MIN_LENGTH, MAX_LENGTH = 1e-3, 100.0
+
+
+def _check_arm_length(dist) -> str | None:
+    """The arm's initial length, the reference's l_d(0) plus the offset: a range of which every
+    draw starts the arm out of bounds diverges in every scenario at t = 0 (a range partly out of
+    bounds is a way to test the divergence path: tests/test_evaluate.py)."""
+    from dobjax.scenario import initial_state
+
+    off = dist.initial_offset[ARM_SPEC.components.index("l")]
+    l_ref = float(initial_state(dist.centre)[2])
+    if not l_ref + off.high > MIN_LENGTH:
+        return (
+            f"config key 'distribution.initial_offset.l' = {off.high:g} starts the arm at "
+            f"{l_ref + off.high:g} m, at or below the {MIN_LENGTH:g} m at which the simulation "
+            "stops it as diverged"
+        )
+    if not l_ref + off.low < MAX_LENGTH:
+        return (
+            f"config key 'distribution.initial_offset.l' = {off.low:g} starts the arm at "
+            f"{l_ref + off.low:g} m, beyond the {MAX_LENGTH:g} m at which the simulation "
+            "stops it as diverged"
+        )
+    return None
 
 
 def _distribution(params: dict, bias) -> dict:
@@ -74,6 +115,8 @@ ARM_SPEC = PlantSpec(
     (1.0, 1.0),
     "the telescopic arm of Section 4.1",
     implied=True,
+    units=("rad", "m"),
+    checks=(_check_arm_length,),
 )
 
 TWO_LINK_SPEC = PlantSpec(
@@ -99,9 +142,12 @@ TWO_LINK_SPEC = PlantSpec(
     frozenset({"m1", "m2", "l1", "lc1", "lc2", "I1", "I2"}),
     (1.0, 1.0),  # both joints in rad
     "the planar two-link arm (dobjax.plants.two_link)",
+    units=("rad", "rad"),
 )
 
 _PLANTS: dict[str, PlantSpec] = {s.name: s for s in (ARM_SPEC, TWO_LINK_SPEC)}
+#: The plants this package ships, which :func:`register` does not replace.
+SHIPPED: frozenset[str] = frozenset(_PLANTS)
 
 
 def names() -> tuple[str, ...]:
@@ -119,7 +165,7 @@ def get(name: str) -> PlantSpec:
 def register(spec: PlantSpec) -> PlantSpec:
     """Makes a user's plant known by ``spec.name`` (replacing one of the same name, except the
     shipped ones). Its default distribution must name every parameter of ``spec.nominal``."""
-    if spec.name in ("arm", "two_link") and _PLANTS[spec.name] is not spec:
+    if spec.name in SHIPPED and _PLANTS[spec.name] is not spec:
         raise ValueError(f"plant name {spec.name!r} is taken by a shipped plant")
     fields = set(type(spec.nominal)._fields)
     given = set(spec.distribution.get("params", {}))

@@ -1,23 +1,87 @@
-"""The validated job configuration as typed, frozen objects: a :class:`Config` of one section each.
+"""The job configuration, declared once: every key's default, type, range or choices and a
+one-line description, the typed, frozen :class:`Config` they make, and the walker that checks a
+JSON config against them.
 
-:func:`tuning.config.load` checks a JSON config and returns a :class:`Config`; its JSON form, what
-files record, is :meth:`Config.to_dict` (exactly the validated dict: the values as written, with
-their ints and floats, and the keys in the order of the defaults). :meth:`Config.from_dict`
-builds the objects back from such a dict without checking it (use :func:`tuning.config.load`
-for a dict of unknown origin). Field names are the JSON keys; a JSON list is a tuple here and a
-JSON object that is not a section (a range, the per-component noise, the plant's parameters) a
-read-only :class:`FrozenDict`. This module imports nothing of the project's.
+Each field of a section is declared by :func:`key` (a :class:`Key`: its default, its
+:class:`Check` and its description) or :func:`section`; :func:`walk` reads those declarations
+and nothing else to check a merged JSON config (one-line :class:`ConfigError` messages naming
+the key), to write whole numbers back as ints and fill the controller's ``dt``, and to parse
+each leaf once into its domain type (a :class:`~dobjax.sampling.Range`, the
+:class:`~dobjax.sampling.ScenarioDistribution`, a :class:`~dobjax.sampling.NoiseDistribution`);
+:attr:`Config.parsed` holds those by dotted key. :func:`defaults` and :func:`markdown` (the
+table of ``docs/config.md``: ``python -m tuning.schema --markdown``) read the same declarations.
+The checks that relate several keys (steps per rollout, the pole bound and the step, the control
+period) are :mod:`tuning.config`'s, run after the walk.
+
+:meth:`Config.to_dict` is the JSON form files record (exactly the validated dict: the values as
+written, with their ints and floats, and the keys in the order of the declarations);
+:meth:`Config.from_dict` builds the objects back from such a dict without checking it (use
+:func:`tuning.config.load` for a dict of unknown origin). Field names are the JSON keys; a JSON
+list is a tuple here and a JSON object that is not a section (a range, the per-component noise,
+the plant's parameters) a read-only :class:`FrozenDict`.
 """
 
+# ruff: noqa: RUF009  (the fields' defaults are field() declarations, made by key() and section())
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, fields, is_dataclass
+import copy
+import functools
+import json
+import math
+import sys
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, TypeVar
+
+from dobjax import simulation
+from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
+from tuning import plants, registry
+from tuning.errors import UserError
+
+
+class ConfigError(UserError, ValueError):
+    """An invalid configuration; the message names the key."""
+
 
 #: A range as the JSON writes it: a number (fixed), ``(low, high)`` (uniform) or
 #: ``{"low": .., "high": .., "log": ..}`` (log-uniform where ``log`` is true).
 RangeSpec = float | tuple[float, float] | Mapping[str, Any]
+
+AGGREGATES = ("mean", "cvar", "max")
+METHODS = ("lbfgs", "adam", "cmaes")
+SCHEDULES = ("constant", "cosine")
+# reverse-mode policies besides true / false: those of dobjax.simulation.rollout_summary, and
+# "auto", which lets tuning.objective pick by the memory of the batch
+CHECKPOINTS = ("auto", *(c for c in simulation.CHECKPOINTS if isinstance(c, str)))
+
+#: The largest integer a config takes (a JSON integer beyond it does not fit a float64 exactly).
+MAX_INT = 2**53
+
+# -- ranges that can be simulated (docs/validation.md)
+
+#: The magnitudes a physical quantity of the distribution may take: beyond them a float64
+#: rollout of this arm at dt ~ 1e-3 s loses all precision or overflows to NaN.
+PHYSICAL_MAX = 1e6
+#: The smallest a positive quantity (the mass M, the input gains alpha_m, k_m) may be: the
+#: accelerations scale with its inverse.
+PHYSICAL_MIN = 1e-6
+#: The largest weight or penalty of the cost: a batch's sum of weighted squared errors and its
+#: gradient stay far from float64's 1.8e308.
+WEIGHT_MAX = 1e9
+#: The largest CMA-ES sigma0 and L-BFGS start_spread: a standard deviation in the unconstrained
+#: (logarithmic) variables; e^100 is beyond any gain.
+SPREAD_MAX = 100.0
+#: Optimiser budgets (steps, iterations): the history keeps one row per step.
+MAX_ITERATIONS = 10**6
+#: The most L-BFGS memory pairs and line-search trials.
+MAX_LBFGS = 1000
+
+_SIMULABLE = "beyond it a float64 rollout overflows or loses all precision"
+_OVERFLOW = "the cost of a batch and its gradient would overflow float64"
+_SPREAD = "a standard deviation of the logarithmic gains; e^100 is beyond any gain"
+
+
+# ----------------------------------------------------------------------------- frozen JSON
 
 
 class FrozenDict(Mapping[str, Any]):
@@ -65,12 +129,382 @@ def to_json(value: Any) -> Any:
     return value
 
 
+def show(v, limit: int = 60) -> str:
+    """A value in an error message: its JSON, cut to ``limit`` characters."""
+    try:
+        text = json.dumps(v)
+    except (ValueError, TypeError, RecursionError):
+        text = repr(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# ----------------------------------------------------------------------------- checks
+
+
+class Context:
+    """What the walk knows so far: the parsed value of every key walked, by dotted key (the
+    plant's :class:`~tuning.plants.PlantSpec` under ``"plant"``, the controller's
+    :class:`~tuning.registry.Entry` under ``"controller"``)."""
+
+    def __init__(self) -> None:
+        self.values: dict[str, Any] = {}
+
+    @property
+    def plant(self) -> plants.PlantSpec:
+        return self.values["plant"]
+
+
+class Check:
+    """How one key's JSON value is checked: :meth:`parse` returns ``(json, value)``, the JSON
+    form to record (whole numbers as ints) and the domain value; :meth:`describe` is its type
+    and range for the table of keys."""
+
+    def parse(self, v, key: str, ctx: Context) -> tuple[Any, Any]:
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        raise NotImplementedError
+
+
+def number(v, key: str, *, positive=False, nonneg=False, integer=False) -> float:
+    """A JSON number (not a boolean), finite, whole where ``integer``; errors name the key."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise ConfigError(f"config key '{key}' must be a number, got {show(v)}")
+    if isinstance(v, int) and abs(v) > MAX_INT:
+        raise ConfigError(f"config key '{key}' is too large, got {show(v)}")
+    if not math.isfinite(v):
+        raise ConfigError(f"config key '{key}' must be finite, got {v}")
+    if integer and int(v) != v:
+        raise ConfigError(f"config key '{key}' must be a whole number, got {v}")
+    if positive and not v > 0:
+        raise ConfigError(f"config key '{key}' must be positive, got {v}")
+    if nonneg and v < 0:
+        raise ConfigError(f"config key '{key}' must not be negative, got {v}")
+    return int(v) if integer else float(v)
+
+
+def within(v: float, key: str, bounds: tuple[float, float, str] | None) -> None:
+    """``low <= v <= high`` of ``bounds = (low, high, why)``, if any."""
+    if bounds is not None and not bounds[0] <= v <= bounds[1]:
+        low, high, why = bounds
+        raise ConfigError(f"config key '{key}' = {v:g} is outside [{low:g}, {high:g}]: {why}")
+
+
+def _bounds(positive: bool, nonneg: bool, bounds: tuple | None) -> str:
+    """The range of a number in words, for the table of keys."""
+    low, high = (None, None) if bounds is None else bounds[:2]
+    if positive and (low is None or low <= 0):
+        return " > 0" + ("" if high is None else f", at most {high:g}")
+    if nonneg and (low is None or low < 0):
+        return " >= 0" if high is None else f" in [0, {high:g}]"
+    return "" if low is None else f" in [{low:g}, {high:g}]"
+
+
+@dataclass(frozen=True)
+class Number(Check):
+    """A number; ``whole``: a whole number, recorded as an int (JSON's ``16.0`` is ``16``).
+    ``at_least``, ``below``: bounds of their own message; ``within``: ``(low, high, why)``, the
+    range a rollout can simulate; ``limit``: ``(high, why)``, a size's limit."""
+
+    positive: bool = False
+    nonneg: bool = False
+    whole: bool = False
+    at_least: int | None = None
+    below: float | None = None
+    within: tuple[float, float, str] | None = None
+    limit: tuple[float, str] | None = None
+
+    def parse(self, v, key, ctx):
+        x = number(v, key, positive=self.positive, nonneg=self.nonneg, integer=self.whole)
+        if self.at_least is not None and x < self.at_least:
+            raise ConfigError(f"config key '{key}' must be at least {self.at_least}, got {x}")
+        if self.below is not None and not x < self.below:
+            raise ConfigError(
+                f"config key '{key}' must be in [{0 if self.nonneg else '-inf'}, {self.below:g})"
+                f", got {x}"
+            )
+        if self.limit is not None and x > self.limit[0]:
+            raise ConfigError(
+                f"config key '{key}' = {x:g} is beyond the limit of {self.limit[0]:g} "
+                f"({self.limit[1]})"
+            )
+        within(v, key, self.within)
+        return (x if self.whole else v), x
+
+    def describe(self):
+        text = "whole number" if self.whole else "number"
+        text += _bounds(self.positive, self.nonneg, self.within)
+        if self.at_least is not None:
+            text += f", at least {self.at_least}"
+        if self.below is not None:
+            text += f", below {self.below:g}"
+        if self.limit is not None:
+            text += f", at most {self.limit[0]:g}"
+        return text
+
+
+@dataclass(frozen=True)
+class Nullable(Check):
+    """``null``, or what ``inner`` takes."""
+
+    inner: Check
+
+    def parse(self, v, key, ctx):
+        return (None, None) if v is None else self.inner.parse(v, key, ctx)
+
+    def describe(self):
+        return f"null or {self.inner.describe()}"
+
+
+@dataclass(frozen=True)
+class Choice(Check):
+    """One of ``options`` (or of ``names()``, for the plants and controllers known at the time);
+    ``lookup`` gives the domain value of a name."""
+
+    options: tuple = ()
+    names: Callable[[], tuple] | None = None
+    lookup: Callable[[str], Any] | None = None
+
+    def choices(self) -> tuple:
+        return self.names() if self.names is not None else self.options
+
+    def parse(self, v, key, ctx):
+        options = self.choices()
+        if not isinstance(v, str | bool | int | float | type(None)) or v not in options:
+            raise ConfigError(f"config key '{key}' must be one of {list(options)}, got {show(v)}")
+        return v, (v if self.lookup is None else self.lookup(v))
+
+    def describe(self):
+        return "one of " + ", ".join(f"`{json.dumps(o)}`" for o in self.choices())
+
+
+@dataclass(frozen=True)
+class Flag(Check):
+    """``true`` or ``false`` (``got``: the message shows the value)."""
+
+    got: bool = True
+
+    def parse(self, v, key, ctx):
+        if not isinstance(v, bool):
+            tail = f", got {show(v)}" if self.got else ""
+            raise ConfigError(f"config key '{key}' must be true or false{tail}")
+        return v, v
+
+    def describe(self):
+        return "true or false"
+
+
+@dataclass(frozen=True)
+class FlagOrChoice(Check):
+    """``true``, ``false`` or one of ``options`` (the reverse-mode policy)."""
+
+    options: tuple
+
+    def parse(self, v, key, ctx):
+        if not (isinstance(v, bool) or (isinstance(v, str) and v in self.options)):
+            raise ConfigError(
+                f"config key '{key}' must be true, false, "
+                + ", ".join(json.dumps(c) for c in self.options) + f", got {show(v)}"
+            )  # fmt: skip
+        return v, v
+
+    def describe(self):
+        return "true, false or one of " + ", ".join(f"`{json.dumps(o)}`" for o in self.options)
+
+
+@dataclass(frozen=True)
+class Among(Check):
+    """One of a few whole numbers, in ``unit``."""
+
+    values: tuple[int, ...]
+    unit: str
+
+    def parse(self, v, key, ctx):
+        if isinstance(v, bool) or v not in self.values:
+            raise ConfigError(
+                f"config key '{key}' must be {' or '.join(map(str, self.values))} ({self.unit}), "
+                f"got {json.dumps(v)}"
+            )
+        return v, int(v)
+
+    def describe(self):
+        return " or ".join(map(str, self.values)) + f" ({self.unit})"
+
+
+@dataclass(frozen=True)
+class PerAxis(Check):
+    """A list of one ``item`` per axis (or input) of the plant; ``label(i, axis)`` names the
+    entries in the message; ``nullable``: or ``null``."""
+
+    item: Check
+    what: str
+    label: Callable[[int, str], str]
+    nullable: bool = False
+
+    def parse(self, v, key, ctx):
+        if v is None and self.nullable:
+            return None, None
+        axes = ctx.plant.axes
+        if not isinstance(v, list) or len(v) != len(axes):
+            raise ConfigError(
+                f"config key '{key}' must be {'null or ' if self.nullable else ''}{self.what} ["
+                + ", ".join(self.label(i, a) for i, a in enumerate(axes)) + "]"
+            )  # fmt: skip
+        parsed = tuple(self.item.parse(x, f"{key}[{i}]", ctx)[1] for i, x in enumerate(v))
+        return v, parsed
+
+    def describe(self):
+        return f"{'null or ' if self.nullable else ''}{self.what}, each a {self.item.describe()}"
+
+
+def parse_range(v, key: str, *, positive=False, nonneg=False) -> Range:
+    """A range from its JSON form; errors name the key."""
+    if isinstance(v, dict):
+        unknown = set(v) - {"low", "high", "log"}
+        if unknown:
+            raise ConfigError(f"unknown config key '{key}.{sorted(unknown)[0]}'")
+        if "low" not in v or "high" not in v:
+            raise ConfigError(f"config key '{key}' needs both 'low' and 'high'")
+        low, high, log = v["low"], v["high"], v.get("log", False)
+        if not isinstance(log, bool):
+            raise ConfigError(f"config key '{key}.log' must be true or false")
+    elif isinstance(v, list):
+        if len(v) != 2:
+            raise ConfigError(f"config key '{key}' must be [low, high], got {len(v)} values")
+        (low, high), log = v, False
+    else:
+        low = high = v
+        log = False
+    low = number(low, key, positive=positive, nonneg=nonneg)
+    high = number(high, key, positive=positive, nonneg=nonneg)
+    if low > high:
+        raise ConfigError(f"config key '{key}' is an empty range: low {low} > high {high}")
+    if log and not low > 0:
+        raise ConfigError(f"config key '{key}' is log-uniform and needs low > 0, got {low}")
+    return Range(low, high, log)
+
+
+def is_range_dict(v) -> bool:
+    """A range written as an object (``{"low": .., "high": ..}``), not a section."""
+    return isinstance(v, dict) and set(v) <= {"low", "high", "log"} and "low" in v
+
+
+@dataclass(frozen=True)
+class RangeOf(Check):
+    """A range (:func:`parse_range`) of numbers ``> 0`` or ``>= 0`` if so marked, both ends
+    ``within`` ``(low, high, why)`` if given."""
+
+    positive: bool = False
+    nonneg: bool = False
+    within: tuple[float, float, str] | None = None
+
+    def parse(self, v, key, ctx):
+        r = parse_range(v, key, positive=self.positive, nonneg=self.nonneg)
+        for x in (r.low, r.high):
+            within(x, key, self.within)
+        return v, r
+
+    def describe(self):
+        return "range" + _bounds(self.positive, self.nonneg, self.within)
+
+
+@dataclass(frozen=True)
+class PerComponent(Check):
+    """An object of one ``item`` range per state component of the plant (the arm's phi, dphi,
+    l, dl; a missing one is 0); ``noise``: the value is a
+    :class:`~dobjax.sampling.NoiseDistribution`, or None where every deviation is 0."""
+
+    item: RangeOf
+    noise: bool = False
+
+    def parse(self, v, key, ctx):
+        if not isinstance(v, dict):
+            raise ConfigError(f"config key '{key}' must be an object")
+        components = ctx.plant.components
+        ranges = tuple(self.item.parse(v.get(k, 0.0), f"{key}.{k}", ctx)[1] for k in components)
+        unknown = set(v) - set(components)
+        if unknown:
+            raise ConfigError(f"unknown config key '{key}.{sorted(unknown)[0]}'")
+        if not self.noise:
+            return v, ranges
+        if all(r.low == 0.0 and r.high == 0.0 for r in ranges):
+            return v, None
+        return v, NoiseDistribution(ranges)
+
+    def describe(self):
+        return f"per state component: {self.item.describe()}"
+
+
+@dataclass(frozen=True)
+class Params(Check):
+    """An object of one range per parameter of the plant: those its spec marks positive in
+    ``[PHYSICAL_MIN, PHYSICAL_MAX]``, the others in ``[0, PHYSICAL_MAX]``."""
+
+    def parse(self, v, key, ctx):
+        if not isinstance(v, dict):
+            raise ConfigError(f"config key '{key}' must be an object")
+        spec = ctx.plant
+        names = type(spec.nominal)._fields
+        unknown = set(v) - set(names)
+        if unknown:
+            raise ConfigError(f"unknown config key '{key}.{sorted(unknown)[0]}'")
+        out = []
+        for f in names:
+            if f not in v:
+                raise ConfigError(f"config key '{key}.{f}' is missing")
+            pos = f in spec.positive
+            bounds = (PHYSICAL_MIN if pos else 0.0, PHYSICAL_MAX, _SIMULABLE)
+            check = RangeOf(positive=pos, nonneg=not pos, within=bounds)
+            out.append(check.parse(v[f], f"{key}.{f}", ctx)[1])
+        return v, type(spec.nominal)(*out)
+
+    def describe(self):
+        return (
+            f"one range per parameter of the plant, in [{PHYSICAL_MIN:g}, {PHYSICAL_MAX:g}] "
+            f"(those the plant marks positive) or [0, {PHYSICAL_MAX:g}]"
+        )
+
+
+# ----------------------------------------------------------------------------- declarations
+
+
+@dataclass(frozen=True)
+class Key:
+    """One config key: its ``default`` (a JSON value, or a function of the
+    :class:`~tuning.plants.PlantSpec` for the keys that depend on the plant), its ``check``,
+    its one-line description, and ``fill``, the value a ``null`` stands for (a function of the
+    walk's :class:`Context`)."""
+
+    default: Any
+    check: Check
+    doc: str
+    fill: Callable[[Context], Any] | None = None
+
+    def default_for(self, spec: plants.PlantSpec) -> Any:
+        d = self.default(spec) if callable(self.default) else self.default
+        return copy.deepcopy(d)
+
+
+_KEY, _SECTION, _DOC = "key", "section", "doc"
+
+
+def key(default, check: Check, doc: str, *, fill=None):
+    """A field declared as a config key (:class:`Key`)."""
+    return field(metadata={_KEY: Key(default, check, doc, fill)})
+
+
+def section(cls: type[Section], doc: str):
+    """A field holding a section of the config."""
+    return field(metadata={_SECTION: cls, _DOC: doc})
+
+
 S = TypeVar("S", bound="Section")
 
 
 @dataclass(frozen=True)
 class Section:
-    """A section of the config; its fields are the section's JSON keys, in their order."""
+    """A section of the config; its fields are the section's JSON keys, in their order, each
+    declared by :func:`key` or :func:`section`."""
 
     @classmethod
     def from_dict(cls: type[S], d: Mapping[str, Any]) -> S:
@@ -82,141 +516,440 @@ class Section:
                 f"not a validated config section {cls.__name__}: unknown keys {extra}, "
                 f"missing keys {missing}"
             )
-        return cls(**{n: _build(cls, n, d[n]) for n in names})
+        return cls(**{f.name: _build(f, d[f.name]) for f in fields(cls)})
 
     def to_dict(self) -> dict[str, Any]:
         """The section's JSON form."""
         return to_json(self)
 
+    @classmethod
+    def domain(cls, values: Mapping[str, Any], prefix: str, ctx: Context) -> Any:
+        """The section's domain value from its fields' (None: the section has none)."""
+        return None
 
-def _build(cls, name: str, value):
-    section = _SECTIONS.get(name) if cls is Config else None
-    return section.from_dict(value) if section is not None else freeze(value)
+
+def _build(f, value):
+    sub = f.metadata.get(_SECTION)
+    return sub.from_dict(value) if sub is not None else freeze(value)
+
+
+def _noise_doc(what: str) -> str:
+    return f"standard deviation of the noise on each measured state component, {what}"
+
+
+def _per_axis(label: str) -> Callable[[int, str], str]:
+    return (lambda i, a: f"w_{a}") if label == "w" else (lambda i, a: f"u{i + 1}")
 
 
 @dataclass(frozen=True)
 class SimulationConfig(Section):
-    horizon: float  # [s]
-    dt: float  # [s]; the controller's default filled in
-    checkpoint: bool | str  # the reverse-mode policy, or "auto"
-    control_period: float | None  # [s]; None: the continuous-time controller
-    control_delay: int  # periods, 0 or 1
+    horizon: float = key(5.0, Number(positive=True), "simulated time of a rollout [s]")
+    dt: float = key(
+        None, Number(positive=True),
+        "integration step (RK4) [s]; null: the controller's default step",
+        fill=lambda ctx: ctx.values["controller"].dt,
+    )  # fmt: skip
+    checkpoint: bool | str = key(
+        "auto", FlagOrChoice(CHECKPOINTS),
+        "reverse-mode checkpoint policy of the rollout; \"auto\" picks by the batch's memory",
+    )  # fmt: skip
+    control_period: float | None = key(
+        None, Nullable(Number(positive=True)),
+        "sample period of the sampled-data controller (a whole number of steps dt, zero-order "
+        "hold) [s]; null: the continuous-time controller",
+    )  # fmt: skip
+    control_delay: int = key(
+        0, Among((0, 1), "periods"),
+        "periods between a sample and the command it gives (needs control_period)",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
 class ActuatorConfig(Section):
-    limit: tuple[float, ...] | None  # one positive bound per input
-    anti_windup: bool
+    limit: tuple[float, ...] | None = key(
+        None,
+        PerAxis(Number(positive=True), "one positive bound per input", _per_axis("u"), True),
+        "actuator bound per input: the plant gets clip(u, -limit, limit); null: no limit",
+    )
+    anti_windup: bool = key(
+        True, Flag(), "the DOB's observer is driven by the applied input (docs/deployment.md)"
+    )
+
+
+def _weight(doc: str):
+    return key(0.0, Number(nonneg=True, within=(0.0, WEIGHT_MAX, _OVERFLOW)), doc)
 
 
 @dataclass(frozen=True)
 class ObjectiveConfig(Section):
-    error_weights: tuple[float, ...]  # one per axis
-    control_weight: float
-    smoothness_weight: float
-    aggregate: str  # "mean", "cvar" or "max"
-    cvar_alpha: float
-    divergence_penalty: float
+    error_weights: tuple[float, ...] = key(
+        lambda spec: list(spec.error_weights),
+        PerAxis(
+            Number(nonneg=True, within=(0.0, WEIGHT_MAX, _OVERFLOW)), "one weight per axis",
+            _per_axis("w"),
+        ),
+        "weight of each axis's squared tracking error in the cost (from the plant)",
+    )  # fmt: skip
+    control_weight: float = _weight("weight of the squared control input in the cost")
+    smoothness_weight: float = _weight("weight of the control's squared rate of change")
+    aggregate: str = key(
+        "mean", Choice(AGGREGATES), "how the batch's costs combine: mean, CVaR or worst case"
+    )
+    cvar_alpha: float = key(
+        0.9, Number(nonneg=True, below=1.0), "the CVaR's level: the mean of the worst 1 - alpha"
+    )
+    divergence_penalty: float = key(
+        10.0,
+        Number(nonneg=True, within=(0.0, WEIGHT_MAX, _OVERFLOW)),
+        "cost added for a diverged rollout",
+    )
 
 
 @dataclass(frozen=True)
 class TrainingConfig(Section):
-    batch: int
-    heldout_batch: int
-    measurement_noise: Mapping[str, RangeSpec]  # state component -> standard deviation
-    continuation: bool  # tune the ideal loop first (tuning.config.ideal_loop)
+    batch: int = key(16, Number(positive=True, whole=True), "training scenarios of the cost")
+    heldout_batch: int = key(
+        64, Number(positive=True, whole=True), "held-out scenarios the result is measured on"
+    )
+    measurement_noise: Mapping[str, RangeSpec] = key(
+        lambda spec: dict.fromkeys(spec.components, 0.0),
+        PerComponent(RangeOf(nonneg=True), noise=True),
+        _noise_doc("for the training and held-out batches (drawn once from the seed)"),
+    )
+    continuation: bool = key(
+        False, Flag(got=True),
+        "tune the ideal loop first (no period, delay, limit or noise), then this one from it",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
 class OptimizerConfig(Section):
     """The method, the budget of Adam and CMA-ES (``steps``), and Adam's settings."""
 
-    method: str  # "lbfgs", "adam" or "cmaes"
-    steps: int
-    learning_rate: float
-    schedule: str  # "constant" or "cosine"
-    warmup_steps: int
-    clip_norm: float
-    checkpoint_every: int
+    method: str = key("lbfgs", Choice(METHODS), "the tuner: L-BFGS, Adam or CMA-ES")
+    steps: int = key(
+        150,
+        Number(nonneg=True, whole=True, limit=(MAX_ITERATIONS, "the history keeps a row per step")),
+        "budget of Adam (steps) and CMA-ES (in Adam steps x batch)",
+    )
+    learning_rate: float = key(0.3, Number(positive=True), "Adam's peak learning rate")
+    schedule: str = key("cosine", Choice(SCHEDULES), "Adam's learning-rate schedule")
+    warmup_steps: int = key(10, Number(nonneg=True, whole=True), "Adam's linear warm-up steps")
+    clip_norm: float = key(1.0, Number(positive=True), "Adam's gradient-norm clip")
+    checkpoint_every: int = key(
+        10, Number(positive=True, whole=True), "steps between checkpoints of the tuner's state"
+    )
 
 
 @dataclass(frozen=True)
 class LbfgsConfig(Section):
-    iterations: int
-    memory: int
-    linesearch_steps: int
-    first_step: float
-    grad_tol: float
-    stall_tol: float
-    stall_iterations: int
-    starts: int
-    start_spread: float
+    iterations: int = key(
+        150,
+        Number(nonneg=True, whole=True, limit=(MAX_ITERATIONS, "the history keeps a row per step")),
+        "L-BFGS's budget of iterations",
+    )
+    memory: int = key(
+        10,
+        Number(
+            positive=True, whole=True,
+            limit=(MAX_LBFGS, "the pairs of vectors L-BFGS keeps, allocated up front"),
+        ),
+        "curvature pairs kept",
+    )  # fmt: skip
+    linesearch_steps: int = key(
+        20,
+        Number(positive=True, whole=True, limit=(MAX_LBFGS, "the trials of one line search")),
+        "most trials of one line search",
+    )
+    first_step: float = key(0.1, Number(positive=True), "length of the first iteration's step")
+    grad_tol: float = key(1e-10, Number(nonneg=True), "stop when the gradient's norm is below")
+    stall_tol: float = key(
+        1e-4, Number(nonneg=True), "relative decrease of the cost that counts as progress"
+    )
+    stall_iterations: int = key(
+        5, Number(positive=True, whole=True), "stop after this many iterations without progress"
+    )
+    starts: int = key(
+        1, Number(positive=True, whole=True),
+        "starting points run in one batch (the start and seeded perturbations), the best kept",
+    )  # fmt: skip
+    start_spread: float = key(
+        0.3,
+        Number(nonneg=True, within=(0.0, SPREAD_MAX, _SPREAD)),
+        "standard deviation of the starts' perturbations of the free variables",
+    )
 
 
 @dataclass(frozen=True)
 class CmaesConfig(Section):
-    popsize: int
-    sigma0: float
+    popsize: int = key(8, Number(positive=True, whole=True, at_least=2), "CMA-ES's population")
+    sigma0: float = key(
+        0.3,
+        Number(positive=True, within=(0.0, SPREAD_MAX, _SPREAD)),
+        "CMA-ES's initial standard deviation of the free variables",
+    )
 
 
 @dataclass(frozen=True)
 class ConstraintsConfig(Section):
-    max_pole: float  # [1/s]
-    min_margin: float
-    barrier: float
+    max_pole: float = key(
+        200.0, Number(positive=True),
+        "no design pole faster [1/s]; simulation.dt (and control_period) must resolve it",
+    )  # fmt: skip
+    min_margin: float = key(
+        0.05, Number(nonneg=True), "least margin of the correction gain's Eq. (5)"
+    )
+    barrier: float = key(
+        0.01,
+        Number(nonneg=True, within=(0.0, WEIGHT_MAX, _OVERFLOW)),
+        "weight of Adam's log-barrier on the constraints",
+    )
+
+
+def _from_distribution(name: str):
+    return lambda spec: spec.distribution[name]
+
+
+_SIM = (-PHYSICAL_MAX, PHYSICAL_MAX, _SIMULABLE)
 
 
 @dataclass(frozen=True)
 class DistributionConfig(Section):
-    """The scenario distribution as written; :func:`tuning.config.distribution` gives the
-    :class:`~dobjax.sampling.ScenarioDistribution`."""
+    """The scenario distribution as written; its domain value (:func:`tuning.config.distribution`)
+    is the :class:`~dobjax.sampling.ScenarioDistribution` centred on the plant's scenario."""
 
-    params: Mapping[str, RangeSpec]  # plant parameter -> range
-    amplitude_scale: RangeSpec
-    frequency_scale: RangeSpec
-    phase: RangeSpec
-    bias: RangeSpec
-    initial_offset: Mapping[str, RangeSpec]  # state component -> range
+    params: Mapping[str, RangeSpec] = key(
+        _from_distribution("params"), Params(), "range of each parameter of the plant"
+    )
+    amplitude_scale: RangeSpec = key(
+        _from_distribution("amplitude_scale"), RangeOf(nonneg=True, within=_SIM),
+        "factor on each disturbance harmonic's amplitude",
+    )  # fmt: skip
+    frequency_scale: RangeSpec = key(
+        _from_distribution("frequency_scale"),
+        RangeOf(positive=True, within=(PHYSICAL_MIN, PHYSICAL_MAX, _SIMULABLE)),
+        "factor on each disturbance harmonic's frequency",
+    )
+    phase: RangeSpec = key(
+        _from_distribution("phase"), RangeOf(within=_SIM), "phase of each harmonic [rad]"
+    )
+    bias: RangeSpec = key(
+        _from_distribution("bias"), RangeOf(within=_SIM), "constant disturbance per axis"
+    )
+    initial_offset: Mapping[str, RangeSpec] = key(
+        lambda spec: dict.fromkeys(spec.components, 0.0),
+        PerComponent(RangeOf(within=_SIM)),
+        "offset of each state component from the reference's start",
+    )
+
+    @classmethod
+    def domain(cls, values, prefix, ctx) -> ScenarioDistribution:
+        """The distribution with ``centre=None``: :func:`tuning.config.distribution` puts the
+        plant's scenario there at each call (its arrays take the precision of the moment)."""
+        v = {f.name: values[prefix + f.name] for f in fields(cls)}
+        return ScenarioDistribution(centre=None, **v)
 
 
 @dataclass(frozen=True)
 class EvaluationConfig(Section):
-    scenarios: int
-    seed: int
-    chunk: int | None  # None: derived from memory_budget_mib
-    memory_budget_mib: float
-    include_paper: bool
-    measurement_noise: Mapping[str, RangeSpec]  # state component -> standard deviation
+    scenarios: int = key(1024, Number(positive=True, whole=True), "scenarios of dobjax evaluate")
+    seed: int = key(
+        0, Number(nonneg=True, whole=True), "seed of the evaluation's scenarios (below 2**31 - 1)"
+    )
+    chunk: int | None = key(
+        None, Nullable(Number(positive=True, whole=True)),
+        "scenarios per compiled batch; null: derived from memory_budget_mib",
+    )  # fmt: skip
+    memory_budget_mib: float = key(
+        1024, Number(positive=True), "memory per device for one chunk [MiB]"
+    )
+    include_paper: bool = key(True, Flag(got=False), "evaluate the paper's gains too")
+    measurement_noise: Mapping[str, RangeSpec] = key(
+        lambda spec: dict.fromkeys(spec.components, 0.0),
+        PerComponent(RangeOf(nonneg=True, within=(0.0, PHYSICAL_MAX, _SIMULABLE)), noise=True),
+        _noise_doc("for dobjax evaluate"),
+    )
 
 
 @dataclass(frozen=True)
 class Config(Section):
     """A validated job configuration (:func:`tuning.config.load`)."""
 
-    plant: str
-    controller: str
-    seed: int
-    simulation: SimulationConfig
-    actuator: ActuatorConfig
-    objective: ObjectiveConfig
-    training: TrainingConfig
-    optimizer: OptimizerConfig
-    lbfgs: LbfgsConfig
-    cmaes: CmaesConfig
-    constraints: ConstraintsConfig
-    distribution: DistributionConfig
-    evaluation: EvaluationConfig
+    plant: str = key(
+        "arm", Choice(names=plants.names, lookup=plants.get), "the plant (tuning.plants)"
+    )
+    controller: str = key(
+        "dob", Choice(names=lambda: registry.NAMES, lookup=registry.get),
+        "the controller (tuning.registry)",
+    )  # fmt: skip
+    seed: int = key(0, Number(nonneg=True, whole=True), "seed of the tuning job (below 2**31 - 1)")
+    simulation: SimulationConfig = section(SimulationConfig, "the rollout")
+    actuator: ActuatorConfig = section(ActuatorConfig, "the actuator")
+    objective: ObjectiveConfig = section(ObjectiveConfig, "the tuning cost")
+    training: TrainingConfig = section(TrainingConfig, "the batches of dobjax tune")
+    optimizer: OptimizerConfig = section(OptimizerConfig, "the method, and Adam's settings")
+    lbfgs: LbfgsConfig = section(LbfgsConfig, "L-BFGS, the default method")
+    cmaes: CmaesConfig = section(CmaesConfig, "CMA-ES")
+    constraints: ConstraintsConfig = section(ConstraintsConfig, "the tuner's constraints")
+    distribution: DistributionConfig = section(DistributionConfig, "the scenario distribution")
+    evaluation: EvaluationConfig = section(EvaluationConfig, "dobjax evaluate")
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without :attr:`parsed` (it holds functions), which is parsed again on use."""
+        state = dict(vars(self))
+        state.pop("parsed", None)
+        return state
+
+    @functools.cached_property
+    def parsed(self) -> Mapping[str, Any]:
+        """Every key's domain value by dotted key (``"distribution"``,
+        ``"training.measurement_noise"``, ``"plant"``, ...): set by :func:`parse`, or parsed
+        here on first use for a config built otherwise (:meth:`from_dict`,
+        ``dataclasses.replace``)."""
+        return walk(self.to_dict())
 
 
-_SECTIONS: dict[str, type[Section]] = {
-    "simulation": SimulationConfig,
-    "actuator": ActuatorConfig,
-    "objective": ObjectiveConfig,
-    "training": TrainingConfig,
-    "optimizer": OptimizerConfig,
-    "lbfgs": LbfgsConfig,
-    "cmaes": CmaesConfig,
-    "constraints": ConstraintsConfig,
-    "distribution": DistributionConfig,
-    "evaluation": EvaluationConfig,
-}
+# ----------------------------------------------------------------------------- the walker
+
+
+def walk(d: dict, cls: type[Section] = Config, prefix: str = "", ctx=None) -> FrozenDict:
+    """Checks a merged JSON config (or section) against the declarations, in their order;
+    writes whole numbers back as ints and fills what ``null`` stands for, in place. Returns
+    the domain value of every key and of every section that has one, by dotted key."""
+    ctx = Context() if ctx is None else ctx
+    names = [f.name for f in fields(cls)]
+    unknown = set(d) - set(names)
+    if unknown:
+        raise ConfigError(f"unknown config key '{prefix}{sorted(unknown)[0]}'")
+    for f in fields(cls):
+        path = prefix + f.name
+        if f.name not in d:
+            raise ConfigError(f"config key '{path}' is missing")
+        sub = f.metadata.get(_SECTION)
+        if sub is not None:
+            if not isinstance(d[f.name], dict):
+                raise ConfigError(f"config key '{path}' must be an object")
+            walk(d[f.name], sub, path + ".", ctx)
+            dom = sub.domain(ctx.values, path + ".", ctx)
+            if dom is not None:
+                ctx.values[path] = dom
+            continue
+        k: Key = f.metadata[_KEY]
+        v = d[f.name]
+        if v is None and k.fill is not None:
+            v = k.fill(ctx)
+        d[f.name], ctx.values[path] = k.check.parse(v, path, ctx)
+    return FrozenDict(ctx.values)
+
+
+def parse(d: dict) -> Config:
+    """The :class:`Config` of a merged JSON config, checked key by key (:func:`walk`, which
+    completes ``d`` in place), its :attr:`Config.parsed` set from the same walk."""
+    values = walk(d)
+    cfg = Config.from_dict(d)
+    vars(cfg)["parsed"] = values  # the cached_property's slot: parsed once
+    return cfg
+
+
+def declarations(cls: type[Section] = Config, prefix: str = "") -> Iterator[tuple[str, Key]]:
+    """``(dotted key, Key)`` of every key, in order."""
+    for f in fields(cls):
+        sub = f.metadata.get(_SECTION)
+        if sub is not None:
+            yield from declarations(sub, prefix + f.name + ".")
+        else:
+            yield prefix + f.name, f.metadata[_KEY]
+
+
+def declaration(path: str) -> Key:
+    """The :class:`Key` of a dotted key (``KeyError`` if none)."""
+    return dict(declarations())[path]
+
+
+def defaults(plant: str = "arm") -> dict[str, Any]:
+    """The defaults' JSON form for the plant of that name (``ValueError`` if unknown)."""
+    spec = plants.get(plant)
+
+    def build(cls):
+        out = {}
+        for f in fields(cls):
+            sub = f.metadata.get(_SECTION)
+            out[f.name] = build(sub) if sub is not None else f.metadata[_KEY].default_for(spec)
+        return out
+
+    cfg = build(Config)
+    cfg["plant"] = plant
+    return cfg
+
+
+# ----------------------------------------------------------------------------- the table
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def markdown() -> str:
+    """``docs/config.md``: every key with its default, type and range, and description."""
+    lines = [
+        "# Configuration keys",
+        "",
+        "<!-- Generated from the declarations of tuning/schema.py by "
+        "`python -m tuning.schema --markdown > docs/config.md`; edit those, not this file. -->",
+        "",
+        "A config file is a JSON object merged over these defaults (`dobjax config` prints the",
+        "effective one). A range is a number (fixed), `[low, high]` (uniform) or",
+        '`{"low": .., "high": .., "log": true}` (log-uniform). Keys marked *plant* take their',
+        "default from the plant (`tuning/plants.py`); the defaults shown are the arm's, then the",
+        "two-link arm's where they differ.",
+        "",
+        "Besides each key's own check, `tuning.config` checks the keys together: the controller",
+        "exists for the plant; `simulation.horizon` is a whole number of steps `dt`, at most",
+        "10^6 of them; `constraints.max_pole * simulation.dt <= 0.2`; `control_period` is a",
+        "whole number of steps with `max_pole * control_period <= 0.5`, and `control_delay` 1",
+        "needs it; the plant's own checks (the arm's initial length); the sizes of",
+        "`tuning.limits` (docs/validation.md).",
+        "",
+    ]
+    arm = defaults("arm")
+    others = [(p, defaults(p)) for p in plants.names() if p != "arm"]
+
+    def at(d, path):
+        for part in path.split("."):
+            d = d[part]
+        return d
+
+    current = None
+    for path, k in declarations():
+        head = path.rpartition(".")[0]
+        if head != current:
+            title = f"`{head}`: {_section_doc(head)}" if head else "Top level"
+            lines += ["", f"## {title}", "", "| key | default | type | description |"]
+            lines.append("|---|---|---|---|")
+            current = head
+        default = f"`{json.dumps(at(arm, path))}`"
+        if callable(k.default):
+            default += "".join(f"; {p}: `{json.dumps(at(d, path))}`" for p, d in others
+                               if at(d, path) != at(arm, path))  # fmt: skip
+            default = f"*plant* {default}"
+        lines.append(
+            f"| `{path}` | {_cell(default)} | {_cell(k.check.describe())} | {_cell(k.doc)} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _section_doc(name: str) -> str:
+    return next(f.metadata[_DOC] for f in fields(Config) if f.name == name)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv != ["--markdown"]:
+        print("usage: python -m tuning.schema --markdown", file=sys.stderr)
+        return 2
+    sys.stdout.write(markdown())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
