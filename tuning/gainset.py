@@ -38,24 +38,20 @@ def versions() -> dict[str, str]:
     return out
 
 
-def _plain(tree):
-    return jax.tree.map(lambda v: np.asarray(v).tolist(), tree)
-
-
 def variables_to_json(z) -> dict[str, Any]:
     return {k: np.asarray(v).tolist() for k, v in z._asdict().items()}
 
 
 def describe_gains(controller: str, gains, plant: str = "arm") -> dict[str, Any]:
-    """Named plain numbers for a gains pytree; for the DOB also the derived P and K_o."""
+    """Named plain numbers for a gains pytree, and what the controller's parameterisation
+    derives from them (``Parameterisation.derived``: the DOB's Q per axis, P and K_o)."""
     param = pz.for_controller(controller, plant)
     named = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in param.names(gains).items()}
     out: dict[str, Any] = {"gains": named}
-    if controller == "dob":
-        Q = pz.dob_weight(gains)
-        for i, a in enumerate(plants.get(plant).axes):
-            out["gains"][f"Q_{a}"] = np.asarray(Q[i]).tolist()
-        out["derived"] = {"P": _plain(gains.P), "K_o": _plain(gains.K_o)}
+    if param.derived is not None:
+        more, derived = param.derived(gains)
+        out["gains"].update(more)
+        out["derived"] = derived
     return out
 
 

@@ -62,6 +62,9 @@ class Parameterisation(NamedTuple):
     pole_slacks: Callable[[Any, float], Array]  # (k',) > 0 exactly when every pole is < max_pole
     margins: Callable[[Any], Array]  # (j,) the correction-gain margin of each axis (j may be 0)
     names: Callable[[Any], dict[str, Any]]  # gains as named plain numbers, for files
+    # what a gain file records beside the named gains: (more named gains, derived quantities);
+    # None: nothing (the DOB's Q per axis, and its derived P and K_o)
+    derived: Callable[[Any], tuple[dict[str, Any], dict[str, Any]]] | None = None
 
     def fastest_pole(self, z) -> Array:
         """The largest ``|pole|`` of the design [1/s]."""
@@ -279,44 +282,79 @@ def _k_names(g):
     return {f"k{i + 1}": v for i, v in enumerate(np.asarray(g.k))}
 
 
+def _dob(axes) -> Parameterisation:
+    return Parameterisation(
+        "dob",
+        _dob_to_gains,
+        lambda g: _dob_from_design(g.k, g.observer, dob_weight(g)),
+        _dob_poles,
+        _dob_pole_slacks,
+        _dob_margins,
+        _dob_names(axes),
+        _dob_derived(axes),
+    )
+
+
+def _dob_derived(axes):
+    def derived(g: ctl.DOBGains):
+        Q = dob_weight(g)
+        plain = {k: np.asarray(v).tolist() for k, v in (("P", g.P), ("K_o", g.K_o))}
+        return {f"Q_{a}": np.asarray(Q[i]).tolist() for i, a in enumerate(axes)}, plain
+
+    return derived
+
+
+def _sliding_mode(axes) -> Parameterisation:
+    return Parameterisation(
+        "sliding_mode", _smc_to_gains, _smc_from_gains, _smc_poles, _smc_pole_slacks, _no_margin,
+        lambda g: {"lambda": np.asarray(g.lam).tolist(), "kappa": np.asarray(g.kappa).tolist(),
+                   "boundary": np.asarray(g.boundary).tolist()},
+    )  # fmt: skip
+
+
+def _adaptive(axes) -> Parameterisation:
+    return Parameterisation(
+        "adaptive", _ad_to_gains, _ad_from_gains, _ad_poles, _ad_pole_slacks, _no_margin,
+        lambda g: {**_k_names(g), "observer_phi": np.asarray(g.observer[0]).tolist(),
+                   "observer_l": np.asarray(g.observer[1]).tolist(),
+                   "P_phi": np.asarray(g.P[0]).tolist(), "P_l": np.asarray(g.P[1]).tolist()},
+    )  # fmt: skip
+
+
+def _computed_torque(axes) -> Parameterisation:
+    return Parameterisation(
+        "computed_torque",
+        lambda z: ctl.ComputedTorqueGains(jnp.exp(z.log_k)),
+        lambda g: ComputedTorqueVariables(jnp.log(jnp.asarray(g.k))),
+        lambda z: _tracking_poles(jnp.exp(z.log_k)),
+        lambda z, max_pole: _tracking_within(jnp.exp(z.log_k), max_pole),
+        _no_margin,
+        _k_names,
+    )
+
+
+#: The parameterisations by the key a controller's spec names
+#: (:attr:`tuning.registry.Entry.parameterisation`), each a function of the plant's axes (which
+#: name the gains in files). The registry names them rather than holding them: this module
+#: reads the registry, so the registry does not import it.
+PARAMETERISATIONS: dict[str, Callable[[tuple[str, ...]], Parameterisation]] = {
+    "dob": _dob,
+    "sliding_mode": _sliding_mode,
+    "adaptive": _adaptive,
+    "computed_torque": _computed_torque,
+}
+
+
 def for_controller(name: str, plant: str = "arm") -> Parameterisation:
     """The parameterisation of one controller (``dob``, ``sliding_mode``, ``adaptive``, ...)
-    on the plant of that name (:mod:`tuning.plants`: it names the axes in files)."""
+    on the plant of that name (:mod:`tuning.plants`: it names the axes in files); the
+    controller's spec (:mod:`tuning.registry`) says which. ``ValueError`` for an unknown
+    controller."""
+    from tuning import registry
+
     axes = plants.get(plant).axes
-    if name == "dob":
-        return Parameterisation(
-            name,
-            _dob_to_gains,
-            lambda g: _dob_from_design(g.k, g.observer, dob_weight(g)),
-            _dob_poles,
-            _dob_pole_slacks,
-            _dob_margins,
-            _dob_names(axes),
-        )
-    if name == "sliding_mode":
-        return Parameterisation(
-            name, _smc_to_gains, _smc_from_gains, _smc_poles, _smc_pole_slacks, _no_margin,
-            lambda g: {"lambda": np.asarray(g.lam).tolist(), "kappa": np.asarray(g.kappa).tolist(),
-                       "boundary": np.asarray(g.boundary).tolist()},
-        )  # fmt: skip
-    if name == "adaptive":
-        return Parameterisation(
-            name, _ad_to_gains, _ad_from_gains, _ad_poles, _ad_pole_slacks, _no_margin,
-            lambda g: {**_k_names(g), "observer_phi": np.asarray(g.observer[0]).tolist(),
-                       "observer_l": np.asarray(g.observer[1]).tolist(),
-                       "P_phi": np.asarray(g.P[0]).tolist(), "P_l": np.asarray(g.P[1]).tolist()},
-        )  # fmt: skip
-    if name == "computed_torque":
-        return Parameterisation(
-            name,
-            lambda z: ctl.ComputedTorqueGains(jnp.exp(z.log_k)),
-            lambda g: ComputedTorqueVariables(jnp.log(jnp.asarray(g.k))),
-            lambda z: _tracking_poles(jnp.exp(z.log_k)),
-            lambda z, max_pole: _tracking_within(jnp.exp(z.log_k), max_pole),
-            _no_margin,
-            _k_names,
-        )
-    raise ValueError(f"unknown controller {name!r}")
+    build = PARAMETERISATIONS[registry.get(name).parameterisation]
+    return build(axes)._replace(name=name)
 
 
 def dob_weight(g):

@@ -1,15 +1,17 @@
 """The controllers the commands know, by name: the one place that lists them.
 
-Each :class:`Entry` holds what the edge needs of a controller besides its parameterisation
-(:func:`tuning.parameterisation.for_controller`, which reads the gains this registry gives):
-the factory that designs it on a model, the paper's gains (Section 5) and the default
-integration step of ``dobjax tune`` and ``dobjax evaluate``. The command line's choices, the
-config's validation, the objective, the evaluation and the benchmark read it.
+Each :class:`Entry` is a controller's spec: its display name, the factory that designs it on a
+model, its parameterisation (the name of its map in
+:data:`tuning.parameterisation.PARAMETERISATIONS`, which also says what a gain file derives from
+the gains), the paper's gains by plant (Section 5: the arm's) and the per-axis start on any
+other plant, and the default integration step of ``dobjax tune`` and ``dobjax evaluate``. The
+command line's choices, the config's validation, the parameterisation, the gain files, the
+objective, the evaluation and the benchmark read it; none of them branches on a name.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 import jax.numpy as jnp
@@ -23,11 +25,19 @@ from tuning import plants
 
 class Entry(NamedTuple):
     name: str
+    display: str  # the name in prose and figures
     factory: Callable[..., Controller]  # factory(model, plant=...): designed on a model
-    paper_gains: Callable[[], Any]  # the gains of Section 5 (the tuner's default start)
+    parameterisation: str  # its key in tuning.parameterisation.PARAMETERISATIONS
     dt: float  # default integration step [s] of tune and evaluate
-    per_axis: Callable[[int], Any] | None = None  # the start on a plant of n axes (not the arm)
+    # the tuner's default start on the plants the paper designs it for, by plant name (the
+    # gains of Section 5 on the arm)
+    gains: Mapping[str, Callable[[], Any]]
+    per_axis: Callable[[int], Any] | None = None  # the start on any other plant of n axes
     anti_windup: bool = False  # factory(..., input_limit=) drives its states by the applied input
+
+    def paper_gains(self) -> Any:
+        """The gains of Section 5, on the arm."""
+        return self.gains[plants.ARM_SPEC.name]()
 
 
 #: The adaptive loop is stiff (closed-loop Jacobian eigenvalues near 1e3 1/s at the paper's
@@ -36,24 +46,26 @@ class Entry(NamedTuple):
 CONTROLLERS: dict[str, Entry] = {
     e.name: e
     for e in (
-        Entry("dob", ctl.dob, paper.dob_gains, paper.DT, lambda n: _dob_per_axis(n), True),
         Entry(
-            "sliding_mode",
-            ctl.sliding_mode,
-            paper.sliding_mode_gains,
-            paper.DT,
+            "dob", "DOB", ctl.dob, "dob", paper.DT, {plants.ARM_SPEC.name: paper.dob_gains},
+            lambda n: _dob_per_axis(n), anti_windup=True,
+        ),
+        Entry(
+            "sliding_mode", "sliding mode", ctl.sliding_mode, "sliding_mode", paper.DT,
+            {plants.ARM_SPEC.name: paper.sliding_mode_gains},
             lambda n: ctl.SlidingModeGains(*(jnp.full(n, v) for v in (15.0, 25.0, 0.05))),
         ),
-        Entry("adaptive", ctl.adaptive, paper.adaptive_gains, 2.5e-4),
         Entry(
-            "computed_torque",
-            ctl.computed_torque,
-            paper.computed_torque_gains,
-            paper.DT,
+            "adaptive", "adaptive", ctl.adaptive, "adaptive", 2.5e-4,
+            {plants.ARM_SPEC.name: paper.adaptive_gains},
+        ),
+        Entry(
+            "computed_torque", "computed torque", ctl.computed_torque, "computed_torque",
+            paper.DT, {plants.ARM_SPEC.name: paper.computed_torque_gains},
             lambda n: ctl.ComputedTorqueGains(jnp.tile(jnp.asarray(paper.K_TRACKING[:2]), n)),
         ),
     )
-}
+}  # fmt: skip
 
 #: The names, in the order the command line offers them.
 NAMES: tuple[str, ...] = tuple(CONTROLLERS)
@@ -94,11 +106,14 @@ def controller(name: str, model: Any = None, *, plant: str = "arm", input_limit=
 
 def paper_gains(name: str, plant: str = "arm"):
     """The tuner's default start for the controller of that name: the paper's gains on the arm
-    (Section 5), the paper's per-axis design repeated on every axis of another plant."""
-    entry = get(name)
-    if plant == "arm":
-        return entry.paper_gains()
-    spec = plants.get(plant)
+    (Section 5), the paper's per-axis design repeated on every axis of another plant.
+
+    ``ValueError`` if the controller has neither for that plant (the adaptive one is the arm's
+    alone)."""
+    entry, spec = get(name), plants.get(plant)
+    start = entry.gains.get(spec.name)
+    if start is not None:
+        return start()
     if entry.per_axis is None:
         raise ValueError(f"controller {name!r} has no gains for plant {plant!r}")
     return entry.per_axis(spec.plant.dof)
