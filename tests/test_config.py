@@ -1,16 +1,21 @@
-"""Tests of tuning.config: defaults, merging, and one-line errors that name the offending key."""
+"""Tests of tuning.config and tuning.schema: defaults, merging, one-line errors that name the
+offending key, the declarations and their walker, the controller and plant specs, and
+``dobjax config`` / ``dobjax --version``."""
 
 import copy
 import dataclasses
 import json
 import math
+import pickle
+import re
+from importlib import metadata
 from pathlib import Path
 
 import pytest
 
 from dobjax import simulation
 from dobjax.sampling import Range
-from tuning import config
+from tuning import cli, config, plants, registry, schema
 from tuning.config import ConfigError
 from tuning.schema import Config
 
@@ -423,3 +428,253 @@ def test_anti_windup():
     for value in (1, 0, "true", None, [True]):
         msg = error_of({"actuator": {"anti_windup": value}})
         assert "'actuator.anti_windup'" in msg and "true or false" in msg, msg
+
+
+# ----------------------------------------------------------------------------- the declarations
+
+
+def _leaf_paths(d: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict) and not config._is_range_dict(v) and k not in _MAPPINGS:
+            out += _leaf_paths(v, f"{prefix}{k}.")
+        else:
+            out.append(prefix + k)
+    return out
+
+
+#: The keys whose value is an object of the plant's names, not a section.
+_MAPPINGS = {"params", "measurement_noise", "initial_offset"}
+
+
+def test_every_key_is_declared_once_with_a_description():
+    decl = dict(schema.declarations())
+    for plant in plants.names():
+        assert _leaf_paths(config.defaults(plant)) == list(decl)  # the same keys, in order
+    for path, k in decl.items():
+        assert k.doc and "\n" not in k.doc and k.doc == k.doc.strip(), path
+        assert k.check.describe(), path
+
+
+@pytest.mark.parametrize("plant", plants.names())
+def test_the_defaults_of_every_plant_validate(plant):
+    d = schema.defaults(plant)
+    cfg = config.validate(copy.deepcopy(d))
+    assert cfg == config.load(None, {"plant": plant})
+    assert cfg.plant == plant and cfg.simulation.dt == registry.get("dob").dt
+    assert _without_dt(cfg.to_dict()) == _without_dt(d)
+    assert cfg.parsed["plant"] is plants.get(plant)  # the domain value of each key
+    assert cfg.parsed["controller"] is registry.get("dob")
+
+
+def test_the_docs_table_of_keys_is_current():
+    """docs/config.md is what ``python -m tuning.schema --markdown`` writes; regenerate it with
+    that command after changing a declaration."""
+    committed = (Path(__file__).parents[1] / "docs" / "config.md").read_text()
+    table = schema.markdown()
+    assert committed == table
+    for path, _ in schema.declarations():
+        assert f"| `{path}` |" in table, path
+
+
+@dataclasses.dataclass(frozen=True)
+class _Toy(schema.Section):
+    n: int = schema.key(3, schema.Number(positive=True, whole=True), "a count")
+    mode: str = schema.key("a", schema.Choice(("a", "b")), "a mode")
+    alpha: float = schema.key(0.5, schema.Number(nonneg=True, below=0.75), "a level")
+
+
+def test_the_walker_reads_nothing_but_the_declarations():
+    """The walker checks any section by its declarations: whole numbers written back as ints,
+    the domain values by key, and the one-line errors worded as the config's."""
+    d = {"n": 4.0, "mode": "b", "alpha": 0}
+    values = schema.walk(d, _Toy)
+    assert d == {"n": 4, "mode": "b", "alpha": 0} and isinstance(d["n"], int)
+    assert dict(values) == {"n": 4, "mode": "b", "alpha": 0.0}
+    for bad, msg in (
+        ({"n": 0, "mode": "a", "alpha": 0}, "config key 'n' must be positive, got 0"),
+        (
+            {"n": 1, "mode": "c", "alpha": 0},
+            "config key 'mode' must be one of ['a', 'b'], got " + json.dumps("c"),
+        ),
+        ({"n": 1, "mode": "a", "alpha": 0.8}, "config key 'alpha' must be in [0, 0.75), got 0.8"),
+        ({"n": 1, "mode": "a", "alpha": 0, "x": 1}, "unknown config key 'x'"),
+        ({"n": 1, "mode": "a"}, "config key 'alpha' is missing"),
+    ):
+        with pytest.raises(ConfigError) as e:
+            schema.walk(bad, _Toy)
+        assert str(e.value) == msg
+    assert [p for p, _ in schema.declarations(_Toy)] == ["n", "mode", "alpha"]
+
+
+def test_leaves_are_parsed_once_into_domain_types():
+    cfg = config.load(overrides={
+        "actuator": {"limit": [1500, 1200.5]},
+        "training": {"measurement_noise": {"phi": [0, 1e-3]}},
+        "evaluation": {"measurement_noise": {"l": 1e-3}},
+    })  # fmt: skip
+    assert "parsed" in vars(cfg)  # set by the walk of load, not parsed again on use
+    p = cfg.parsed
+    assert p["actuator.limit"] == (1500.0, 1200.5) == config.observer_limit(cfg)
+    assert config.rollout_options(cfg)["input_limit"] == (1500.0, 1200.5)
+    assert p["distribution.params"].M.low == 1.3 and p["distribution.params"].M.high == 1.7
+    assert config.training_noise_distribution(cfg).std[0] == Range(0.0, 1e-3, False)
+    assert config.noise_distribution(cfg).std[2] == Range(1e-3, 1e-3, False)
+    assert p["distribution"].centre is None  # the centre is the plant's, built at each call
+    d = config.distribution(cfg)
+    assert d.centre is not None and d._replace(centre=None) == p["distribution"]
+    # a config built otherwise parses on first use, to the same values
+    again = Config.from_dict(cfg.to_dict())
+    assert "parsed" not in vars(again) and again.parsed == p
+    ideal = config.ideal_loop(cfg)
+    assert config.observer_limit(ideal) is None
+    assert config.training_noise_distribution(ideal) is None
+    # pickled without them (they hold functions); parsed again after
+    back = pickle.loads(pickle.dumps(cfg))
+    assert back == cfg and config.observer_limit(back) == (1500.0, 1200.5)
+
+
+def test_the_checks_between_keys_run_after_every_key():
+    """A bad key is named before a combination of good ones is refused."""
+    msg = error_of({"simulation": {"control_delay": 1}, "evaluation": {"scenarios": 0}})
+    assert "'evaluation.scenarios'" in msg, msg
+    msg = error_of({"simulation": {"control_delay": 1}})
+    assert "needs 'simulation.control_period'" in msg, msg
+
+
+# ----------------------------------------------------------------------------- the specs
+
+
+def test_no_branch_on_a_controller_or_plant_name_outside_the_specs():
+    """Controllers and plants differ by their specs (tuning/registry.py, tuning/plants.py),
+    not by comparisons of their names elsewhere in tuning/."""
+    names = "|".join((*registry.NAMES, *plants.names()))
+    branch = re.compile(rf"""(==|!=) ?["']({names})["']|["']({names})["'] ?(==|!=)""")
+    root = Path(__file__).parents[1] / "tuning"
+    found = [
+        f"{p.relative_to(root)}:{i}: {line.strip()}"
+        for p in sorted(root.rglob("*.py"))
+        if p.name not in ("registry.py", "plants.py") or p.parent != root
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if branch.search(line)
+    ]
+    assert not found, found
+    assert branch.search('if controller == "dob":') and branch.search("'arm' != plant")
+
+
+def test_the_plant_spec_gives_the_axis_labels():
+    assert plants.get("arm").axis_labels == ["phi [rad]", "l [m]"]
+    assert plants.get("two_link").axis_labels == ["q1 [rad]", "q2 [rad]"]
+    assert plants.get("arm")._replace(units=None).axis_labels == ["phi", "l"]
+
+
+def test_the_controller_spec_gives_parameterisation_gains_and_step():
+    from tuning import gainset
+    from tuning import parameterisation as pz
+
+    for name, entry in registry.CONTROLLERS.items():
+        assert entry.name == name and entry.display
+        assert entry.parameterisation in pz.PARAMETERISATIONS
+        assert pz.for_controller(name).name == name
+        assert config.load(None, {"controller": name}).simulation.dt == entry.dt
+        gains = registry.paper_gains(name)
+        described = gainset.describe_gains(name, gains)
+        assert ("derived" in described) == (pz.for_controller(name).derived is not None)
+    assert registry.get("adaptive").dt == 2.5e-4
+    assert set(gainset.describe_gains("dob", registry.paper_gains("dob"))["derived"]) == {
+        "P", "K_o",
+    }  # fmt: skip
+    with pytest.raises(ValueError, match="unknown controller 'nope'"):
+        pz.for_controller("nope")
+    with pytest.raises(ValueError, match="no gains for plant 'two_link'"):
+        registry.paper_gains("adaptive", "two_link")
+    msg = error_of({"plant": "two_link", "controller": "adaptive"})
+    assert "'controller'" in msg and "not available for plant 'two_link'" in msg, msg
+
+
+def test_the_arm_length_check_is_the_arm_spec_s():
+    assert plants.get("two_link").checks == ()
+    (check,) = plants.get("arm").checks
+    assert check(config.distribution(config.load())) is None
+    msg = error_of({"distribution": {"initial_offset": {"l": -2.0}}})
+    assert msg.startswith("config key 'distribution.initial_offset.l' = -2 starts the arm at")
+
+
+# ----------------------------------------------------------------------------- dobjax config
+
+
+def _cli(capsys, argv):
+    capsys.readouterr()
+    try:
+        code = cli.main(argv)
+    except SystemExit as e:  # argparse: --version, bad flags
+        code = e.code
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def _strict(text: str):
+    def refuse(name):
+        raise ValueError(f"non-standard JSON constant {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+CONFIG_FILES = sorted((Path(__file__).parents[1] / "configs").glob("*.json"))
+
+
+@pytest.mark.parametrize("plant", ["arm", "two_link"])
+def test_dobjax_config_prints_the_effective_config(capsys, plant):
+    code, out, err = _cli(capsys, ["config", "--plant", plant])
+    assert code == 0 and err == "", err
+    printed = _strict(out)
+    assert out == json.dumps(printed, indent=2) + "\n"  # indent 2
+    assert config.load(None, printed) == config.load(None, {"plant": plant})
+    assert printed == config.load(None, {"plant": plant}).to_dict()
+
+
+@pytest.mark.parametrize("path", CONFIG_FILES, ids=[p.name for p in CONFIG_FILES])
+def test_dobjax_config_round_trips_every_shipped_config(capsys, path):
+    code, out, err = _cli(capsys, ["config", "--config", str(path)])
+    assert code == 0 and err == "", err
+    printed = _strict(out)
+    assert config.load(None, printed) == config.load(path)
+    assert json.dumps(printed) == json.dumps(config.load(path).to_dict())  # types, key order
+
+
+def test_dobjax_config_plant_flag_over_a_file(capsys, tmp_path):
+    p = write(tmp_path, json.dumps({"training": {"batch": 4.0}, "seed": 3}))
+    code, out, _ = _cli(capsys, ["config", "--config", str(p), "--plant", "two_link"])
+    printed = _strict(out)
+    assert code == 0 and printed["plant"] == "two_link" and printed["training"]["batch"] == 4
+    assert config.load(None, printed) == config.load(p, {"plant": "two_link"})
+
+
+@pytest.mark.parametrize(
+    ("content", "words"),
+    [
+        ('{"seed": -1}', "'seed'"),
+        ('{"optimizer": {"lr": 0.1}}', "'optimizer.lr'"),
+        ("{", "not valid JSON"),
+        ('{"simulation": {"horizon": NaN}}', "'simulation.horizon'"),
+    ],
+)
+def test_dobjax_config_refuses_a_bad_config_in_one_line(capsys, tmp_path, content, words):
+    p = write(tmp_path, content)
+    code, out, err = _cli(capsys, ["config", "--config", str(p)])
+    assert code == 2 and out == ""
+    assert err.count("\n") == 1 and err.startswith("dobjax config: error: ") and words in err, err
+    assert "Traceback" not in err
+
+
+def test_dobjax_config_refuses_a_missing_file_and_an_unknown_plant(capsys, tmp_path):
+    code, out, err = _cli(capsys, ["config", "--config", str(tmp_path / "nope.json")])
+    assert code == 2 and out == "" and "does not exist" in err and err.count("\n") == 1
+    code, out, err = _cli(capsys, ["config", "--plant", "pendulum"])
+    assert code == 2 and out == "" and "--plant" in err and err.count("\n") == 1
+
+
+def test_dobjax_version(capsys):
+    code, out, err = _cli(capsys, ["--version"])
+    assert code == 0 and err == ""
+    assert out == f"dobjax {metadata.version('dobjax')}\n"

@@ -227,6 +227,25 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_config(args) -> int:
+    from tuning import config, io
+
+    overrides = {} if args.plant is None else {"plant": args.plant}
+    cfg = config.load(args.config, overrides)
+    print(io.dumps_strict(cfg.to_dict(), indent=2))
+    return 0
+
+
+def version() -> str:
+    """``dobjax <version>``, the installed package's version."""
+    from importlib import metadata
+
+    try:
+        return f"dobjax {metadata.version('dobjax')}"
+    except metadata.PackageNotFoundError:
+        return "dobjax (not installed)"
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse, but an error is one line (``dobjax tune: error: ...``, exit code 2) like every
     other error of the command line; ``--help`` shows the usage."""
@@ -258,6 +277,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
         prog="dobjax", description="Disturbance-observer-based tracking control in JAX."
     )
+    p.add_argument("--version", action="version", version=version())
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     r = sub.add_parser("reproduce", help="run the paper's controllers on its scenario")
     r.add_argument("--out", default="out/reproduce", help="output folder (default out/reproduce)")
@@ -315,6 +335,13 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     e.add_argument("--no-paper", action="store_true", help="leave out the paper's gains")
     e.set_defaults(func=cmd_evaluate)
+
+    c = sub.add_parser(
+        "config", help="print the effective config (the defaults merged with --config) as JSON"
+    )
+    c.add_argument("--config", default=None, help="JSON config merged over the defaults")
+    c.add_argument("--plant", choices=plants.names(), help="default arm (or the config's)")
+    c.set_defaults(func=cmd_config)
 
     b = sub.add_parser("bench", help="rollout, gradient, memory and compile benchmarks")
     b.add_argument("--quick", action="store_true", help="small sizes (well under a minute)")

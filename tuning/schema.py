@@ -911,8 +911,9 @@ def markdown() -> str:
         "`tuning.limits` (docs/validation.md).",
         "",
     ]
-    arm = defaults("arm")
-    others = [(p, defaults(p)) for p in plants.names() if p != "arm"]
+    first = declaration("plant").default
+    arm = defaults(first)
+    others = [(p, defaults(p)) for p in plants.names() if p != first]
 
     def at(d, path):
         for part in path.split("."):
