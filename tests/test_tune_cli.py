@@ -1,32 +1,29 @@
 """``dobjax tune`` end to end: the gain-set file, reproduce/--init accepting it, bit-for-bit
 resume, and one-line errors with exit code 2.
 
-The runs are subprocesses ``python -m tuning.cli`` (the resume test drives ``tuning.tune.tune``
-from a small script). They share a persistent JAX compilation cache in a temporary folder (the
-tuning step compiles in tens of seconds, and the same programs compile again in every process),
-and independent runs go concurrently, in two waves: the tuning run with the error cases and the
-CMA-ES run, then what needs the tuned file. Error cases that fail before any scenario is
-sampled also run in-process through ``cli.main`` (same exit code and stderr, much cheaper).
+The commands run in-process through ``cli.main`` (same exit code, stdout and stderr as the
+command; the compiled programs are shared between the runs), except one subprocess smoke test
+of a refused config (the exit code and the one stderr line of a real process). The resume test
+drives ``tuning.tune.tune`` with ``stop_after``.
 """
 
+import contextlib
+import io
 import json
-import os
 import subprocess
 import sys
-import textwrap
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from helpers import run_cli
 
 from dobjax import paper
-from tuning import cli, config, gainset, lbfgs
+from tuning import cli, config, gainset, lbfgs, tune
 from tuning import parameterisation as pz
 
 pytestmark = pytest.mark.expensive
 
-ROOT = Path(__file__).resolve().parents[1]
 CONFIG = {
     "simulation": {"horizon": 0.3},
     "training": {"batch": 2, "heldout_batch": 3},
@@ -44,36 +41,18 @@ except ImportError:
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune")
-    cache = tmp_path_factory.mktemp("jax_cache")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
-    env["JAX_COMPILATION_CACHE_DIR"] = str(cache)
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
     cfg = d / "config.json"
     cfg.write_text(json.dumps(CONFIG))
-    return d, env, cfg
+    return d, cfg
 
 
-def start(env, *args, python=None):
-    argv = [sys.executable, *(["-c", python] if python else ["-m", "tuning.cli"]), *args]
-    return subprocess.Popen(
-        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT, env=env
-    )
-
-
-def finish(proc, timeout=600):
-    out, err = proc.communicate(timeout=timeout)
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
-
-
-def run_all(env, jobs):
-    """Runs ``{name: args}`` (or ``{name: ("python", code, *args)}``) concurrently."""
-    procs = {
-        k: start(env, *a[2:], python=a[1]) if a and a[0] == "python" else start(env, *a)
-        for k, a in jobs.items()
-    }
-    return {k: finish(p) for k, p in procs.items()}
+def run_main(*args) -> subprocess.CompletedProcess:
+    """``dobjax ARGS`` in-process: ``cli.main``'s exit code and what it wrote."""
+    argv = [str(a) for a in args]
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(argv)
+    return subprocess.CompletedProcess(argv, code, out.getvalue(), err.getvalue())
 
 
 def assert_one_line_error(proc, *words):
@@ -94,43 +73,6 @@ def write_gain_file(path, controller, z):
 
 
 # ----------------------------------------------------------------------------- the runs
-
-RESUME = textwrap.dedent(
-    """
-    import json, sys
-    from pathlib import Path
-    from tuning import cli
-    cli._cpu_devices()  # the devices of the uninterrupted run, which went through the CLI
-    import jax
-    jax.config.update("jax_enable_x64", True)
-    import numpy as np
-    from tuning import config, lbfgs, tune
-
-    iterations = []
-    run_iteration = lbfgs.run_iteration
-
-    def counting(starts, *args):  # the iterations each run takes
-        iterations.append([st.iteration for st in starts])
-        return run_iteration(starts, *args)
-
-    lbfgs.run_iteration = counting
-    cfg_path, out, report = sys.argv[1:]
-    cfg = config.load(cfg_path)
-    out = Path(out)
-    ckpt = tune.checkpoint_path(out)
-    interrupted = tune.tune(cfg, out=out, stop_after=2)
-    with np.load(ckpt) as data:
-        meta = json.loads(str(data["meta"]))
-    before = list(iterations)
-    iterations.clear()
-    doc = tune.tune(cfg, out=out, resume=True)
-    Path(report).write_text(json.dumps({
-        "interrupted": interrupted, "checkpoint_history": meta["history"],
-        "before": before, "after": iterations, "doc_variables": doc["variables"],
-        "per_step": doc["history"]["per_step"],
-    }))
-    """
-)
 
 #: Bad configs: the file's text and words its error line must hold.
 BAD_CONFIGS = {
@@ -161,7 +103,7 @@ def _paper(name):
 @pytest.fixture(scope="module")
 def gain_files(work):
     """Hand-made gain files: valid ones for two controllers, infeasible and malformed ones."""
-    d, _, _ = work
+    d, _ = work
     e = d / "files"
     e.mkdir()
     _, z_dob = _paper("dob")
@@ -191,71 +133,33 @@ def gain_files(work):
 
 
 @pytest.fixture(scope="module")
-def wave1(work, gain_files):
-    """The tuning run, the subprocess error cases and the CMA-ES run (or its error), at once.
-
-    Returns ``{name: (CompletedProcess, output path)}``; "tune" writes ``tuned.json``.
-    """
-    d, env, cfg = work
-    e = d / "errors"
-    e.mkdir()
-    jobs, outs = {}, {}
-
-    def job(name, *args, out=None):
-        outs[name] = out if out is not None else e / f"{name.replace(' ', '_')}.json"
-        jobs[name] = (*args, "--out", str(outs[name]))
-
-    job("tune", "tune", "--config", str(cfg), out=d / "tuned.json")
-    for name, (text, _) in BAD_CONFIGS.items():
-        p = e / f"{name.replace(' ', '_')}.cfg.json"
-        p.write_text(text)
-        job(name, "tune", "--config", str(p))
-    job("Q = 100 I", "tune", "--config", str(cfg), "--init", str(gain_files["q100"]))
-    job("invalid JSON gain file", "tune", "--config", str(cfg), "--init", str(gain_files["broken"]))
-    job("adam", "tune", "--config", str(cfg), "--method", "adam", out=d / "adam.json")
-    if HAVE_CMA:
-        c = d / "cmaes.cfg.json"
-        c.write_text(json.dumps({**CONFIG, "optimizer": {"steps": 2}, "cmaes": {"popsize": 3}}))
-        job("cmaes", "tune", "--config", str(c), "--method", "cmaes", out=d / "cmaes.json")
-    else:
-        job("cmaes", "tune", "--config", str(cfg), "--method", "cmaes")
-    results = run_all(env, jobs)
-    return {k: (results[k], outs[k]) for k in jobs}
-
-
-@pytest.fixture(scope="module")
-def tuned(wave1):
-    proc, out = wave1["tune"]
+def tuned(work):
+    """The tuning run (L-BFGS, four iterations): its output and its file ``tuned.json``."""
+    d, cfg = work
+    proc = run_main("tune", "--config", cfg, "--out", d / "tuned.json")
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc, out
+    return proc, d / "tuned.json"
 
 
 @pytest.fixture(scope="module")
-def after_tune(work, tuned):
-    """reproduce --gains, tune --init and the interrupted + resumed run, concurrently."""
-    d, env, cfg = work
-    _, gains = tuned
-    return run_all(
-        env,
-        {
-            "reproduce": (
-                "reproduce", "--gains", str(gains), "--horizon", "0.5", "--no-step-check",
-                "--out", str(d / "rep"),
-            ),
-            "init": (
-                "tune", "--config", str(cfg), "--init", str(gains), "--steps", "0",
-                "--out", str(d / "from_init.json"),
-            ),
-            "resume": ("python", RESUME, str(cfg), str(d / "resumed.json"), str(d / "resume.json")),
-        },
-    )  # fmt: skip
+def method_runs(work):
+    """``--method adam`` on the config, and ``--method cmaes`` on a smaller budget (or its error
+    without the ``cma`` package): ``{method: (CompletedProcess, output path)}``."""
+    d, cfg = work
+    runs = {"adam": run_main("tune", "--config", cfg, "--method", "adam", "--out",
+                             d / "adam.json")}  # fmt: skip
+    c = d / "cmaes.cfg.json"
+    c.write_text(json.dumps({**CONFIG, "optimizer": {"steps": 2}, "cmaes": {"popsize": 3}}))
+    runs["cmaes"] = run_main("tune", "--config", c, "--method", "cmaes", "--out",
+                             d / "cmaes.json")  # fmt: skip
+    return {k: (p, d / f"{k}.json") for k, p in runs.items()}
 
 
 # ----------------------------------------------------------------------------- the gain-set file
 
 
 def test_tune_writes_a_gain_set(work, tuned):
-    d, _, cfg = work
+    d, cfg = work
     proc, path = tuned
     assert f"wrote {path}" in proc.stdout
     doc = json.loads(path.read_text())
@@ -297,15 +201,18 @@ def test_tune_writes_a_gain_set(work, tuned):
     assert not [p.name for p in d.iterdir() if p.name.endswith(".tmp")]
 
 
-def test_reproduce_accepts_the_gain_set(work, after_tune):
+def test_reproduce_accepts_the_gain_set(work, tuned):
     """``dobjax reproduce --gains FILE --horizon 0.5`` runs the tuned gains beside the paper's.
 
     With a horizon of at most 1 s the "after 1 s" metrics do not exist: the claims that need
     them are reported as not assessable and the table prints n/a (a regression test: they
     once raised a TypeError).
     """
-    d, _, _ = work
-    proc = after_tune["reproduce"]
+    d, _ = work
+    proc = run_main(
+        "reproduce", "--gains", tuned[1], "--horizon", "0.5", "--no-step-check", "--out",
+        d / "rep",
+    )  # fmt: skip
     assert "simulating dob_tuned" in proc.stderr, proc.stderr[-3000:]  # the file was accepted
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "Traceback" not in proc.stderr
@@ -313,10 +220,11 @@ def test_reproduce_accepts_the_gain_set(work, after_tune):
     assert "dob_tuned" in doc["controllers"]
 
 
-def test_init_accepts_the_gain_set(work, tuned, after_tune):
+def test_init_accepts_the_gain_set(work, tuned):
     """``tune --init FILE`` starts from the file's variables (0 steps: the result is the start)."""
-    d, _, _ = work
-    proc = after_tune["init"]
+    d, cfg = work
+    proc = run_main("tune", "--config", cfg, "--init", tuned[1], "--steps", "0", "--out",
+                    d / "from_init.json")  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     first = json.loads(tuned[1].read_text())
     doc = json.loads((d / "from_init.json").read_text())
@@ -328,51 +236,44 @@ def test_init_accepts_the_gain_set(work, tuned, after_tune):
         )
 
 
-def test_resume_is_bit_for_bit_the_uninterrupted_run(tuned, after_tune, work):
-    d, _, _ = work
-    proc = after_tune["resume"]
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads((d / "resume.json").read_text())
-    assert r["interrupted"] == {}
+def test_resume_is_bit_for_bit_the_uninterrupted_run(tuned, work, monkeypatch):
+    """Stopped after two iterations (a checkpoint every two), then resumed: the resumed run
+    takes only the remaining iterations and ends with the uninterrupted run's file."""
+    d, cfg_path = work
+    iterations = []
+    run_iteration = lbfgs.run_iteration
+
+    def counting(starts, *args):  # the iterations each run takes
+        iterations.append([st.iteration for st in starts])
+        return run_iteration(starts, *args)
+
+    monkeypatch.setattr(lbfgs, "run_iteration", counting)
+    cfg = config.load(cfg_path)
+    out = d / "resumed.json"
+    assert tune.tune(cfg, out=out, stop_after=2) == {}
+    with np.load(tune.checkpoint_path(out)) as data:
+        checkpoint_history = json.loads(str(data["meta"]))["history"]
+    before = list(iterations)
+    iterations.clear()
+    doc = json.loads(json.dumps(tune.tune(cfg, out=out, resume=True)))
     first = json.loads(tuned[1].read_text())
     n = len(first["history"]["per_step"])
     assert n > 2, "the uninterrupted run ended too soon to test a resume"
-    assert r["before"] == [[0], [1]]  # stopped after two iterations ...
-    assert len(r["checkpoint_history"]) == 2  # ... with a checkpoint at iteration 2
-    assert r["after"] == [[i] for i in range(2, n)]  # the resumed run took only the rest
-    assert r["doc_variables"] == first["variables"]  # exactly: JSON floats round-trip
+    assert before == [[0], [1]]  # stopped after two iterations ...
+    assert len(checkpoint_history) == 2  # ... with a checkpoint at iteration 2
+    assert iterations == [[i] for i in range(2, n)]  # the resumed run took only the rest
+    assert doc["variables"] == first["variables"]  # exactly: JSON floats round-trip
 
     def semantic(row):
         return {k: v for k, v in row.items() if k != "wall_s"}
 
-    assert [semantic(x) for x in r["per_step"]] == [
-        semantic(x) for x in first["history"]["per_step"]
-    ]
+    rows = doc["history"]["per_step"]
+    assert [semantic(x) for x in rows] == [semantic(x) for x in first["history"]["per_step"]]
     # The first two rows are those stored in the checkpoint (they were not recomputed).
-    assert r["per_step"][:2] == r["checkpoint_history"]
+    assert rows[:2] == checkpoint_history
 
 
 # ----------------------------------------------------------------------------- errors
-
-
-@pytest.mark.parametrize("name", list(BAD_CONFIGS))
-def test_bad_config_is_one_line_exit_2(wave1, name):
-    proc, out = wave1[name]
-    assert_one_line_error(proc, "config", *BAD_CONFIGS[name][1])
-    assert not out.exists()
-    assert not out.parent.joinpath(out.name + ".ckpt.npz").exists()
-
-
-def test_infeasible_gain_file_is_one_line_exit_2(wave1):
-    proc, out = wave1["Q = 100 I"]
-    assert_one_line_error(proc, "Eq. (5)")
-    assert not out.exists()
-
-
-def test_malformed_gain_file_is_one_line_exit_2(wave1):
-    proc, out = wave1["invalid JSON gain file"]
-    assert_one_line_error(proc, "broken.gains.json", "not valid JSON")
-    assert not out.exists()
 
 
 def cli_error(capsys, tmp_path, *args, out=True):
@@ -385,6 +286,26 @@ def cli_error(capsys, tmp_path, *args, out=True):
     proc = subprocess.CompletedProcess(argv, code, captured.out, captured.err)
     assert not target.exists()
     return proc
+
+
+@pytest.mark.parametrize("name", list(BAD_CONFIGS))
+def test_bad_config_is_one_line_exit_2(capsys, tmp_path, name):
+    text, words = BAD_CONFIGS[name]
+    p = tmp_path / "cfg.json"
+    p.write_text(text)
+    assert_one_line_error(cli_error(capsys, tmp_path, "tune", "--config", str(p)), "config",
+                          *words)  # fmt: skip
+    assert not (tmp_path / "out.json.ckpt.npz").exists()
+
+
+def test_a_refused_config_in_a_process_is_one_line_exit_2(tmp_path):
+    """The subprocess smoke test: a real process's exit code and its one stderr line."""
+    p = tmp_path / "cfg.json"
+    p.write_text(BAD_CONFIGS["unknown key"][0])
+    out = tmp_path / "out.json"
+    proc = run_cli("tune", "--config", p, "--out", out)
+    assert_one_line_error(proc, "config", "optimizer.lr")
+    assert not out.exists() and not (tmp_path / "out.json.ckpt.npz").exists()
 
 
 @pytest.mark.parametrize(
@@ -414,7 +335,7 @@ def test_infeasible_start_is_one_line_exit_2(capsys, tmp_path, case, words):
     ],
 )
 def test_bad_gain_file_is_one_line_exit_2(capsys, tmp_path, work, gain_files, args, file, words):
-    _, _, cfg = work
+    _, cfg = work
     proc = cli_error(
         capsys, tmp_path, "tune", "--config", str(cfg), *args, "--init", str(gain_files[file])
     )
@@ -444,7 +365,7 @@ def test_gains_with_no_eq5_solution_are_refused_everywhere(capsys, tmp_path, gai
 
 def test_cmaes_without_cma_names_the_package(work, tmp_path, capsys, monkeypatch):
     """With ``cma`` hidden (an import of it fails), --method cmaes is a one-line error."""
-    _, _, cfg = work
+    _, cfg = work
     monkeypatch.setitem(sys.modules, "cma", None)
     target = tmp_path / "out.json"
     capsys.readouterr()
@@ -457,8 +378,8 @@ def test_cmaes_without_cma_names_the_package(work, tmp_path, capsys, monkeypatch
 
 
 @pytest.mark.skipif(not HAVE_CMA, reason="the cma package is not installed")
-def test_tiny_cmaes_run(wave1):
-    proc, out = wave1["cmaes"]
+def test_tiny_cmaes_run(method_runs):
+    proc, out = method_runs["cmaes"]
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(out.read_text())
     assert doc["config"]["optimizer"]["method"] == "cmaes"
@@ -470,9 +391,9 @@ def test_tiny_cmaes_run(wave1):
     assert doc["heldout"]["tuned"]["n"] == 3
 
 
-def test_adam_run(wave1):
+def test_adam_run(method_runs):
     """``--method adam`` on the same config: four steps, each row a step of the optimiser."""
-    proc, out = wave1["adam"]
+    proc, out = method_runs["adam"]
     assert proc.returncode == 0, proc.stderr[-3000:]
     doc = json.loads(out.read_text())
     assert doc["history"]["method"] == "adam"
