@@ -227,6 +227,67 @@ def test_the_checkpoint_layout(tmp_path):
     assert meta["format"] == driver.FORMAT and meta["method"] == "fake"
 
 
+# ----------------------------------------------------------------------------- L-BFGS in numpy
+
+
+def rosenbrock(x):
+    a, b = x
+    f = (1 - a) ** 2 + 100 * (b - a * a) ** 2
+    g = np.array([-2 * (1 - a) - 400 * a * (b - a * a), 200 * (b - a * a)])
+    return f, g
+
+
+def lbfgs_tuner(settings, X0):
+    """The real L-BFGS method on Rosenbrock's function under ``a < 1.1`` (numpy, no rollout)."""
+    from tuning import lbfgs
+
+    def constraint_fn(X):
+        X = np.asarray(X)
+        return 1.1 - X[:, :1], np.tile([[-1.0, 0.0]], (len(X), 1, 1))
+
+    def evaluate_fn(X):
+        out = []
+        for x in np.asarray(X):
+            f, g = rosenbrock(x)
+            out.append(lbfgs.Evaluation(float(f), g, 0, np.zeros(2)))
+        return out
+
+    return lbfgs.Tuner(
+        settings, constraint_fn=constraint_fn, evaluate_fn=evaluate_fn, points=lambda: X0,
+        unravel=np.array, batch=3,
+    )  # fmt: skip
+
+
+def test_the_lbfgs_method_is_the_algorithm_and_resumes_bit_for_bit(tmp_path):
+    """Two starts: the driver's run ends where a plain loop of ``lbfgs.run_iteration`` ends,
+    and a run stopped at iteration 5 and resumed repeats it exactly."""
+    from tuning import lbfgs
+
+    settings = lbfgs.Settings(iterations=40, stall_tol=1e-12, grad_tol=1e-9)
+    X0 = np.array([[-1.2, 1.0], [0.5, -0.5]])
+    whole = run(lbfgs_tuner(settings, X0), tmp_path / "whole.npz", checkpoint_every=5)
+    # the plain loop, as tests/test_lbfgs.py runs it
+    tuner = lbfgs_tuner(settings, X0)
+    starts = tuner.init().starts
+    rows = 0
+    while any(st.reason is None for st in starts):
+        starts, _ = lbfgs.run_iteration(starts, settings, tuner._constraints, tuner._evaluate)
+        rows += 1
+    best = min(range(2), key=lambda i: starts[i].f)
+    np.testing.assert_array_equal(whole.z, starts[best].x)
+    assert len(whole.history) == rows > 7 and whole.reason == starts[best].reason
+    assert whole.summary["final_costs"] == [st.f for st in starts]
+    # every evaluation rolls out both starts' points, 3 rollouts each; the first is init's
+    assert whole.summary["rollouts"] % 6 == 0 and whole.summary["rollouts"] > 6 * rows
+    path = tmp_path / "c.npz"
+    assert run(lbfgs_tuner(settings, X0), path, checkpoint_every=5, stop_after=7) is None
+    resumed = run(lbfgs_tuner(settings, X0), path, checkpoint_every=5, resume=True)
+    np.testing.assert_array_equal(resumed.z, whole.z)
+    assert semantic(resumed.history) == semantic(whole.history)
+    summary = {k: v for k, v in resumed.summary.items() if k != "compile_s"}
+    assert summary == {k: whole.summary[k] for k in summary}
+
+
 # ----------------------------------------------------------------------------- the real methods
 
 TINY = {
