@@ -101,13 +101,11 @@ def _seeds(cfg: Config) -> None:
 
 
 def _controller_on_plant(cfg: Config) -> None:
-    try:
-        registry.paper_gains(cfg.controller, cfg.plant)
-    except ValueError:
+    if not registry.available(cfg.controller, cfg.plant):
         raise ConfigError(
             f"config key 'controller': {cfg.controller!r} is not available for plant "
             f"{cfg.plant!r} (the adaptive controller's regressor is the arm's, Eq. 7)"
-        ) from None
+        )
 
 
 def _steps(cfg: Config) -> None:

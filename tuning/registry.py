@@ -104,16 +104,21 @@ def controller(name: str, model: Any = None, *, plant: str = "arm", input_limit=
     return entry.factory(model, plant=spec.plant)
 
 
+def available(name: str, plant: str = "arm") -> bool:
+    """Whether the controller of that name has gains, and so a start, on that plant (without
+    computing them; ``ValueError`` for an unknown name)."""
+    entry, spec = get(name), plants.get(plant)
+    return spec.name in entry.gains or entry.per_axis is not None
+
+
 def paper_gains(name: str, plant: str = "arm"):
     """The tuner's default start for the controller of that name: the paper's gains on the arm
     (Section 5), the paper's per-axis design repeated on every axis of another plant.
 
     ``ValueError`` if the controller has neither for that plant (the adaptive one is the arm's
     alone)."""
+    if not available(name, plant):
+        raise ValueError(f"controller {name!r} has no gains for plant {plant!r}")
     entry, spec = get(name), plants.get(plant)
     start = entry.gains.get(spec.name)
-    if start is not None:
-        return start()
-    if entry.per_axis is None:
-        raise ValueError(f"controller {name!r} has no gains for plant {plant!r}")
-    return entry.per_axis(spec.plant.dof)
+    return start() if start is not None else entry.per_axis(spec.plant.dof)

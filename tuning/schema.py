@@ -546,7 +546,8 @@ class SimulationConfig(Section):
     horizon: float = key(5.0, Number(positive=True), "simulated time of a rollout [s]")
     dt: float = key(
         None, Number(positive=True),
-        "integration step (RK4) [s]; null: the controller's default step",
+        "integration step (RK4) [s]; null: the controller's ("
+        + ", ".join(f"{e.name} {e.dt:g}" for e in registry.CONTROLLERS.values()) + ")",
         fill=lambda ctx: ctx.values["controller"].dt,
     )  # fmt: skip
     checkpoint: bool | str = key(
