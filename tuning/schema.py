@@ -37,6 +37,7 @@ from dobjax import simulation
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
 from tuning import plants, registry
 from tuning.errors import UserError
+from tuning.parameterisation import MAX_POLE_PERIOD, MAX_POLE_STEP
 
 
 class ConfigError(UserError, ValueError):
@@ -905,15 +906,17 @@ def markdown() -> str:
         "two-link arm's where they differ.",
         "",
         "Besides each key's own check, `tuning.config` checks the keys together: the controller",
-        "exists for the plant; `simulation.horizon` is a whole number of steps `dt`, at most",
-        "10^6 of them; `constraints.max_pole * simulation.dt <= 0.2`; `control_period` is a",
-        "whole number of steps with `max_pole * control_period <= 0.5`, and `control_delay` 1",
-        "needs it; the plant's own checks (the arm's initial length); the sizes of",
-        "`tuning.limits` (docs/validation.md).",
+        "exists for the plant; `simulation.horizon` is a whole number of steps `dt`, within",
+        "`tuning.limits.MAX_STEPS`; `constraints.max_pole * simulation.dt <= "
+        f"{MAX_POLE_STEP:g}`; `control_period` is a",
+        "whole number of steps with `constraints.max_pole * simulation.control_period <= "
+        f"{MAX_POLE_PERIOD:g}`, and",
+        "`control_delay` 1 needs it; the plant's own checks (the arm's initial length); the",
+        "sizes of `tuning.limits` (docs/validation.md).",
         "",
     ]
     first = declaration("plant").default
-    arm = defaults(first)
+    base = defaults(first)
     others = [(p, defaults(p)) for p in plants.names() if p != first]
 
     def at(d, path):
@@ -929,10 +932,10 @@ def markdown() -> str:
             lines += ["", f"## {title}", "", "| key | default | type | description |"]
             lines.append("|---|---|---|---|")
             current = head
-        default = f"`{json.dumps(at(arm, path))}`"
+        default = f"`{json.dumps(at(base, path))}`"
         if callable(k.default):
             default += "".join(f"; {p}: `{json.dumps(at(d, path))}`" for p, d in others
-                               if at(d, path) != at(arm, path))  # fmt: skip
+                               if at(d, path) != at(base, path))  # fmt: skip
             default = f"*plant* {default}"
         lines.append(
             f"| `{path}` | {_cell(default)} | {_cell(k.check.describe())} | {_cell(k.doc)} |"
