@@ -25,7 +25,7 @@ BLOCKS_MIN_BATCH = 256
 
 
 def checkpoint_policy(setting, batch: int, horizon: float, dt: float):
-    """The reverse-mode policy of the rollouts (:func:`dobjax.simulation.rollout_summary`).
+    """The reverse-mode policy of the rollouts (:class:`dobjax.simulation.Checkpoint`).
 
     ``"auto"`` stores one carry per step (``"steps"``: the simplest program to compile, and the
     tuner's default batch of 16 compiles in under 10 s) below :data:`BLOCKS_MIN_BATCH`

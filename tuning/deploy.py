@@ -143,7 +143,8 @@ def steady_peaks(n: int = 64) -> str:
     scenarios = sample_scenarios(cfglib.distribution(cfg), tune._keys(cfg.seed)[1], n)
     gains = gainset.read(IDEAL_GAINS)[2]
     ctl = controller("dob", plant="arm")
-    run = jax.jit(jax.vmap(lambda sc: simulation.rollout(ctl, gains, sc, horizon=5.0).u))
+    loop = simulation.ClosedLoop(ctl)
+    run = jax.jit(jax.vmap(lambda sc: simulation.simulate(loop, gains, sc, horizon=5.0).u))
     u = np.abs(np.asarray(run(scenarios)))
     lines = []
     for a, b in ((0.0, 0.2), (0.2, 1.0), (1.0, 5.0)):

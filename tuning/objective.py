@@ -1,6 +1,6 @@
 """The tuning objective: a tracking cost over a batch of scenarios, aggregated across the batch.
 
-Per scenario, over the horizon T (from :func:`dobjax.simulation.rollout_summary`):
+Per scenario, over the horizon T (the :class:`~dobjax.record.Summary` of :func:`dobjax.simulate`):
 
     J = (1/T) [ w_phi int e_phi^2 + w_l int e_l^2
                 + control_weight int |u|^2 + smoothness_weight int |u'|^2 ] dt
@@ -33,10 +33,11 @@ from jax import Array
 from dobjax.controllers import base
 from dobjax.sampling import ScenarioDistribution, sample_noise_at, sample_scenarios
 from dobjax.scenario import MeasurementNoise, Scenario
-from dobjax.simulation import Summary, rollout_summary
+from dobjax.simulation import Checkpoint, SaveSummary, Summary, simulate
 from tuning import config as cfglib
+from tuning import loop as tloop
 from tuning import parameterisation as pz
-from tuning import plants, registry
+from tuning import registry
 from tuning.checkpointing import (  # noqa: F401 - read from here by the bench and the tests
     BLOCK_CARRY_BYTES,
     BLOCKS_MIN_BATCH,
@@ -113,19 +114,16 @@ class Objective(NamedTuple):
 
 def make_objective(cfg: Config, dist: ScenarioDistribution, *, batch: int | None = None):
     """The objective of a validated config (see :mod:`tuning.config`)."""
-    name, plant = cfg.controller, cfg.plant
-    controller = controller_for(name, plant, cfglib.observer_limit(cfg))
-    param = pz.for_controller(name, plant)
-    plant_value = plants.get(plant).plant
+    loop = tloop.closed_loop(cfg)
+    param = pz.for_controller(cfg.controller, cfg.plant)
     sim, obj = cfg.simulation, cfg.objective
     batch = cfg.training.batch if batch is None else batch
-    options = cfglib.rollout_options(cfg)
     noise_dist = cfglib.training_noise_distribution(cfg)
 
     def summary(gains, scenario, checkpoint, noise):
-        return rollout_summary(
-            controller, gains, scenario, horizon=sim.horizon, dt=sim.dt,
-            checkpoint=checkpoint, plant=plant_value, noise=noise, **options,
+        return simulate(
+            tloop.with_noise(loop, noise), gains, scenario, horizon=sim.horizon, dt=sim.dt,
+            record=SaveSummary(), adjoint=Checkpoint.of(checkpoint),
         )  # fmt: skip
 
     def batch_loss(z, scenarios):

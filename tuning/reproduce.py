@@ -74,9 +74,11 @@ def _relative_change(a: dobjax.Metrics, b: dobjax.Metrics) -> float:
 def simulate(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HORIZON):
     """One jitted rollout and its metrics."""
 
+    loop = dobjax.ClosedLoop(setup.controller)
+
     @functools.partial(jax.jit, compiler_options=programs.quick_compile_options())
     def run(gains, scenario):
-        traj = dobjax.rollout(setup.controller, gains, scenario, horizon=horizon, dt=dt)
+        traj = dobjax.simulate(loop, gains, scenario, horizon=horizon, dt=dt)
         return traj, dobjax.compute_metrics(traj, inputs=True)
 
     return run(setup.gains, scenario)

@@ -27,12 +27,13 @@ from jax.flatten_util import ravel_pytree
 from dobjax import design
 from dobjax.metrics import from_summary
 from dobjax.sampling import sample_scenarios
-from dobjax.simulation import rollout_summary
+from dobjax.simulation import SaveInputs, SaveSummary, simulate
 from tuning import config as cfglib
 from tuning import driver, gainset, lbfgs, optimise, plants, programs
+from tuning import loop as tloop
 from tuning import parameterisation as pz
 from tuning.driver import CheckpointError, InfeasibleStart  # noqa: F401 - the errors of tune
-from tuning.objective import NoisyBatch, controller_for, make_objective, sample_noise
+from tuning.objective import NoisyBatch, make_objective, sample_noise
 from tuning.schema import Config
 
 
@@ -65,22 +66,16 @@ def check_start(param, z, cfg: Config) -> None:
 
 
 @functools.lru_cache(maxsize=16)
-def _batch_metrics(
-    controller_name: str, horizon: float, dt: float, plant: str, options: tuple = (),
-    observer_limit: tuple | None = None,
-):  # fmt: skip
-    """One compiled evaluation per (controller, horizon, step, plant, rollout options), shared
-    by all gain sets."""
-    controller = controller_for(controller_name, plant, observer_limit)
-    plant_value = plants.get(plant).plant
-    kw = dict(options)
+def _batch_metrics(controller: str, plant: str, simulation, actuator, dt: float):
+    """One compiled evaluation per loop (controller, plant, simulation and actuator sections)
+    and step, shared by all gain sets."""
+    loop = tloop.loop_of(controller, plant, simulation, actuator)
+    record = {"summary": SaveSummary(), "inputs": SaveInputs()}
 
     def one(gains, sc, noise):
-        s, ins = rollout_summary(
-            controller, gains, sc, horizon=horizon, dt=dt, plant=plant_value, noise=noise,
-            inputs=True, **kw,
-        )  # fmt: skip
-        return from_summary(s, ins)
+        out = simulate(tloop.with_noise(loop, noise), gains, sc, horizon=simulation.horizon,
+                       dt=dt, record=record)  # fmt: skip
+        return from_summary(out["summary"], out["inputs"])
 
     @jax.jit
     def run(gains, scenarios, noise):
@@ -91,24 +86,16 @@ def _batch_metrics(
     return run
 
 
-def heldout_metrics(
-    controller_name: str, gains, scenarios, *, horizon: float, dt: float, plant: str = "arm",
-    noise=None, control_period=None, control_delay: int = 0, input_limit=None,
-    observer_limit=None,
-):  # fmt: skip
+def heldout_metrics(cfg: Config, gains, scenarios, *, dt: float | None = None, noise=None):
     """Per-axis mean RMS error, RMS control, control variation and divergence count; the peak
     ``|u|`` over the batch (``max_abs_control``) and the mean share of the horizon at the
-    actuator's limit (``saturated_fraction``). ``scenarios`` may be a
-    :class:`~tuning.objective.NoisyBatch`; ``noise`` and the rest as for the rollout;
-    ``observer_limit`` for the controller's anti-windup (:func:`tuning.config.observer_limit`)."""
+    actuator's limit (``saturated_fraction``), of the config's loop (:mod:`tuning.loop`) at
+    the step ``dt`` (the config's by default). ``scenarios`` may be a
+    :class:`~tuning.objective.NoisyBatch`."""
     if isinstance(scenarios, NoisyBatch):
         scenarios, noise = scenarios
-    options = (
-        ("control_period", control_period), ("control_delay", control_delay),
-        ("input_limit", None if input_limit is None else tuple(input_limit)),
-    )  # fmt: skip
-    limit = None if observer_limit is None else tuple(observer_limit)
-    run = _batch_metrics(controller_name, horizon, dt, plant, options, limit)
+    dt = cfg.simulation.dt if dt is None else dt
+    run = _batch_metrics(cfg.controller, cfg.plant, cfg.simulation, cfg.actuator, dt)
     m = jax.tree.map(np.asarray, run(gains, scenarios, noise))
     ok = ~m.diverged
     n_ok = int(ok.sum())
@@ -240,7 +227,6 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
           stop_after=None):  # fmt: skip
     """One stage: the run from ``init_z``; the held-out ``start`` is ``start_z`` when given."""
     name, plant = cfg.controller, cfg.plant
-    sim = cfg.simulation
     dist = cfglib.distribution(cfg)
     objective = make_objective(cfg, dist)
     param = objective.param
@@ -266,11 +252,9 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
     wall = time.perf_counter() - t0
     gains = param.to_gains(z)
     gains0 = param.to_gains(z_report)
-    h, dt = sim.horizon, sim.dt
-    kw = dict(plant=plant, observer_limit=cfglib.observer_limit(cfg), **cfglib.rollout_options(cfg))
-    start = heldout_metrics(name, gains0, heldout, horizon=h, dt=dt, **kw)
-    tuned = heldout_metrics(name, gains, heldout, horizon=h, dt=dt, **kw)
-    fine = heldout_metrics(name, gains, heldout, horizon=h, dt=dt / 4, **kw)
+    start = heldout_metrics(cfg, gains0, heldout)
+    tuned = heldout_metrics(cfg, gains, heldout)
+    fine = heldout_metrics(cfg, gains, heldout, dt=cfg.simulation.dt / 4)
     step_change = None
     if tuned["rms_error"] is not None and fine["rms_error"] is not None:
         step_change = float(

@@ -8,12 +8,12 @@ this machine:
 1. forward throughput (scenario-steps per second) of dobjax and of the independent baselines
    of :mod:`tuning.bench.baselines` (numpy RK4 over the batch, ``solve_ivp`` DOP853 per
    scenario, diffrax RK4 vmapped, the last only if diffrax imports), each baseline's state
-   trajectory first checked against ``dobjax.simulation.rollout``
+   trajectory first checked against ``dobjax.simulate``'s
    (:mod:`tuning.bench.agreement`; a baseline that fails is refused). dobjax runs twice
-   (:data:`tuning.bench.cases.OUTPUTS`): ``"final_state"`` (``jit(vmap(rollout_final))``, the
-   same work as the baselines: integrate the closed loop to the horizon) and ``"summary"``
-   (``jit(vmap(rollout_summary))``, the path of evaluation: also the control's time derivative
-   and every metric at every step);
+   (:data:`tuning.bench.cases.OUTPUTS`): ``"final_state"`` (``jit(vmap(simulate))`` recording
+   ``SaveFinal``, the same work as the baselines: integrate the closed loop to the horizon)
+   and ``"summary"`` (recording ``SaveSummary``, the path of evaluation: also the control's
+   time derivative and every metric at every step);
 2. ``value_and_grad`` of the tuner's tracking cost (``tuning.objective``, gains through
    ``make_dob_gains``, checkpointed as ``dobjax tune`` runs it: ``"auto"``) as a ratio to the
    cost alone (the forward pass of the same function: ``ratio``) and to the summary;

@@ -13,7 +13,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from dobjax.simulation import rollout
+from dobjax.simulation import ClosedLoop, simulate
 from tuning.bench import baselines as bl
 from tuning.bench.cases import DT, dob_setup, make_batch
 
@@ -34,7 +34,8 @@ def reference_trajectory(scenarios, horizon: float, dt: float = DT):
     """dobjax's sampled trajectory of a batch: plant states (4, N+1, B) and estimates (2, N+1, B),
     the layout of :mod:`tuning.bench.baselines`."""
     controller, gains, _ = dob_setup()
-    run = jax.jit(jax.vmap(lambda s: rollout(controller, gains, s, horizon=horizon, dt=dt)))
+    loop = ClosedLoop(controller)
+    run = jax.jit(jax.vmap(lambda s: simulate(loop, gains, s, horizon=horizon, dt=dt)))
     tr = run(scenarios)
     x = np.transpose(np.asarray(tr.x), (2, 1, 0))
     est = np.transpose(np.asarray(tr.estimate), (2, 1, 0))

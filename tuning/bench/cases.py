@@ -8,7 +8,7 @@ import numpy as np
 
 from dobjax import paper
 from dobjax.plant import ArmParams
-from dobjax.simulation import num_steps, rollout_final, rollout_summary
+from dobjax.simulation import ClosedLoop, SaveFinal, SaveSummary, num_steps, simulate
 from tuning import config, objective, registry
 from tuning.sharding import batch_sharding
 
@@ -79,10 +79,13 @@ def forward_fn(horizon: float, dt: float = DT, output: str = "summary"):
     """``jit(f)(gains, scenarios)``: dobjax's batched forward rollout, returning the
     ``Summary`` (``output="summary"``) or the ``FinalState`` (``"final_state"``)."""
     controller, _, _ = dob_setup()
-    entry = {"summary": rollout_summary, "final_state": rollout_final}[output]
+    loop = ClosedLoop(controller)
+    record = {"summary": SaveSummary, "final_state": SaveFinal}[output]()
 
     def run(gains, scenarios):
-        return jax.vmap(lambda s: entry(controller, gains, s, horizon=horizon, dt=dt))(scenarios)
+        return jax.vmap(lambda s: simulate(loop, gains, s, horizon=horizon, dt=dt, record=record))(
+            scenarios
+        )
 
     return jax.jit(run)
 

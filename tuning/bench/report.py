@@ -82,9 +82,9 @@ def table(doc: dict[str, Any]) -> str:
     f32 = doc["float32"]
     lines += [
         "",
-        "(e) `rollout_final`: the closed loop integrated to the horizon, the work the baselines"
-        " do; the summary (`rollout_summary`) also takes the control's time derivative and every"
-        " metric at every step, and the f32 column is the summary too."
+        "(e) `simulate(..., record=SaveFinal())`: the closed loop integrated to the horizon, the"
+        " work the baselines do; the summary (`SaveSummary`) also takes the control's time"
+        " derivative and every metric at every step, and the f32 column is the summary too."
         " (d) the tuner's tracking cost alone (`value` of what the gradient columns"
         " differentiate): the same rollouts, keeping only the squared error that the cost reads."
         " grad / cost divides the gradient's time by the cost alone (the value of the same"

@@ -8,7 +8,7 @@ optional measurement noise of ``"evaluation.measurement_noise"``. Scenario ``i``
 whatever ``N``, the chunk size or the number of devices.
 
 Execution. The batch runs in chunks of a fixed size, one ``jax.vmap`` of
-:func:`dobjax.simulation.rollout_summary` per chunk, so memory is bounded whatever ``N`` is. The
+:func:`dobjax.simulate` per chunk, so memory is bounded whatever ``N`` is. The
 chunk axis is sharded over every device (the one-axis mesh of :mod:`tuning.sharding`, of
 ``jax.devices()``); the scenarios are drawn on the devices, inside the sharded program. The last
 chunk is padded to the chunk size (a multiple of the device count) with further scenario
@@ -51,7 +51,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tuning import config as cfglib
 from tuning import gainset, io, plants, registry
 from tuning.evaluate.engine import (
     INFLUENCE_SAMPLE,
@@ -134,13 +133,7 @@ def _strong(tree):
 
 def make_engine(cfg: Config, *, devices=None) -> Engine:
     """The :class:`Engine` of a validated config."""
-    sim = cfg.simulation
-    return Engine(
-        cfg.controller, cfglib.distribution(cfg), cfglib.noise_distribution(cfg),
-        horizon=sim.horizon, dt=sim.dt, error_weights=cfg.objective.error_weights,
-        seed=cfg.evaluation.seed, devices=devices, plant=cfg.plant,
-        anti_windup=cfg.actuator.anti_windup, **cfglib.rollout_options(cfg),
-    )  # fmt: skip
+    return Engine(cfg, devices=devices)
 
 
 def evaluate(

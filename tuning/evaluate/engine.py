@@ -2,7 +2,8 @@
 
 :class:`Engine` compiles, once per chunk size, the sampler (scenario ``i`` drawn from
 ``fold_in(key, i)`` alone, :func:`dobjax.sampling.sample_scenarios_at`) and the rollout (one
-``jax.vmap`` of :func:`dobjax.simulation.rollout_summary`, the gains an argument), both sharded
+``jax.vmap`` of :func:`dobjax.simulate` recording the summary and the inputs, the gains an
+argument), both sharded
 over the devices along the scenario axis (:mod:`tuning.sharding`). :func:`chunk_for` picks the
 chunk size; :func:`run` runs every chunk of every gain set and keeps, per scenario, what the
 statistics need (:class:`Results`), handing each chunk to the table writer if there is one.
@@ -20,14 +21,15 @@ import numpy as np
 
 from dobjax.metrics import from_summary
 from dobjax.sampling import (
-    NoiseDistribution,
-    ScenarioDistribution,
     sample_noise_at,
     sample_scenarios_at,
 )
-from dobjax.simulation import rollout, rollout_summary
+from dobjax.scenario import MeasurementNoise
+from dobjax.simulation import SaveInputs, SaveSummary, simulate
 from tuning import config as cfglib
-from tuning import plants, registry, sharding
+from tuning import loop as tloop
+from tuning import plants, sharding
+from tuning.schema import Config
 
 AXES = ("phi", "l")
 CONTROLS = ("u1", "u2")
@@ -81,41 +83,18 @@ class Engine:
     (once per chunk size: never per chunk or per gain set).
     """
 
-    def __init__(
-        self,
-        controller: str,
-        dist: ScenarioDistribution,
-        noise: NoiseDistribution | None,
-        *,
-        horizon: float,
-        dt: float,
-        error_weights,
-        seed: int,
-        devices=None,
-        plant: str = "arm",
-        control_period: float | None = None,
-        control_delay: int = 0,
-        input_limit=None,
-        anti_windup: bool = True,
-    ):
-        self.controller_name = controller
-        self.controller = registry.controller(
-            controller, plant=plant, input_limit=input_limit if anti_windup else None
-        )
-        spec = plants.get(plant)
-        self.plant_name, self.plant = plant, spec.plant
+    def __init__(self, cfg: Config, *, devices=None):
+        spec = plants.get(cfg.plant)
+        self.controller_name = cfg.controller
+        # the controller, the plant, the sampled-data controller and the actuator
+        self.loop = tloop.closed_loop(cfg)
+        self.plant_name, self.plant = cfg.plant, spec.plant
         self.axes, self.components = spec.axes, spec.components
         self.controls = tuple(f"u{i + 1}" for i in range(spec.plant.dof))
-        self.dist, self.noise = dist, noise
-        self.horizon, self.dt = horizon, dt
-        # the sampled-data controller and the actuator (dobjax.simulation.rollout_summary)
-        self.options = {
-            "control_period": control_period,
-            "control_delay": control_delay,
-            "input_limit": None if input_limit is None else tuple(input_limit),
-        }
-        self.error_weights = tuple(float(w) for w in error_weights)
-        self.key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM)
+        self.dist, self.noise = cfglib.distribution(cfg), cfglib.noise_distribution(cfg)
+        self.horizon, self.dt = cfg.simulation.horizon, cfg.simulation.dt
+        self.error_weights = tuple(float(w) for w in cfg.objective.error_weights)
+        self.key = jax.random.fold_in(jax.random.PRNGKey(cfg.evaluation.seed), EVAL_STREAM)
         self.devices = list(jax.devices() if devices is None else devices)
         self.mesh = sharding.mesh(self.devices)
         self.batch = sharding.split(self.mesh)
@@ -126,12 +105,9 @@ class Engine:
         self._rollout = None
 
     # -- the programs
-    def _noise_kw(self, noise):
-        if noise is None:
-            return {}
-        from dobjax.scenario import MeasurementNoise
-
-        return {"noise": MeasurementNoise(*noise)}
+    def _loop(self, noise):
+        """The loop, with the scenario's noisy sensor if it has one."""
+        return tloop.with_noise(self.loop, None if noise is None else MeasurementNoise(*noise))
 
     def _sample_fn(self, key, indices):
         scenarios = sample_scenarios_at(self.dist, key, indices)
@@ -143,11 +119,12 @@ class Engine:
         w = jnp.asarray(self.error_weights)
 
         def one(scenario, nz):
-            s, ins = rollout_summary(
-                self.controller, gains, scenario, horizon=self.horizon, dt=self.dt,
-                plant=self.plant, inputs=True, **self.options, **self._noise_kw(nz),
+            out = simulate(
+                self._loop(nz), gains, scenario, horizon=self.horizon, dt=self.dt,
+                record={"summary": SaveSummary(), "inputs": SaveInputs()},
             )  # fmt: skip
-            m = from_summary(s, ins)
+            s = out["summary"]
+            m = from_summary(s, out["inputs"])
             out = {k: getattr(m, k) for k in PER_AXIS}
             out["weighted_rms_error"] = jnp.sqrt(jnp.sum(w * s.sq_error) / s.horizon)
             out["diverged"] = s.diverged
@@ -216,10 +193,7 @@ class Engine:
         if self._rollout is None:
 
             def f(g, sc, nz):
-                return rollout(
-                    self.controller, g, sc, horizon=self.horizon, dt=self.dt,
-                    plant=self.plant, **self.options, **self._noise_kw(nz),
-                )  # fmt: skip
+                return simulate(self._loop(nz), g, sc, horizon=self.horizon, dt=self.dt)
 
             self._rollout = jax.jit(f)
         sc, nz = self.scenario(index)
