@@ -14,6 +14,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,18 +33,23 @@ DOBJAX = (sys.executable, "-m", "tuning.cli")
 
 def cli_env(devices: int | None = None, **variables) -> dict[str, str]:
     """The environment of a test's subprocess: this process's, with the repository first on
-    ``PYTHONPATH``, so that the subprocess imports this checkout from any folder.
+    ``PYTHONPATH`` (the subprocess imports this checkout from any folder), and this process's
+    ``XLA_FLAGS`` (the suite's XLA option, ``conftest.py``) without a forced device count.
 
-    ``devices`` puts JAX on the CPU with that many devices (``JAX_PLATFORMS`` and
-    ``XLA_FLAGS``, which must be set before the subprocess imports JAX); each keyword sets that
-    variable, and a value of ``None`` removes it. JAX's persistent compilation cache of the
-    session (``conftest.py``) is inherited.
+    ``devices`` puts JAX on the CPU with that many devices (``JAX_PLATFORMS`` and a device
+    count in ``XLA_FLAGS``, which must be set before the subprocess imports JAX); each keyword
+    sets that variable, and a value of ``None`` removes it. JAX's persistent compilation cache
+    of the session (``conftest.py``) is inherited.
     """
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    count = "--xla_force_host_platform_device_count"
+    flags = [f for f in env.pop("XLA_FLAGS", "").split() if not f.startswith(count)]
     if devices is not None:
         env["JAX_PLATFORMS"] = "cpu"
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        flags.append(f"{count}={devices}")
+    if flags:
+        env["XLA_FLAGS"] = " ".join(flags)
     for name, value in variables.items():
         if value is None:
             env.pop(name, None)
@@ -62,6 +68,50 @@ def run_cli(*args, cwd=None, env=None, timeout=600) -> subprocess.CompletedProce
         cwd=ROOT if cwd is None else cwd,
         env=cli_env() if env is None else env,
         timeout=timeout,
+    )
+
+
+#: The tiny job of the command-line tests: 20 steps, batches of one, one step of each tuner, two
+#: evaluation scenarios (a run that passes validation takes seconds).
+TINY = {
+    "simulation": {"horizon": 0.02},
+    "training": {"batch": 1, "heldout_batch": 1},
+    "optimizer": {"steps": 1, "checkpoint_every": 1},
+    "lbfgs": {"iterations": 1},
+    "cmaes": {"popsize": 2},
+    "evaluation": {"scenarios": 2},
+}
+
+#: The small objective of the tuner's tests: the default job on 300 steps and a batch of 2.
+SMALL = {"simulation": {"horizon": 0.3, "dt": 1e-3}, "training": {"batch": 2}}
+
+
+class CompiledObjective(NamedTuple):
+    cfg: Any
+    obj: Any  # tuning.objective.Objective
+    z0: Any  # the paper's DOB gains as the tuner's variables
+    scenarios: Any  # the batch of PRNGKey(0)
+    loss: Any  # jit(obj.batch_loss)
+    value_and_grad: Any  # jit(value_and_grad(obj.batch_loss, has_aux=True))
+
+
+@functools.cache
+def small_objective() -> CompiledObjective:
+    """The objective of :data:`SMALL` with its jitted loss and gradient, built once per process
+    so that the test files on one worker share their compiled programs."""
+    from tuning import config
+    from tuning import parameterisation as pz
+    from tuning.objective import make_objective
+
+    cfg = config.load(overrides=SMALL)
+    obj = make_objective(cfg, config.distribution(cfg))
+    return CompiledObjective(
+        cfg,
+        obj,
+        obj.param.from_gains(pz.paper_gains("dob")),
+        obj.sample(jax.random.PRNGKey(0)),
+        jax.jit(obj.batch_loss),
+        jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True)),
     )
 
 

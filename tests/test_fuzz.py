@@ -39,6 +39,7 @@ import pytest
 pytestmark = pytest.mark.expensive
 
 hypothesis = pytest.importorskip("hypothesis")
+from helpers import TINY  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -47,14 +48,6 @@ from tuning import parameterisation as pz  # noqa: E402
 
 FAST_EXAMPLES = 30
 HANG_S = 300
-TINY = {
-    "simulation": {"horizon": 0.02},
-    "training": {"batch": 1, "heldout_batch": 1},
-    "optimizer": {"steps": 1, "checkpoint_every": 1},
-    "lbfgs": {"iterations": 1},
-    "cmaes": {"popsize": 2},
-    "evaluation": {"scenarios": 2},
-}
 
 # ----------------------------------------------------------------------------- strategies
 

@@ -60,7 +60,7 @@ def start(tmp: Path):
     """The two processes, started at once (they compile while this process runs its own)."""
     cfg = tmp / "config.json"
     cfg.write_text(json.dumps(CONFIG))
-    env = cli_env(JAX_PLATFORMS="cpu", DOBJAX_CPU_DEVICES=1, DOBJAX_CACHE_DIR="", XLA_FLAGS=None)
+    env = cli_env(JAX_PLATFORMS="cpu", DOBJAX_CPU_DEVICES=1, DOBJAX_CACHE_DIR="")
     address = f"localhost:{free_port()}"
     procs = []
     for i in range(2):

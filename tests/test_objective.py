@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import SMALL, small_objective
 from jax.flatten_util import ravel_pytree
 
 from dobjax.simulation import Summary
@@ -17,13 +18,7 @@ from tuning.objective import aggregate, make_objective, scenario_cost
 
 pytestmark = pytest.mark.expensive
 
-HORIZON = 0.3
-OVERRIDES = {"simulation": {"horizon": HORIZON, "dt": 1e-3}, "training": {"batch": 2}}
-
-
-def objective():
-    cfg = config.load(overrides=OVERRIDES)
-    return cfg, make_objective(cfg, config.distribution(cfg))
+OVERRIDES = SMALL  # 0.3 s of 1 ms steps, a batch of 2
 
 
 def sample(obj, seed):
@@ -32,12 +27,8 @@ def sample(obj, seed):
 
 @pytest.fixture(scope="module")
 def setup():
-    cfg, obj = objective()
-    z0 = obj.param.from_gains(pz.paper_gains("dob"))
-    scenarios = sample(obj, 0)
-    loss = jax.jit(obj.batch_loss)
-    value_and_grad = jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True))
-    return cfg, obj, z0, scenarios, loss, value_and_grad
+    """``(cfg, obj, z0, scenarios, loss, value_and_grad)``, shared by the files on a worker."""
+    return tuple(small_objective())
 
 
 def diverging(scenarios, i=1):
@@ -168,17 +159,28 @@ def test_diverged_scenario_gets_the_penalty_and_is_counted(setup):
     np.testing.assert_allclose(info.rms_error, info00.rms_error, rtol=1e-13)
 
 
-def test_blocks_give_a_diverged_batch_the_gradient_of_steps():
+def test_blocks_give_a_diverged_batch_the_gradient_of_steps(setup):
     """The policy "auto" takes for large batches: a diverged scenario still gives no gradient,
-    not even NaN, and the mixed batch's cost and gradient are those of "steps"."""
+    not even NaN, and the mixed batch's cost and gradient are those of "steps".
+
+    The "steps" run is the module's compiled gradient: "auto" takes "steps" at this batch."""
+    from tuning.objective import checkpoint_policy
+
+    base_cfg, base_obj, base_z0, _, _, base_value_and_grad = setup
+    sim = base_cfg.simulation
+    assert checkpoint_policy(sim.checkpoint, 2, sim.horizon, sim.dt) == "steps"
     results = {}
     for policy in ("steps", "blocks"):
-        overrides = {**OVERRIDES, "simulation": {**OVERRIDES["simulation"], "checkpoint": policy}}
-        cfg = config.load(overrides=overrides)
-        obj = make_objective(cfg, config.distribution(cfg))
-        z0 = obj.param.from_gains(pz.paper_gains("dob"))
+        if policy == "steps":
+            obj, z0, value_and_grad = base_obj, base_z0, base_value_and_grad
+        else:
+            simulation = {**OVERRIDES["simulation"], "checkpoint": policy}
+            cfg = config.load(overrides={**OVERRIDES, "simulation": simulation})
+            obj = make_objective(cfg, config.distribution(cfg))
+            z0 = obj.param.from_gains(pz.paper_gains("dob"))
+            value_and_grad = jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True))
         mixed = diverging(sample(obj, 0), 1)
-        (cost, info), g = jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True))(z0, mixed)
+        (cost, info), g = value_and_grad(z0, mixed)
         assert int(info.diverged) == 1, policy
         results[policy] = float(cost), ravel_pytree(g)[0]
     (c_steps, g_steps), (c_blocks, g_blocks) = results["steps"], results["blocks"]

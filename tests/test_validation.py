@@ -13,19 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import TINY
 
 from tuning import cli, config, gainset, io, limits, registry, tune
 from tuning import parameterisation as pz
 
 pytestmark = pytest.mark.expensive
-
-TINY = {
-    "simulation": {"horizon": 0.02},
-    "training": {"batch": 1, "heldout_batch": 1},
-    "optimizer": {"steps": 1, "checkpoint_every": 1},
-    "lbfgs": {"iterations": 1},
-    "evaluation": {"scenarios": 2},
-}
 
 
 def strict_load(text: str):
