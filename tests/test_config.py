@@ -415,6 +415,18 @@ def test_a_recorded_config_loads_back():
         assert config.load(None, cfg.to_dict()) == cfg
 
 
+def test_a_complete_recorded_config_loads_back_byte_for_byte():
+    """Gain files record ``to_dict()`` and a checkpoint's fingerprint hashes it: a recorded
+    config with every key (those of files written since the last key was added) loads back to
+    the same JSON, types and key order included."""
+    files = sorted((Path(__file__).parents[1] / "results").glob("*.json"))
+    recorded = [d["config"] for d in (json.loads(p.read_text()) for p in files) if "config" in d]
+    complete = [r for r in recorded if _leaf_paths(r) == [p for p, _ in schema.declarations()]]
+    assert len(complete) >= 14
+    for r in complete:
+        assert json.dumps(config.load(None, r).to_dict()) == json.dumps(r)
+
+
 def test_from_dict_wants_every_key():
     d = config.load().to_dict()
     del d["evaluation"]["seed"]
