@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import TINY
 
 from tuning import driver
 from tuning.errors import UserError
@@ -290,10 +291,12 @@ def test_the_lbfgs_method_is_the_algorithm_and_resumes_bit_for_bit(tmp_path):
 
 # ----------------------------------------------------------------------------- the real methods
 
-TINY = {
-    "simulation": {"horizon": 0.2},
+#: The suite's tiny job (helpers.TINY: 20 steps of 1 ms) on two training and held-out scenarios,
+#: a checkpoint after every step.
+JOB = {
+    **TINY,
     "training": {"batch": 2, "heldout_batch": 2},
-    "optimizer": {"steps": 3, "checkpoint_every": 1},
+    "optimizer": {"checkpoint_every": 1},
     "cmaes": {"popsize": 3},
 }
 
@@ -304,8 +307,8 @@ def _interrupted_and_resumed(tmp_path: Path, method: str, steps: int):
     from tuning import cli, config, tune
 
     cfg_path = tmp_path / "cfg.json"
-    opt = {**TINY["optimizer"], "steps": steps, "method": method}
-    cfg_path.write_text(json.dumps({**TINY, "optimizer": opt}))
+    opt = {**JOB["optimizer"], "steps": steps, "method": method}
+    cfg_path.write_text(json.dumps({**JOB, "optimizer": opt}))
     cfg = config.load(cfg_path)
     whole, out = tmp_path / "whole.json", tmp_path / "resumed.json"
     assert cli.main(["tune", "--config", str(cfg_path), "--out", str(whole)]) == 0
