@@ -14,15 +14,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from helpers import small_objective
 
-from tuning import config, optimise
+from tuning import optimise
 from tuning import parameterisation as pz
-from tuning.objective import LossInfo, Objective, make_objective
+from tuning.objective import LossInfo, Objective
 
 pytestmark = pytest.mark.expensive
-
-DT = 1e-3
-OVERRIDES = {"simulation": {"horizon": 0.3, "dt": DT}, "training": {"batch": 2}}
 
 
 def _optimizer():
@@ -33,13 +31,12 @@ def _optimizer():
 
 @pytest.fixture(scope="module")
 def tuner():
-    cfg = config.load(overrides=OVERRIDES)
-    obj = make_objective(cfg, config.distribution(cfg))
-    scenarios = obj.sample(jax.random.PRNGKey(0))
+    """The suite's small objective (helpers.SMALL: 300 steps, a batch of 2) and one step."""
+    small = small_objective()
+    cfg, obj, scenarios, z0 = small.cfg, small.obj, small.scenarios, small.z0
     optimizer = _optimizer()
     constraints = cfg.constraints
     step = optimise.make_step(obj, optimizer, scenarios, constraints=constraints)
-    z0 = obj.param.from_gains(pz.paper_gains("dob"))
 
     def init(lr):
         s = optimise.init_state(z0, optimizer)
@@ -58,7 +55,7 @@ def tuner():
         )  # fmt: skip
 
     return dict(cfg=cfg, obj=obj, optimizer=optimizer, scenarios=scenarios, step=step, z0=z0,
-                init=init, slack=slack, constraints=constraints)  # fmt: skip
+                init=init, slack=slack, constraints=constraints, loss=small.loss)  # fmt: skip
 
 
 def fake_objective(param, cost_fn, diverged=0):
@@ -118,7 +115,7 @@ def test_five_steps_improve_the_training_cost(tuner):
     assert float(state.best_cost) < initial
     assert float(state.best_cost) == min(float(i.cost) for i in infos)
     # best_z is the point that had the best cost.
-    cost, _ = jax.jit(tuner["obj"].batch_loss)(state.best_z, tuner["scenarios"])
+    cost, _ = tuner["loss"](state.best_z, tuner["scenarios"])
     assert float(cost) == pytest.approx(float(state.best_cost), rel=1e-12)
     # The state the step returned is the signature it was compiled for: no second compile.
     compiles = []
