@@ -45,7 +45,8 @@ memory finds no decrease (``"line_search_failed"``).
 Multi-start: ``N`` starting points run in lock step, their trial points evaluated as one
 vmapped batch (N x training batch rollouts); the best final point wins. Iterations are
 synchronised across the starts, so a checkpoint at an iteration boundary holds every start
-whole, and resuming repeats the uninterrupted run bit for bit.
+whole, and resuming repeats the uninterrupted run bit for bit. :class:`Tuner` is the method as
+:mod:`tuning.driver` runs it, one :func:`run_iteration` a step.
 """
 
 from __future__ import annotations
