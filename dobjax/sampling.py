@@ -133,3 +133,187 @@ def sample_noise_at(
         return std, jax.random.fold_in(k, 2)
 
     return jax.vmap(one)(jnp.asarray(indices))
+
+
+# ------------------------------------------------------------------ the box in unit coordinates
+
+
+class Unit(NamedTuple):
+    """A point of a distribution's box in unit coordinates: every drawn quantity in ``[0, 1]``
+    (linear in the value for a uniform :class:`Range`, in its log for a log-uniform one).
+
+    The fields are those :func:`sample_scenarios` draws, with their shapes (a leading batch axis
+    on every leaf for a batch): ``params`` (the plant's parameter NamedTuple, one scalar each),
+    ``bias`` (n,), ``amplitude_scale``, ``frequency_scale`` and ``phase`` (n, J),
+    ``initial_offset`` (2n,). A fixed :class:`Range` has no freedom: :func:`scenario_at` ignores
+    its coordinate (it has zero gradient) and :func:`unit_of` returns 0 for it.
+    """
+
+    params: ArmParams  # any NamedTuple of scalars, one per parameter of the plant
+    bias: Array
+    amplitude_scale: Array
+    frequency_scale: Array
+    phase: Array
+    initial_offset: Array
+
+
+def _value(r: Range, u: Array, dtype) -> Array:
+    """The value at unit coordinate ``u``: the formula of :func:`_draw`, so that a draw is
+    exactly ``_value`` of its uniform variate."""
+    if r.log:
+        lo, hi = jnp.log(jnp.asarray(r.low, dtype)), jnp.log(jnp.asarray(r.high, dtype))
+        return jnp.exp(lo + (hi - lo) * u)
+    return r.low + (r.high - r.low) * u
+
+
+def _unit(r: Range, v: Array, dtype) -> Array:
+    """The inverse of :func:`_value` (0 for a fixed range)."""
+    v = jnp.asarray(v, dtype)
+    if r.low == r.high:
+        return jnp.zeros_like(v)
+    if r.log:
+        lo, hi = jnp.log(jnp.asarray(r.low, dtype)), jnp.log(jnp.asarray(r.high, dtype))
+        return (jnp.log(v) - lo) / (hi - lo)
+    return (v - r.low) / (r.high - r.low)
+
+
+def _dtype(dist: ScenarioDistribution):
+    return jnp.asarray(dist.centre.disturbance.amplitude).dtype
+
+
+def _scale_of(value: Array, centre: Array) -> Array:
+    """``value / centre`` where the centre is nonzero, else 1 (any scale gives the same 0)."""
+    nz = centre != 0
+    return jnp.where(nz, value / jnp.where(nz, centre, 1.0), 1.0)
+
+
+def scenario_at(dist: ScenarioDistribution, u: Unit) -> Scenario:
+    """The scenario at unit coordinates ``u`` (one point, no batch axis; ``jax.vmap`` it for a
+    batch). Differentiable in ``u``; the reference is the centre's."""
+    c, dtype = dist.centre, _dtype(dist)
+    amp0 = jnp.asarray(c.disturbance.amplitude, dtype)
+    freq0 = jnp.asarray(c.disturbance.frequency, dtype)
+    params = type(dist.params)(
+        *(_value(r, v, dtype) for r, v in zip(dist.params, u.params, strict=True))
+    )
+    disturbance = Disturbance(
+        bias=_value(dist.bias, u.bias, dtype),
+        amplitude=amp0 * _value(dist.amplitude_scale, u.amplitude_scale, dtype),
+        frequency=freq0 * _value(dist.frequency_scale, u.frequency_scale, dtype),
+        phase=_value(dist.phase, u.phase, dtype),
+    )
+    u_off = jnp.asarray(u.initial_offset)
+    offset = jnp.stack(
+        [_value(r, u_off[k], dtype) for k, r in enumerate(dist.initial_offset)], axis=-1
+    )
+    return Scenario(params, c.reference, disturbance, offset)
+
+
+def unit_of(dist: ScenarioDistribution, scenario: Scenario) -> Unit:
+    """The unit coordinates of ``scenario`` (one, no batch axis): the inverse of
+    :func:`scenario_at` for a scenario inside the box (:func:`inside`); outside it the
+    coordinates leave ``[0, 1]``."""
+    c, dtype = dist.centre, _dtype(dist)
+    d = scenario.disturbance
+    amp0 = jnp.asarray(c.disturbance.amplitude, dtype)
+    freq0 = jnp.asarray(c.disturbance.frequency, dtype)
+    params = type(dist.params)(
+        *(_unit(r, v, dtype) for r, v in zip(dist.params, scenario.params, strict=True))
+    )
+    off = jnp.asarray(scenario.initial_offset, dtype)
+    return Unit(
+        params=params,
+        bias=_unit(dist.bias, d.bias, dtype),
+        amplitude_scale=_unit(dist.amplitude_scale, _scale_of(jnp.asarray(d.amplitude), amp0),
+                              dtype),
+        frequency_scale=_unit(dist.frequency_scale, _scale_of(jnp.asarray(d.frequency), freq0),
+                              dtype),
+        phase=_unit(dist.phase, d.phase, dtype),
+        initial_offset=jnp.stack(
+            [_unit(r, off[k], dtype) for k, r in enumerate(dist.initial_offset)], axis=-1
+        ),
+    )  # fmt: skip
+
+
+def unit_shape(dist: ScenarioDistribution) -> Unit:
+    """A :class:`Unit` of zeros with the distribution's shapes (the box's lower corner)."""
+    c, dtype = dist.centre, _dtype(dist)
+    amp = jnp.asarray(c.disturbance.amplitude, dtype)
+    z = jnp.zeros((), dtype)
+    return Unit(
+        params=type(dist.params)(*(z for _ in dist.params)),
+        bias=jnp.zeros(amp.shape[:1], dtype),
+        amplitude_scale=jnp.zeros(amp.shape, dtype),
+        frequency_scale=jnp.zeros(amp.shape, dtype),
+        phase=jnp.zeros(amp.shape, dtype),
+        initial_offset=jnp.zeros((len(dist.initial_offset),), dtype),
+    )
+
+
+def free(dist: ScenarioDistribution) -> Unit:
+    """A :class:`Unit` of booleans: True where the coordinate has freedom (its range is not
+    fixed)."""
+    shape = unit_shape(dist)
+
+    def mask(r: Range, like):
+        return jnp.full(jnp.shape(like), r.low != r.high)
+
+    return Unit(
+        params=type(dist.params)(
+            *(mask(r, v) for r, v in zip(dist.params, shape.params, strict=True))
+        ),
+        bias=mask(dist.bias, shape.bias),
+        amplitude_scale=mask(dist.amplitude_scale, shape.amplitude_scale),
+        frequency_scale=mask(dist.frequency_scale, shape.frequency_scale),
+        phase=mask(dist.phase, shape.phase),
+        initial_offset=jnp.asarray([r.low != r.high for r in dist.initial_offset]),
+    )
+
+
+def sample_units(dist: ScenarioDistribution, key: Array, n: int) -> Unit:
+    """The uniform variates behind :func:`sample_scenarios` ``(dist, key, n)``: the same keys
+    and shapes, so that its draws are ``jax.vmap(scenario_at)`` of these (a leading axis of size
+    ``n`` on every leaf). Fixed ranges draw too (their coordinates have no effect)."""
+    shape, dtype = unit_shape(dist), _dtype(dist)
+    keys = jax.random.split(key, 6)
+    pkeys = jax.random.split(keys[0], len(dist.params))
+    okeys = jax.random.split(keys[5], len(dist.initial_offset))
+    return Unit(
+        params=type(dist.params)(*(jax.random.uniform(k, (n,), dtype) for k in pkeys)),
+        bias=jax.random.uniform(keys[1], (n, *shape.bias.shape), dtype),
+        amplitude_scale=jax.random.uniform(keys[2], (n, *shape.amplitude_scale.shape), dtype),
+        frequency_scale=jax.random.uniform(keys[3], (n, *shape.frequency_scale.shape), dtype),
+        phase=jax.random.uniform(keys[4], (n, *shape.phase.shape), dtype),
+        initial_offset=jnp.stack([jax.random.uniform(k, (n,), dtype) for k in okeys], axis=-1),
+    )
+
+
+#: How far (relative to the range's magnitude) a value may lie beyond its range and still count
+#: as inside: the rounding of :func:`scenario_at` at a bound, never a real excursion.
+INSIDE_RTOL = 1e-12
+
+
+def inside(dist: ScenarioDistribution, scenario: Scenario) -> Array:
+    """Whether ``scenario`` (one, no batch axis) lies in the distribution's box: every drawn
+    quantity within its range (to :data:`INSIDE_RTOL`), and the reference the centre's. A
+    boolean JAX scalar."""
+    lo_s = scenario_at(dist, unit_shape(dist))
+    hi_s = scenario_at(dist, jax.tree.map(jnp.ones_like, unit_shape(dist)))
+    drawn = (scenario.params, scenario.disturbance, scenario.initial_offset)
+    lows = (lo_s.params, lo_s.disturbance, lo_s.initial_offset)
+    highs = (hi_s.params, hi_s.disturbance, hi_s.initial_offset)
+
+    def within(v, a, b):
+        v, a, b = jnp.asarray(v), jnp.asarray(a), jnp.asarray(b)
+        lo, hi = jnp.minimum(a, b), jnp.maximum(a, b)
+        tol = INSIDE_RTOL * jnp.maximum(jnp.abs(lo), jnp.abs(hi))
+        return jnp.all((v >= lo - tol) & (v <= hi + tol))
+
+    ok = jax.tree.leaves(jax.tree.map(within, drawn, lows, highs))
+    ref = jax.tree.leaves(
+        jax.tree.map(
+            lambda v, c: jnp.array_equal(jnp.asarray(v), jnp.asarray(c)),
+            scenario.reference, dist.centre.reference,
+        )
+    )  # fmt: skip
+    return jnp.all(jnp.stack([*ok, *ref]))
