@@ -74,7 +74,7 @@ def test_period_of_one_step_agrees_with_the_continuous_loop_to_first_order():
         diffs.append(float(jnp.max(jnp.abs(cont.x - samp.x))))
     orders = np.log2(np.asarray(diffs[:-1]) / np.asarray(diffs[1:]))
     assert np.all(np.abs(orders - 1.0) < 0.1), (diffs, orders)
-    assert diffs[-1] < 1e-2 * float(jnp.max(jnp.abs(_rollout(0.3, 2.5e-4).x)))
+    assert diffs[-1] < 1e-2 * float(jnp.max(jnp.abs(cont.x)))  # cont: the loop at dt = 2.5e-4
 
 
 @pytest.mark.parametrize("period", [None, 2e-3])
