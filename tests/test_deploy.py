@@ -139,9 +139,14 @@ def _cost(scale, period, limit, controller=CONTROLLER):
 def test_gradient_through_hold_and_saturation_matches_central_differences(
     period, limit, controller
 ):
-    f = jax.jit(lambda a: _cost(a, period, limit, controller))
+    """One compiled program per case: the differences take the cost from value_and_grad."""
+    vg = jax.jit(jax.value_and_grad(lambda a: _cost(a, period, limit, controller)))
+
+    def f(a):
+        return vg(a)[0]
+
     a0 = jnp.array([1.0, 1.0])
-    g = np.asarray(jax.jit(jax.grad(lambda a: _cost(a, period, limit, controller)))(a0))
+    g = np.asarray(vg(a0)[1])
     h = 1e-6
     fd = np.array([(float(f(a0 + h * e)) - float(f(a0 - h * e))) / (2 * h) for e in np.eye(2)])
     np.testing.assert_allclose(g, fd, rtol=1e-5)
