@@ -197,6 +197,9 @@ def cmd_evaluate(args) -> int:
     if ev:
         overrides["evaluation"] = ev
     cfg = config.load(args.config, overrides)
+    k, n_eval = args.worst_case, cfg.evaluation.scenarios
+    if k is not None and not 1 <= k <= n_eval:
+        raise UsageError(f"--worst-case must be between 1 and the {n_eval} scenarios, got {k}")
     sets = evaluate.load_gain_sets(
         args.gains, cfg.controller, include_paper=cfg.evaluation.include_paper,
         plant=cfg.plant,
@@ -212,12 +215,20 @@ def cmd_evaluate(args) -> int:
         bar.update(done, text)
 
     try:  # evaluate writes nothing it leaves behind on an error; the folder goes too
-        doc = evaluate.evaluate(cfg, sets, out, progress=progress)
+        doc = evaluate.evaluate(cfg, sets, out, progress=progress, worst_case=k)
     except BaseException:
         io.remove_empty_folders(made)
         raise
     bar.close()
     print(evaluate.comparison_table(doc))
+    for label, w in doc.get("worst_case", {}).get("gain_sets", {}).items():
+        s, f = w["sampled_worst"], w["found"]
+        what = f"diverged at {f['diverged_at']:.3g} s" if f["diverged"] else f"J = {f['cost']:.4g}"
+        ratio = "" if f["ratio"] is None else f", {f['ratio']:.4g}x"
+        print(
+            f"worst case of {label}: sampled J = {s['cost']:.4g} (scenario {s['index']}), found "
+            f"{what}{ratio} ({'inside' if f['inside'] else 'outside'} the box, {f['steps']} steps)"
+        )
     n, ex = cfg.evaluation.scenarios, doc["execution"]
     print(
         f"\n{n} scenarios x {len(sets)} gain sets on {len(ex['devices'])} device(s), chunk "
@@ -334,6 +345,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="memory per device for one chunk (default 1024 MiB)",
     )  # fmt: skip
     e.add_argument("--no-paper", action="store_true", help="leave out the paper's gains")
+    e.add_argument(
+        "--worst-case", type=whole, default=None, metavar="K",
+        help="also search the box for each gain set's worst case, by gradient ascent from its K "
+        "costliest scenarios (worst_case.json, fig_worst_case.png)",
+    )  # fmt: skip
     e.set_defaults(func=cmd_evaluate)
 
     c = sub.add_parser(

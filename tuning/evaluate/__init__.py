@@ -93,7 +93,7 @@ __all__ = [
 FORMAT = "dobjax-evaluation/1"
 #: The files :func:`evaluate` writes into its folder.
 OUTPUT_NAMES = ("scenarios.csv", "summary.json", "fig_rms_error.png", "fig_influence.png",
-                "fig_worst.png")  # fmt: skip
+                "fig_worst.png", "worst_case.json", "fig_worst_case.png")  # fmt: skip
 
 
 def infer_controller(paths: list[str]) -> str:
@@ -145,14 +145,23 @@ def evaluate(
     progress=None,
     plots: bool = True,
     engine: Engine | None = None,
+    worst_case: int | None = None,
 ) -> dict[str, Any]:
     """The whole job for a validated config: runs, and writes into ``out`` (if given)
     ``scenarios.csv``, ``summary.json`` and the figures. Returns the summary document.
 
     ``engine`` (default: :func:`make_engine` of the config) may be passed to reuse its compiled
-    programs.
+    programs. ``worst_case`` K: also search for each gain set's worst case from its K costliest
+    scenarios (:mod:`tuning.worstcase`), writing ``worst_case.json`` and ``fig_worst_case.png``;
+    the returned document then holds it as ``"worst_case"`` (``summary.json`` does not).
     """
     e = cfg.evaluation
+    if worst_case is not None and not (
+        isinstance(worst_case, int) and 1 <= worst_case <= e.scenarios
+    ):
+        raise ValueError(
+            f"worst_case must be between 1 and the {e.scenarios} scenarios, got {worst_case!r}"
+        )
     engine = make_engine(cfg, devices=devices) if engine is None else engine
     writes = out is not None and jax.process_index() == 0
     table = (
@@ -165,10 +174,19 @@ def evaluate(
             table=table, progress=progress,
         )  # fmt: skip
         doc = _document(cfg, engine, sets, res)
+        wc = None
+        if worst_case is not None:
+            from tuning import worstcase
+
+            wc, wc_rows = worstcase.search(cfg, engine, sets, res, worst_case)
         if not writes:
-            return doc
+            return doc if wc is None else {**doc, "worst_case": wc}
         out = Path(out)
         written = figures(out, engine, sets, res, doc) if plots else []
+        if wc is not None:
+            written += worstcase.write(
+                out, wc, wc_rows, worstcase.problem_of(cfg, engine), plot=plots
+            )
         summary = io.dumps_strict(doc, indent=2) + "\n"
         written.append(io.write_text_atomic(out / "summary.json", summary))
         written.insert(0, table.commit())  # the table last: no partial output if interrupted
@@ -181,6 +199,8 @@ def evaluate(
                     p.unlink(missing_ok=True)
         raise
     doc["written"] = [str(p) for p in written]
+    if wc is not None:
+        doc["worst_case"] = wc
     return doc
 
 

@@ -29,6 +29,7 @@ from dobjax.simulation import SaveInputs, SaveSummary, simulate
 from tuning import config as cfglib
 from tuning import loop as tloop
 from tuning import plants, sharding
+from tuning.objective import scenario_cost
 from tuning.schema import Config
 
 AXES = ("phi", "l")
@@ -94,6 +95,12 @@ class Engine:
         self.dist, self.noise = cfglib.distribution(cfg), cfglib.noise_distribution(cfg)
         self.horizon, self.dt = cfg.simulation.horizon, cfg.simulation.dt
         self.error_weights = tuple(float(w) for w in cfg.objective.error_weights)
+        # the objective's per-scenario cost J (tuning.objective.scenario_cost) and its weights
+        self.cost_weights = (
+            self.error_weights,
+            float(cfg.objective.control_weight),
+            float(cfg.objective.smoothness_weight),
+        )
         self.key = jax.random.fold_in(jax.random.PRNGKey(cfg.evaluation.seed), EVAL_STREAM)
         self.devices = list(jax.devices() if devices is None else devices)
         self.mesh = sharding.mesh(self.devices)
@@ -127,6 +134,7 @@ class Engine:
             m = from_summary(s, out["inputs"])
             out = {k: getattr(m, k) for k in PER_AXIS}
             out["weighted_rms_error"] = jnp.sqrt(jnp.sum(w * s.sq_error) / s.horizon)
+            out["cost"] = scenario_cost(s, *self.cost_weights)
             out["diverged"] = s.diverged
             out["diverged_at"] = s.diverged_at
             return out
@@ -266,6 +274,7 @@ class Results(NamedTuple):
     n_chunks: int
     memory_bytes: int | None
     wall_s: float
+    cost: list[np.ndarray] | None = None  # (N,) the objective's J as simulated (no penalty)
 
 
 def run(
@@ -291,6 +300,7 @@ def run(
     weighted = [np.empty(n) for _ in sets]
     diverged = [np.zeros(n, bool) for _ in sets]
     diverged_at = [np.empty(n) for _ in sets]
+    cost = [np.empty(n) for _ in sets]
     others = [k for k in PER_AXIS if k != "rms_error"]
     sums = [
         {k: {"sum": np.zeros(2), "max": np.full(2, -np.inf), "count": np.zeros(2)} for k in others}
@@ -310,6 +320,7 @@ def run(
             weighted[g][sl] = m["weighted_rms_error"]
             diverged[g][sl] = m["diverged"]
             diverged_at[g][sl] = m["diverged_at"]
+            cost[g][sl] = m["cost"]
             ok = ~m["diverged"]
             for k in others:
                 v = m[k][ok]
@@ -339,5 +350,5 @@ def run(
     params = {k: np.concatenate(v) for k, v in kept.items()}
     return Results(
         [s.label for s in sets], rms, weighted, diverged, diverged_at, sums, params, size,
-        n_chunks, mem, time.perf_counter() - t0,
+        n_chunks, mem, time.perf_counter() - t0, cost,
     )  # fmt: skip
