@@ -143,11 +143,13 @@ def test_every_output_is_written(run):
 
 def test_comparison_table_is_printed(run):
     lines = [ln for ln in run["stdout"].splitlines() if ln.startswith("|")]
-    assert lines[0].startswith("| gain set | diverged | RMS error mean")
+    assert lines[0].startswith("| gain set | diverged | P(divergence) bound | RMS error mean")
     s = run["summary"]["gain_sets"]
     for label in ("paper", "tuned_dob"):
         row = next(ln for ln in lines if ln.startswith(f"| {label} |"))
-        assert f"| {s[label]['diverged']}/{N} |" in row
+        bound = s[label]["failure_bound"]
+        assert bound == evaluate.failure_bound(s[label]["diverged"], N, 0.999)
+        assert f"| {s[label]['diverged']}/{N} | <= {bound['upper']:.2g} (99.9%) |" in row
         assert f"{s[label]['rms_error']['mean'][0]:.4g}" in row
 
 
@@ -244,7 +246,8 @@ def test_all_diverged_gives_null_statistics_not_nan():
     assert s["rms_control"]["mean"] == [None, None]
     json.dumps(s, allow_nan=False)
     table = evaluate.comparison_table({"gain_sets": {"x": s}})
-    assert "| x | 3/3 | n/a |" in table
+    assert s["failure_bound"] == {"diverged": 3, "scenarios": 3, "confidence": 0.999, "upper": 1.0}
+    assert "| x | 3/3 | <= 1 (99.9%) | n/a |" in table
 
 
 def test_worst_scenario_is_resimulated_exactly(run):

@@ -64,7 +64,15 @@ from tuning.evaluate.engine import (
     run,
 )
 from tuning.evaluate.outputs import TableWriter, comparison_table, figures, metric_columns
-from tuning.evaluate.statistics import influence, spearman, summarise, worst_index
+from tuning.evaluate.statistics import (
+    bound_in_words,
+    clopper_pearson_upper,
+    failure_bound,
+    influence,
+    spearman,
+    summarise,
+    worst_index,
+)
 from tuning.schema import Config
 
 __all__ = [
@@ -73,10 +81,13 @@ __all__ = [
     "GainSet",
     "Results",
     "TableWriter",
+    "bound_in_words",
     "chunk_for",
+    "clopper_pearson_upper",
     "comparison_table",
     "default_chunk",
     "evaluate",
+    "failure_bound",
     "infer_controller",
     "infer_plant",
     "influence",

@@ -98,24 +98,34 @@ def _cell(v, digits=4):
     return f"{v:.{digits}g}"
 
 
+def _bound(b) -> str:
+    """A failure bound's cell: ``<= 6.9e-05 (99.9%)``."""
+    if b is None:
+        return "n/a"
+    return f"<= {b['upper']:.2g} ({100 * b['confidence']:.10g}%)"
+
+
 def comparison_table(summary: dict[str, Any]) -> str:
-    """Markdown: every gain set side by side (RMS error statistics per axis)."""
+    """Markdown: every gain set side by side (the divergences with the one-sided Clopper-Pearson
+    bound on the probability of divergence, RMS error statistics per axis, ...)."""
     named = summary.get("axes", {"error": ["phi", "l"], "control": ["u1", "u2"]})
     axes = ", ".join(a.split(" ")[0] for a in named["error"])
     controls = ", ".join(named["control"])
     rows = [
-        f"| gain set | diverged | RMS error mean [{axes}] | p50 | p90 | p99 | max "
+        "| gain set | diverged | P(divergence) bound "
+        f"| RMS error mean [{axes}] | p50 | p90 | p99 | max "
         f"| mean RMS control [{controls}] | mean control variation [1/s] "
         f"| peak control [{controls}] | mean saturated fraction "
         "| most influential parameter (Spearman) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, s in summary["gain_sets"].items():
         r = s["rms_error"] or {}
         inf = s["influence"]
         who = "n/a" if inf["parameter"] is None else f"{inf['parameter']} ({inf['spearman']:+.2f})"
         rows.append(
-            f"| {label} | {s['diverged']}/{s['n']} | {_cell(r.get('mean'))} | {_cell(r.get('p50'))}"
+            f"| {label} | {s['diverged']}/{s['n']} | {_bound(s.get('failure_bound'))}"
+            f" | {_cell(r.get('mean'))} | {_cell(r.get('p50'))}"
             f" | {_cell(r.get('p90'))} | {_cell(r.get('p99'))} | {_cell(r.get('max'))}"
             f" | {_cell(s['rms_control']['mean'])} | {_cell(s['control_variation_per_s']['mean'])}"
             f" | {_cell(s.get('max_abs_control', {}).get('max'))}"

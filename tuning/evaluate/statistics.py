@@ -2,8 +2,9 @@
 
 Exact percentiles of the RMS errors (per axis) and of the weighted RMS error, means and maxima of
 the other metrics, the worst scenario (the earliest divergence, else the largest weighted
-error), and the parameter of largest |Spearman rank correlation| with the weighted error. A
-statistic over no scenario is ``None``, never NaN.
+error), the parameter of largest |Spearman rank correlation| with the weighted error, and a
+bound on the probability of failure (:func:`failure_bound`). A statistic over no scenario is
+``None``, never NaN.
 """
 
 from __future__ import annotations
@@ -14,6 +15,61 @@ from typing import Any
 import numpy as np
 
 from tuning.evaluate.engine import GainSet, Results
+
+#: The default confidence of :func:`failure_bound` (``dobjax evaluate --confidence``).
+CONFIDENCE = 0.999
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float = CONFIDENCE) -> float:
+    """The one-sided Clopper-Pearson upper bound on a failure probability: the ``p`` at which
+    ``k`` or fewer failures in ``n`` independent draws have probability ``1 - confidence``.
+
+    That is the ``confidence`` quantile of Beta(k + 1, n - k): for ``k = 0`` it is
+    ``1 - (1 - confidence)^(1/n)`` (the "rule of three" is its 95% approximation, ``3/n``); for
+    ``k = n`` it is 1. Otherwise it is found by bisection on the regularised incomplete beta
+    function (``jax.scipy.special.betainc``) to float64 precision.
+    """
+    if not (isinstance(k, int) and isinstance(n, int) and 0 <= k <= n and n > 0):
+        raise ValueError(f"need 0 <= k <= n and n > 0, got k={k!r}, n={n!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    if k == n:
+        return 1.0
+    if k == 0:
+        return float(-math.expm1(math.log1p(-confidence) / n))
+    import jax
+    import jax.numpy as jnp
+    from jax.scipy.special import betainc
+
+    cdf = jax.jit(lambda p: betainc(jnp.float64(k + 1), jnp.float64(n - k), p))
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if float(cdf(mid)) < confidence:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def failure_bound(k: int, n: int, confidence: float = CONFIDENCE) -> dict[str, Any]:
+    """``{"diverged": k, "scenarios": n, "confidence": c, "upper": p}``, ``p`` the
+    :func:`clopper_pearson_upper` bound: with confidence ``c``, a scenario drawn from the
+    distribution fails (diverges, or violates a goal) with probability at most ``p``."""
+    return {
+        "diverged": int(k),
+        "scenarios": int(n),
+        "confidence": float(confidence),
+        "upper": clopper_pearson_upper(int(k), int(n), float(confidence)),
+    }
+
+
+def bound_in_words(bound: dict[str, Any], what: str = "divergence") -> str:
+    """The bound as a sentence: ``P(divergence) <= 6.9e-05 at 99.9% confidence``."""
+    c = 100 * bound["confidence"]
+    return f"P({what}) <= {bound['upper']:.2g} at {c:.10g}% confidence"
 
 
 def _stats(v: np.ndarray):
@@ -85,10 +141,11 @@ def worst_index(weighted: np.ndarray, diverged: np.ndarray, diverged_at: np.ndar
     return {"index": i, "diverged": False, "weighted_rms_error": float(weighted[i])}
 
 
-def summarise(res: Results, sets: list[GainSet]) -> dict[str, Any]:
-    """Per gain set: ``n``, ``diverged`` (count), ``diverged_index``, statistics of the RMS error
-    (per axis) and of the weighted RMS error, means and maxima of the other metrics, the worst
-    scenario and the most influential parameter."""
+def summarise(res: Results, sets: list[GainSet], confidence: float = CONFIDENCE) -> dict[str, Any]:
+    """Per gain set: ``n``, ``diverged`` (count), ``diverged_index``, the bound on the
+    probability of divergence (:func:`failure_bound` at ``confidence``), statistics of the RMS
+    error (per axis) and of the weighted RMS error, means and maxima of the other metrics, the
+    worst scenario and the most influential parameter."""
     out = {}
     for g, s in enumerate(sets):
         div = res.diverged[g]
@@ -105,6 +162,7 @@ def summarise(res: Results, sets: list[GainSet]) -> dict[str, Any]:
             "n": int(div.size),
             "diverged": int(div.sum()),
             "diverged_index": np.flatnonzero(div).tolist(),
+            "failure_bound": failure_bound(int(div.sum()), int(div.size), confidence),
             "rms_error": _stats(res.rms_error[g][ok]),
             "weighted_rms_error": _stats(res.weighted[g][ok]),
             **others,
