@@ -380,7 +380,7 @@ def test_reproduce_error_while_writing_leaves_no_folder(work, capsys, monkeypatc
 
     monkeypatch.setattr(plots, "reproduction_figures", fail)
     before = tree(work)
-    code, _, err = run(capsys, ["reproduce", "--horizon", "0.02", "--no-step-check",
+    code, _, err = run(capsys, ["reproduce", "--horizon", "1.2", "--no-step-check",
                                 "--out", "new/rep"])  # fmt: skip
     assert code == 2, err
     assert err.strip().splitlines()[-1] == "dobjax reproduce: error: cannot draw"
