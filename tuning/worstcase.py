@@ -148,14 +148,17 @@ def _stack(trees):
 
 def ascend(
     problem: Problem, gains: list, starts: list, noises: list | None = None, *,
-    steps: int = STEPS, step_size: float = STEP_SIZE, progress=None,
+    steps: int | None = None, step_size: float | None = None, progress=None,
 ) -> list[Ascent]:  # fmt: skip
     """Projected gradient ascent of ``J`` from every start at once (the module docstring).
 
     ``gains``, ``starts`` (:class:`~dobjax.sampling.Unit` points) and ``noises``
     (:class:`~dobjax.scenario.MeasurementNoise` each, or None for none) are per start.
-    ``progress(done, total)`` is called after every step.
+    ``progress(done, total)`` is called after every step. ``steps`` and ``step_size`` default
+    to :data:`STEPS` and :data:`STEP_SIZE` (read at the call).
     """
+    steps = STEPS if steps is None else steps
+    step_size = STEP_SIZE if step_size is None else step_size
     if steps < 0 or not step_size > 0:
         raise ValueError(f"need steps >= 0 and step_size > 0, got {steps}, {step_size}")
     B = len(starts)
@@ -290,14 +293,18 @@ def _noise(noise) -> MeasurementNoise | None:
     return None if noise is None else MeasurementNoise(*noise)
 
 
-def search(cfg, engine, sets, res, k: int, *, steps: int = STEPS, step_size: float = STEP_SIZE,
-           progress=None) -> tuple[dict[str, Any], list]:  # fmt: skip
+def search(
+    cfg, engine, sets, res, k: int, *, steps: int | None = None,
+    step_size: float | None = None, progress=None,
+) -> tuple[dict[str, Any], list]:  # fmt: skip
     """The worst-case search of ``dobjax evaluate --worst-case k`` over the evaluation ``res``
     (:class:`tuning.evaluate.engine.Results`, with its per-scenario ``cost``) of ``sets``.
 
     Returns ``(document, figure rows)``: the document of ``worst_case.json`` (module docstring)
-    and, per gain set, what :func:`write` draws.
+    and, per gain set, what :func:`write` draws. ``steps`` and ``step_size``: as :func:`ascend`.
     """
+    steps = STEPS if steps is None else steps
+    step_size = STEP_SIZE if step_size is None else step_size
     n = int(res.diverged[0].size)
     if not (isinstance(k, int) and 1 <= k <= n):
         raise ValueError(f"--worst-case must be between 1 and the {n} scenarios evaluated, got {k}")
