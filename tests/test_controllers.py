@@ -151,11 +151,13 @@ VARIANTS = (
 
 @pytest.mark.expensive
 def test_dob_variants_run_and_differ():
+    """Over 1 s, the programs of tests/test_regression.py (shared through the session's
+    compilation cache)."""
     sc = paper.scenario()
     trajs = {}
     for name in VARIANTS:
         setup = SETUPS[name]
-        traj = jitted_rollout(setup.controller, 0.5, 1e-3)(setup.gains, sc)
+        traj = jitted_rollout(setup.controller, 1.0, 1e-3)(setup.gains, sc)
         assert not bool(traj.diverged), name
         for leaf in (traj.x, traj.u, traj.u_dot, traj.estimate):
             assert np.all(np.isfinite(np.asarray(leaf))), name
