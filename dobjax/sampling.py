@@ -16,7 +16,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from dobjax.plant import ArmParams
-from dobjax.scenario import Disturbance, Scenario
+from dobjax.scenario import Disturbance, DisturbanceSum, Scenario, Steps, waypoints
 
 
 class Range(NamedTuple):
@@ -31,6 +31,30 @@ def fixed(value: float) -> Range:
     return Range(value, value, False)
 
 
+class WaypointTask(NamedTuple):
+    """The nominal waypoints of a task, which :class:`TaskJitter` moves and rebuilds."""
+
+    times: tuple  # (K,)
+    positions: tuple  # (K, n)
+    profile: str  # dobjax.scenario.PROFILES
+
+
+class TaskJitter(NamedTuple):
+    """How a task is jittered (docs/tasks.md): ``waypoint_time`` is added to every waypoint's
+    time but the first, ``waypoint_position`` to every waypoint's position (each axis), the
+    reference rebuilt from them (``waypoints``, the centre's nominal ones; None: the reference
+    is not jittered); ``step_time`` is added to every step's time and ``step_value_scale``
+    multiplies every step's value (each axis) of the centre's :class:`~dobjax.scenario.Steps`
+    terms. Each draw is independent; fixed ranges at 0 (and the scale at 1) leave the task as
+    it is."""
+
+    waypoint_time: Range
+    waypoint_position: Range
+    step_time: Range
+    step_value_scale: Range
+    waypoints: WaypointTask | None = None
+
+
 class ScenarioDistribution(NamedTuple):
     """Independent draws around ``centre``; disturbance amplitudes and frequencies are scaled.
 
@@ -41,6 +65,8 @@ class ScenarioDistribution(NamedTuple):
     - ``phase``: each harmonic's phase [rad]; ``bias``: constant disturbance per axis.
     - ``initial_offset``: per state component (the arm's ``[phi, phi', l, l']``), added to the
       start.
+    - ``task``: the jitter of the centre's task (:class:`TaskJitter`); the centre's reference and
+      disturbance terms are otherwise the same in every draw.
     """
 
     centre: Scenario
@@ -50,6 +76,7 @@ class ScenarioDistribution(NamedTuple):
     phase: Range
     bias: Range
     initial_offset: tuple[Range, ...]  # (2n,)
+    task: TaskJitter | None = None  # the jitter of the centre's task; None: none
 
 
 def _draw(key: Array, r: Range, shape, dtype) -> Array:
@@ -84,7 +111,42 @@ def sample_scenarios(dist: ScenarioDistribution, key: Array, n: int) -> Scenario
         axis=-1,
     )
     reference = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), c.reference)
+    if isinstance(c.disturbance, DisturbanceSum):
+        terms = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), c.disturbance.terms)
+        disturbance = DisturbanceSum(disturbance, terms)
+    if dist.task is not None:
+        # a key of its own: the draws above are those of a distribution without a task
+        reference, disturbance = _jitter_task(
+            dist.task, jax.random.fold_in(key, TASK_STREAM), n, reference, disturbance, dtype
+        )
     return Scenario(params, reference, disturbance, offset)
+
+
+#: The stream of :func:`sample_scenarios`'s key that jitters the task.
+TASK_STREAM = 7
+
+
+def _jitter_task(task: TaskJitter, key: Array, n: int, reference, disturbance, dtype):
+    """The batch's reference and disturbance with the task jittered (:class:`TaskJitter`)."""
+    keys = jax.random.split(key, 4)
+    if task.waypoints is not None:
+        t0 = jnp.asarray(task.waypoints.times, dtype)
+        p0 = jnp.asarray(task.waypoints.positions, dtype)
+        dt = _draw(keys[0], task.waypoint_time, (n, t0.shape[0]), dtype).at[:, 0].set(0.0)
+        dp = _draw(keys[1], task.waypoint_position, (n, *p0.shape), dtype)
+        profile = task.waypoints.profile
+        reference = jax.vmap(lambda t, p: waypoints(t, p, profile))(t0[None] + dt, p0[None] + dp)
+    if isinstance(disturbance, DisturbanceSum):
+        terms = []
+        for i, term in enumerate(disturbance.terms):
+            if isinstance(term, Steps):
+                k1, k2 = jax.random.split(jax.random.fold_in(keys[2], i))
+                times = term.times + _draw(k1, task.step_time, jnp.shape(term.times), dtype)
+                scale = _draw(k2, task.step_value_scale, jnp.shape(term.values), dtype)
+                term = Steps(times, term.values * scale)
+            terms.append(term)
+        disturbance = DisturbanceSum(disturbance.base, tuple(terms))
+    return reference, disturbance
 
 
 # ------------------------------------------------------------------ per-index draws, for evaluation

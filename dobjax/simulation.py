@@ -91,12 +91,16 @@ from dobjax.record import (
     step_summary,
 )
 from dobjax.scenario import (
+    DisturbanceSum,
     MeasurementNoise,
+    Reference,
     ReferenceSample,
     Scenario,
     disturbance_at,
     initial_state,
     reference_at,
+    reference_axes,
+    terms_at,
 )
 
 __all__ = [
@@ -361,7 +365,7 @@ def _scan(kernel: _Kernel, gains, scenario, plant, tableau, run: Run, record, po
         for node in tableau.nodes:
             if node not in nodes:
                 nodes[node] = _advance(ts, sig, node)
-        inputs = {node: _inputs(scenario, ts, s) for node, s in nodes.items()}
+        inputs = {node: _inputs(scenario, ts, s, t + node * dt) for node, s in nodes.items()}
         y_new, sample = kernel.step(y, t, k, inputs, samples)
         sig_next = nodes[1.0] if 1.0 in nodes else _advance(ts, sig, 1.0)
         out = ()
@@ -387,7 +391,8 @@ def _scan(kernel: _Kernel, gains, scenario, plant, tableau, run: Run, record, po
     elif samples:
         t_final = jnp.asarray(n, dtype) * jnp.asarray(dt, dtype)  # as the scan's k * dt
         k_final = jnp.asarray(n, dtype)
-        sample = kernel.sample(y_final, t_final, k_final, _inputs(scenario, ts, sig_final))
+        inputs = _inputs(scenario, ts, sig_final, t_final)
+        sample = kernel.sample(y_final, t_final, k_final, inputs)
         acc, final = record.update(run, acc, k_final, t_final, y_final[0], sample)
     x, c = kernel.end(y_final)
     return record.finish(run, acc, outs, final, End(x, c, diverged, diverged_at))
@@ -459,7 +464,8 @@ def _field(
 def _check_scenario(plant: Plant, scenario: Scenario) -> None:
     """The scenario's per-axis arrays must have one entry per degree of freedom of the plant."""
     n = plant.dof
-    axes = jnp.shape(scenario.reference.offset)[-1:]
+    k = reference_axes(scenario.reference)
+    axes = () if k is None else (k,)
     offset = jnp.shape(scenario.initial_offset)[-1:]
     if axes != (n,) or offset != (2 * n,):
         raise ValueError(
@@ -470,9 +476,10 @@ def _check_scenario(plant: Plant, scenario: Scenario) -> None:
 
 
 class _Signals(NamedTuple):
-    """``sin`` and ``cos`` of every sinusoid's phase at the current instant."""
+    """``sin`` and ``cos`` of every sinusoid's phase at the current instant (``()`` for a
+    reference that is not a sinusoid: it is evaluated at each node's time instead)."""
 
-    reference: tuple[Array, Array]  # (n,) each
+    reference: tuple  # (n,) each, or ()
     disturbance: tuple[Array, Array]  # (n, J) each
 
 
@@ -483,6 +490,8 @@ def _rotation(omega, dt, dtype):
 
 
 def _rotate(sc, rot):
+    if not sc:
+        return sc
     s, c = sc
     cr, sr = rot
     return s * cr + c * sr, c * cr - s * sr
@@ -495,23 +504,37 @@ class _TimeSignals(NamedTuple):
     two fixed rotations, computed once per rollout. Each step starts from the end of the last, so
     a step costs no transcendental call for the reference and the disturbance (the rounding
     error grows by about one ulp per step: ~1e-12 relative after 10^4 steps).
+
+    Only the sinusoids take this path: a :class:`~dobjax.scenario.Piecewise` reference is
+    evaluated at each node's time by :func:`~dobjax.scenario.reference_at`, its time derivative
+    by a forward-mode product, and the terms of a :class:`~dobjax.scenario.DisturbanceSum`
+    (steps, ramps, traces) at each node's time, added to its sinusoids' rotations.
     """
 
-    omega_ref: Array  # (n,)
+    omega_ref: Array | None  # (n,), None for a reference that is not a sinusoid
     omega_dist: Array  # (n, J)
-    rotations: tuple  # per node offset (0.5, 1.0): ((ref cos, sin), (dist cos, sin))
+    rotations: tuple  # per node offset (0.5, 1.0): ((ref cos, sin) or (), (dist cos, sin))
+
+
+def _base(disturbance):
+    return disturbance.base if isinstance(disturbance, DisturbanceSum) else disturbance
 
 
 def _time_signals(scenario: Scenario, dt: float, dtype) -> tuple[_TimeSignals, _Signals]:
-    ref, dist = scenario.reference, scenario.disturbance
-    w_ref = 2.0 * jnp.pi * jnp.asarray(ref.frequency, dtype)
+    ref, dist = scenario.reference, _base(scenario.disturbance)
+    sinusoid = isinstance(ref, Reference)
+    w_ref = 2.0 * jnp.pi * jnp.asarray(ref.frequency, dtype) if sinusoid else None
     w_dist = 2.0 * jnp.pi * jnp.asarray(dist.frequency, dtype)
     rotations = tuple(
-        (_rotation(w_ref, c * dt, dtype), _rotation(w_dist, c * dt, dtype)) for c in (0.5, 1.0)
+        (_rotation(w_ref, c * dt, dtype) if sinusoid else (), _rotation(w_dist, c * dt, dtype))
+        for c in (0.5, 1.0)
     )
-    p_ref = jnp.asarray(ref.phase, dtype)
     p_dist = jnp.asarray(dist.phase, dtype)
-    sig0 = _Signals((jnp.sin(p_ref), jnp.cos(p_ref)), (jnp.sin(p_dist), jnp.cos(p_dist)))
+    sig_ref = ()
+    if sinusoid:
+        p_ref = jnp.asarray(ref.phase, dtype)
+        sig_ref = (jnp.sin(p_ref), jnp.cos(p_ref))
+    sig0 = _Signals(sig_ref, (jnp.sin(p_dist), jnp.cos(p_dist)))
     return _TimeSignals(w_ref, w_dist, rotations), sig0
 
 
@@ -520,15 +543,23 @@ def _advance(ts: _TimeSignals, sig: _Signals, node: float) -> _Signals:
     return _Signals(_rotate(sig.reference, rot_ref), _rotate(sig.disturbance, rot_dist))
 
 
-def _inputs(scenario: Scenario, ts: _TimeSignals, sig: _Signals):
-    """The reference sample, its time derivative (a tangent) and the disturbance at ``sig``."""
+def _inputs(scenario: Scenario, ts: _TimeSignals, sig: _Signals, t):
+    """The reference sample, its time derivative (a tangent) and the disturbance at ``sig``,
+    the signals at time ``t`` (read only by the kinds that are not sinusoids)."""
     ref, dist = scenario.reference, scenario.disturbance
-    s, c = sig.reference
-    a, w = jnp.asarray(ref.amplitude), ts.omega_ref
-    aw, aww = a * w, a * w * w
-    r = ReferenceSample(q=ref.offset + a * s, dq=aw * c, ddq=-aww * s)
-    r_dot = ReferenceSample(q=aw * c, dq=-aww * s, ddq=-aww * w * c)
-    d = dist.bias + sum_last(jnp.asarray(dist.amplitude) * sig.disturbance[0])
+    base = _base(dist)
+    if isinstance(ref, Reference):
+        s, c = sig.reference
+        a, w = jnp.asarray(ref.amplitude), ts.omega_ref
+        aw, aww = a * w, a * w * w
+        r = ReferenceSample(q=ref.offset + a * s, dq=aw * c, ddq=-aww * s)
+        r_dot = ReferenceSample(q=aw * c, dq=-aww * s, ddq=-aww * w * c)
+    else:
+        t = jnp.asarray(t, ts.omega_dist.dtype)
+        r, r_dot = jax.jvp(lambda t_: reference_at(ref, t_), (t,), (jnp.ones_like(t),))
+    d = base.bias + sum_last(jnp.asarray(base.amplitude) * sig.disturbance[0])
+    if isinstance(dist, DisturbanceSum) and dist.terms:
+        d = d + terms_at(dist.terms, t)
     return r, r_dot, d
 
 

@@ -415,16 +415,28 @@ def test_a_recorded_config_loads_back():
         assert config.load(None, cfg.to_dict()) == cfg
 
 
+def _restrict(d: dict, like: dict) -> dict:
+    """``d`` with only the keys of ``like`` (section by section), in ``d``'s order."""
+    return {
+        k: _restrict(v, like[k]) if isinstance(v, dict) and isinstance(like[k], dict)
+        and not config._is_range_dict(v) and k not in _MAPPINGS else v
+        for k, v in d.items() if k in like
+    }  # fmt: skip
+
+
 def test_a_complete_recorded_config_loads_back_byte_for_byte():
     """Gain files record ``to_dict()`` and a checkpoint's fingerprint hashes it: a recorded
-    config with every key (those of files written since the last key was added) loads back to
-    the same JSON, types and key order included."""
+    config with every key but those declared after it was written (``since``) loads back to
+    the same JSON on the keys it records, types and key order included."""
     files = sorted((Path(__file__).parents[1] / "results").glob("*.json"))
     recorded = [d["config"] for d in (json.loads(p.read_text()) for p in files) if "config" in d]
-    complete = [r for r in recorded if _leaf_paths(r) == [p for p, _ in schema.declarations()]]
+    since = ("task.", "distribution.task.", "goals")  # declared after the files of results/
+    declared = [p for p, _ in schema.declarations() if not p.startswith(since)]
+    complete = [r for r in recorded if [p for p in _leaf_paths(r) if not p.startswith(since)]
+                == declared]  # fmt: skip
     assert len(complete) >= 14
     for r in complete:
-        assert json.dumps(config.load(None, r).to_dict()) == json.dumps(r)
+        assert json.dumps(_restrict(config.load(None, r).to_dict(), r)) == json.dumps(r)
 
 
 def test_from_dict_wants_every_key():
@@ -455,8 +467,9 @@ def _leaf_paths(d: dict, prefix: str = "") -> list[str]:
     return out
 
 
-#: The keys whose value is an object of the plant's names, not a section.
-_MAPPINGS = {"params", "measurement_noise", "initial_offset"}
+#: The keys whose value is an object of the plant's names, not a section (or, the task's, an
+#: object with a kind).
+_MAPPINGS = {"params", "measurement_noise", "initial_offset", "reference", "disturbance"}
 
 
 def test_every_key_is_declared_once_with_a_description():

@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from dobjax.sampling import NoiseDistribution, ScenarioDistribution
-from tuning import io, limits, plants, registry, schema
+from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution, WaypointTask
+from tuning import io, limits, plants, registry, schema, tasks
 from tuning.parameterisation import MAX_POLE_PERIOD, MAX_POLE_STEP
 from tuning.schema import (  # noqa: F401  (re-exported: the names other modules read here)
     AGGREGATES,
@@ -67,7 +68,8 @@ def _merge(base: dict, over: dict, path: str) -> dict:
         key = f"{path}{k}"
         if k not in base:
             raise ConfigError(f"unknown config key '{key}'")
-        if isinstance(base[k], dict) and not _is_range_dict(base[k]):
+        # an object with a "kind" (the task's) is replaced whole, not merged
+        if isinstance(base[k], dict) and not _is_range_dict(base[k]) and "kind" not in base[k]:
             if not isinstance(v, dict):
                 raise ConfigError(f"config key '{key}' must be an object")
             out[k] = _merge(base[k], v, key + ".")
@@ -158,6 +160,43 @@ def _control_period(cfg: Config) -> None:
         )
 
 
+def _task(cfg: Config) -> None:
+    """The horizon covers the task (its jitter included), the jitter keeps the waypoints in
+    order and has something to jitter (docs/tasks.md)."""
+    ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
+    jitter = cfg.parsed["distribution.task"]
+    moves_wp = (jitter.waypoint_time, jitter.waypoint_position) != (Range(0.0, 0.0),) * 2
+    moves_steps = (jitter.step_time, jitter.step_value_scale) != (Range(0.0, 0.0), Range(1.0, 1.0))
+    if moves_wp and not isinstance(ref, tasks.Waypoints):
+        raise ConfigError(
+            "config keys 'distribution.task.waypoint_*' jitter waypoints, but 'task.reference' "
+            "has none"
+        )
+    if moves_steps and not any(isinstance(t, tasks.StepsSpec) for t in terms):
+        raise ConfigError(
+            "config keys 'distribution.task.step_*' jitter steps, but 'task.disturbance' has none"
+        )
+    wt = jitter.waypoint_time
+    if isinstance(ref, tasks.Waypoints):
+        gaps = [b - a for a, b in zip(ref.times, ref.times[1:], strict=False)]
+        if not (min(gaps[1:], default=math.inf) > wt.high - wt.low and gaps[0] + wt.low > 0):
+            raise ConfigError(
+                f"config key 'distribution.task.waypoint_time' = [{wt.low:g}, {wt.high:g}] can "
+                f"reorder the waypoints (their least gap is {min(gaps):g} s): use a narrower range"
+            )
+    end = tasks.end_time(ref, terms)
+    if isinstance(ref, tasks.Waypoints):
+        end = max(end, ref.times[-1] + max(wt.high, 0.0))
+    if any(isinstance(t, tasks.StepsSpec) for t in terms):
+        steps_end = max(max(t.times) for t in terms if isinstance(t, tasks.StepsSpec))
+        end = max(end, steps_end + max(jitter.step_time.high, 0.0))
+    if end > cfg.simulation.horizon + 1e-12:
+        raise ConfigError(
+            f"config key 'simulation.horizon' = {cfg.simulation.horizon:g} s does not cover the "
+            f"task, which runs to t = {end:g} s (its jitter included)"
+        )
+
+
 def _plant_checks(cfg: Config) -> None:
     """The plant's own checks of the distribution (:attr:`tuning.plants.PlantSpec.checks`: the
     arm's initial length)."""
@@ -184,6 +223,7 @@ CROSS_CHECKS: tuple[Callable[[Config], None], ...] = (
     _steps,
     _step_resolves_max_pole,
     _control_period,
+    _task,
     check_simulable,
 )
 
@@ -248,7 +288,13 @@ def distribution(cfg: Config) -> ScenarioDistribution:
     """The scenario distribution of a config, centred on the plant's default scenario (the
     paper's, for the arm): the ranges parsed once, the centre built at each call (its arrays
     take the precision JAX has then)."""
-    return cfg.parsed["distribution"]._replace(centre=plants.get(cfg.plant).scenario())
+    dist = cfg.parsed["distribution"]
+    ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
+    centre = tasks.apply(plants.get(cfg.plant).scenario(), ref, terms)
+    wp = None
+    if isinstance(ref, tasks.Waypoints):  # the nominal waypoints the jitter moves
+        wp = WaypointTask(ref.times, ref.positions, ref.profile)
+    return dist._replace(centre=centre, task=dist.task._replace(waypoints=wp))
 
 
 def load(path: str | Path | None = None, overrides: Mapping | None = None) -> Config:

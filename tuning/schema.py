@@ -34,8 +34,8 @@ from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, TypeVar
 
 from dobjax import simulation
-from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution
-from tuning import plants, registry
+from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution, TaskJitter
+from tuning import plants, registry, tasks
 from tuning.errors import UserError
 from tuning.parameterisation import MAX_POLE_PERIOD, MAX_POLE_STEP
 
@@ -466,6 +466,36 @@ class Params(Check):
         )
 
 
+@dataclass(frozen=True)
+class TaskReference(Check):
+    """The task's reference: an object with a ``kind`` (:mod:`tuning.tasks`), its spec the
+    domain value (None for the plant's sinusoid)."""
+
+    def parse(self, v, key, ctx):
+        return v, tasks.parse_reference(v, key, len(ctx.plant.axes), ConfigError)
+
+    def describe(self):
+        return (
+            'object: `{"kind": "sinusoid"}` (the plant\'s), `"waypoints"` (`profile` `"min_jerk"`'
+            ' or `"spline"`, `times` (K,), `positions` (K, n)) or `"samples"` (`file`, CSV or JSON)'
+        )
+
+
+@dataclass(frozen=True)
+class TaskDisturbance(Check):
+    """The task's disturbance terms: ``null``, one object with a ``kind`` or a list of them
+    (:mod:`tuning.tasks`), added to the distribution's disturbance."""
+
+    def parse(self, v, key, ctx):
+        return v, tasks.parse_disturbance(v, key, len(ctx.plant.axes), ConfigError)
+
+    def describe(self):
+        return (
+            'null, or an object or a list of objects: `{"kind": "steps", "times": (S,), "values": '
+            '(S, n)}`, `"ramps"` (`start`, `end` (R,), `values` (R, n)) or `"samples"` (`file`)'
+        )
+
+
 # ----------------------------------------------------------------------------- declarations
 
 
@@ -716,6 +746,28 @@ _SIM = (-PHYSICAL_MAX, PHYSICAL_MAX, _SIMULABLE)
 
 
 @dataclass(frozen=True)
+class TaskJitterConfig(Section):
+    """The jitter of the task (docs/tasks.md); its domain value is a
+    :class:`~dobjax.sampling.TaskJitter` without the waypoints (:func:`tuning.config.distribution`
+    adds the task's)."""
+
+    waypoint_time: RangeSpec = key(
+        0.0, RangeOf(within=_SIM), "added to each waypoint's time but the first [s]"
+    )
+    waypoint_position: RangeSpec = key(
+        0.0, RangeOf(within=_SIM), "added to each waypoint's position, each axis"
+    )
+    step_time: RangeSpec = key(0.0, RangeOf(within=_SIM), "added to each step's time [s]")
+    step_value_scale: RangeSpec = key(
+        1.0, RangeOf(within=_SIM), "factor on each step's value, each axis"
+    )
+
+    @classmethod
+    def domain(cls, values, prefix, ctx) -> TaskJitter:
+        return TaskJitter(**{f.name: values[prefix + f.name] for f in fields(cls)})
+
+
+@dataclass(frozen=True)
 class DistributionConfig(Section):
     """The scenario distribution as written; its domain value (:func:`tuning.config.distribution`)
     is the :class:`~dobjax.sampling.ScenarioDistribution` centred on the plant's scenario."""
@@ -743,6 +795,7 @@ class DistributionConfig(Section):
         PerComponent(RangeOf(within=_SIM)),
         "offset of each state component from the reference's start",
     )
+    task: TaskJitterConfig = section(TaskJitterConfig, "the jitter of the task (docs/tasks.md)")
 
     @classmethod
     def domain(cls, values, prefix, ctx) -> ScenarioDistribution:
@@ -750,6 +803,20 @@ class DistributionConfig(Section):
         plant's scenario there at each call (its arrays take the precision of the moment)."""
         v = {f.name: values[prefix + f.name] for f in fields(cls)}
         return ScenarioDistribution(centre=None, **v)
+
+
+@dataclass(frozen=True)
+class TaskConfig(Section):
+    """The task (docs/tasks.md): what the arm must track and what disturbs it besides the
+    distribution's disturbance."""
+
+    reference: Mapping[str, Any] = key(
+        {"kind": "sinusoid"}, TaskReference(),
+        "the reference; a task's replaces the plant's sinusoid",
+    )  # fmt: skip
+    disturbance: Any = key(
+        None, TaskDisturbance(), "disturbance terms added to the distribution's (null: none)"
+    )
 
 
 @dataclass(frozen=True)
@@ -794,6 +861,7 @@ class Config(Section):
     cmaes: CmaesConfig = section(CmaesConfig, "CMA-ES")
     constraints: ConstraintsConfig = section(ConstraintsConfig, "the tuner's constraints")
     distribution: DistributionConfig = section(DistributionConfig, "the scenario distribution")
+    task: TaskConfig = section(TaskConfig, "the task: reference and disturbance terms")
     evaluation: EvaluationConfig = section(EvaluationConfig, "dobjax evaluate")
 
     def __getstate__(self) -> dict[str, Any]:
@@ -944,7 +1012,11 @@ def markdown() -> str:
 
 
 def _section_doc(name: str) -> str:
-    return next(f.metadata[_DOC] for f in fields(Config) if f.name == name)
+    cls, doc = Config, ""
+    for part in name.split("."):
+        f = next(f for f in fields(cls) if f.name == part)
+        cls, doc = f.metadata[_SECTION], f.metadata[_DOC]
+    return doc
 
 
 def main(argv: list[str] | None = None) -> int:
