@@ -8,8 +8,10 @@ Every notebook's last code cell prints one line ``FINDINGS {...}``: a JSON objec
 its conclusions rest on. Check mode executes a fresh copy of each notebook (outputs stripped, a
 new kernel on this interpreter, working directory ``notebooks/``) and exits with status 1 if a
 cell raises, if a notebook prints no findings, or if the fresh findings differ from those in the
-committed outputs: numbers within a relative tolerance (``--rtol``, default 1e-6), everything
-else exactly. ``--write`` executes the same way and saves the notebooks with their new outputs.
+committed outputs: numbers within a relative tolerance (``--rtol``, default 1e-6) or an absolute
+one (``--atol``, default 1e-13: a zero computed as ``1.8e-15`` on one CPU and ``-0.0`` on
+another), everything else exactly. ``--write`` executes the same way and saves the notebooks
+with their new outputs.
 """
 
 from __future__ import annotations
@@ -137,6 +139,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("names", nargs="*", help="notebooks to run (default: all)")
     parser.add_argument("--write", action="store_true", help="save the outputs in place")
     parser.add_argument("--rtol", type=float, default=1e-6, help="relative tolerance (1e-6)")
+    parser.add_argument(
+        "--atol", type=float, default=1e-13,
+        help="absolute tolerance (1e-13): the rounding noise of an exact zero, such as Q's "
+        "off-diagonal entries, which differs between CPUs",
+    )  # fmt: skip
     parser.add_argument("--timeout", type=int, default=600, help="seconds per cell (600)")
     args = parser.parse_args(argv)
 
@@ -162,12 +169,12 @@ def main(argv: list[str] | None = None) -> int:
             elif args.write:
                 nbformat.write(nb, path)
                 if committed is not None:
-                    for change in compare(committed, fresh, rtol=args.rtol):
+                    for change in compare(committed, fresh, rtol=args.rtol, atol=args.atol):
                         print(f"     {path.name} changed: {change}")
             elif committed is None:
                 problems.append("the committed notebook has no findings: run with --write")
             else:
-                problems = compare(committed, fresh, rtol=args.rtol)
+                problems = compare(committed, fresh, rtol=args.rtol, atol=args.atol)
             if problems:
                 failed.append(path.name)
                 print(f"FAIL {path.name} ({wall:.1f} s):", file=sys.stderr)
