@@ -264,6 +264,8 @@ def scenario_at(dist: ScenarioDistribution, u: Unit) -> Scenario:
         frequency=freq0 * _value(dist.frequency_scale, u.frequency_scale, dtype),
         phase=_value(dist.phase, u.phase, dtype),
     )
+    if isinstance(c.disturbance, DisturbanceSum):  # the task's terms, nominal (not in the box)
+        disturbance = DisturbanceSum(disturbance, c.disturbance.terms)
     u_off = jnp.asarray(u.initial_offset)
     offset = jnp.stack(
         [_value(r, u_off[k], dtype) for k, r in enumerate(dist.initial_offset)], axis=-1

@@ -425,17 +425,13 @@ def _restrict(d: dict, like: dict) -> dict:
 
 
 def test_a_complete_recorded_config_loads_back_byte_for_byte():
-    """Gain files record ``to_dict()`` and a checkpoint's fingerprint hashes it: a recorded
-    config with every key but those declared after it was written (``since``) loads back to
-    the same JSON on the keys it records, types and key order included."""
+    """Gain files record ``to_dict()`` and a checkpoint's fingerprint hashes it: every recorded
+    config loads back to the same JSON on the keys it records, types and key order included
+    (the keys declared after it was written take their defaults)."""
     files = sorted((Path(__file__).parents[1] / "results").glob("*.json"))
     recorded = [d["config"] for d in (json.loads(p.read_text()) for p in files) if "config" in d]
-    since = ("task.", "distribution.task.", "goals")  # declared after the files of results/
-    declared = [p for p, _ in schema.declarations() if not p.startswith(since)]
-    complete = [r for r in recorded if [p for p in _leaf_paths(r) if not p.startswith(since)]
-                == declared]  # fmt: skip
-    assert len(complete) >= 14
-    for r in complete:
+    assert len(recorded) >= 14
+    for r in recorded:
         assert json.dumps(_restrict(config.load(None, r).to_dict(), r)) == json.dumps(r)
 
 

@@ -412,3 +412,16 @@ def test_the_distribution_jitters_the_task():
     )
     np.testing.assert_array_equal(b.params.m1, plain.params.m1)
     np.testing.assert_array_equal(b.disturbance.phase, plain.disturbance.phase)
+
+
+def test_the_worst_case_box_keeps_the_task_at_its_nominal_values():
+    from dobjax.sampling import sample_units, scenario_at
+
+    dist = config.distribution(config.load(None, _task()))
+    u = jax.tree.map(lambda a: a[0], sample_units(dist, jax.random.PRNGKey(0), 1))
+    sc = scenario_at(dist, u)
+    assert sc.reference is dist.centre.reference
+    (term,) = sc.disturbance.terms
+    np.testing.assert_array_equal(term.times, [0.6])
+    d = S.disturbance_at(sc.disturbance, 1.0) - S.disturbance_at(sc.disturbance.base, 1.0)
+    np.testing.assert_allclose(d, [2.0, 1.0], atol=1e-12)
