@@ -425,3 +425,40 @@ def test_the_worst_case_box_keeps_the_task_at_its_nominal_values():
     np.testing.assert_array_equal(term.times, [0.6])
     d = S.disturbance_at(sc.disturbance, 1.0) - S.disturbance_at(sc.disturbance.base, 1.0)
     np.testing.assert_allclose(d, [2.0, 1.0], atol=1e-12)
+
+
+def _arm_gain_file(tmp_path, task, name="tuned_on_task.json"):
+    doc = json.loads((ROOT / "results" / "tuned_dob.json").read_text())
+    doc["config"] = config.load(None, {**doc["config"], "task": task}).to_dict()
+    path = tmp_path / name
+    path.write_text(json.dumps(doc))
+    return str(path), doc
+
+
+ARM_TASK = {
+    "reference": {"kind": "waypoints", "times": [0.0, 0.5, 1.0],
+                  "positions": [[3.0, 1.0], [3.5, 1.1], [3.0, 1.0]]},
+    "disturbance": {"kind": "steps", "times": [0.4], "values": [[5.0, 2.0]]},
+}  # fmt: skip
+
+
+def test_reproduce_gains_takes_the_files_task(tmp_path, capsys):
+    from dobjax import paper
+    from tuning import cli, tasks
+
+    path, doc = _arm_gain_file(tmp_path, ARM_TASK)
+    sc = tasks.gain_file_scenario(doc, path, 1.0, ValueError)
+    assert isinstance(sc.reference, S.Piecewise)
+    np.testing.assert_allclose(S.reference_at(sc.reference, 0.5).q, [3.5, 1.1], atol=1e-12)
+    np.testing.assert_array_equal(sc.disturbance.bias, paper.scenario().disturbance.bias)
+    plain, plain_doc = _arm_gain_file(
+        tmp_path, {"reference": {"kind": "sinusoid"}, "disturbance": None}, "plain.json"
+    )
+    assert tasks.gain_file_scenario(plain_doc, plain, 1.0, ValueError) is None
+    # a horizon short of the task: one line, nothing written
+    out = tmp_path / "out"
+    args = ["reproduce", "--gains", path, "--horizon", "0.8", "--out", str(out)]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "does not cover the task" in err and "t = 1 s" in err, err
+    assert not out.exists()

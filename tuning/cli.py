@@ -30,14 +30,17 @@ def cmd_reproduce(args) -> int:
     from dobjax import paper, simulation
 
     setups = paper.setups()
+    scenario = None
     if args.gains is not None:
-        from tuning import gainset
+        from tuning import gainset, tasks
 
-        name, _, gains, _ = gainset.read(args.gains)
+        name, _, gains, doc = gainset.read(args.gains, expect_plant="arm")
         # the paper's setup of that controller (its model and converged step), these gains
         setups[f"{name}_tuned"] = setups[name]._replace(
             gains=gains, description=f"{name} with the gains of {args.gains}"
         )
+        # the task the file was tuned on, if any: every setup runs on it (docs/tasks.md)
+        scenario = tasks.gain_file_scenario(doc, args.gains, args.horizon, UsageError)
     for name, setup in setups.items():
         if not args.horizon / setup.dt <= limits.MAX_STEPS:
             raise UsageError(
@@ -52,6 +55,7 @@ def cmd_reproduce(args) -> int:
     limits.check_reproduce(setups, args.horizon, not args.no_step_check)
     results = reproduce.reproduce(
         setups,
+        scenario,
         horizon=args.horizon,
         check_step=not args.no_step_check,
         progress=lambda name: print(f"  simulating {name} ...", file=sys.stderr, flush=True),
