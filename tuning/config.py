@@ -216,6 +216,19 @@ def check_simulable(cfg: Config) -> None:
     limits.check_counts(cfg)
 
 
+def _goals(cfg: Config) -> None:
+    """A goal's metric is one the loop has: the share of time at the limit needs
+    ``actuator.limit``."""
+    from tuning import goals
+
+    for i, g in enumerate(cfg.parsed["goals"]):
+        if g.metric in goals.NEEDS_LIMIT and cfg.actuator.limit is None:
+            raise ConfigError(
+                f"config key 'goals[{i}].metric' = \"{g.metric}\" needs 'actuator.limit': the "
+                "loop has no limit to saturate at"
+            )
+
+
 #: The checks between keys, called by :func:`validate` in this order.
 CROSS_CHECKS: tuple[Callable[[Config], None], ...] = (
     _seeds,
@@ -225,6 +238,7 @@ CROSS_CHECKS: tuple[Callable[[Config], None], ...] = (
     _control_period,
     _task,
     check_simulable,
+    _goals,
 )
 
 

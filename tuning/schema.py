@@ -358,6 +358,28 @@ class PerAxis(Check):
         return f"{'null or ' if self.nullable else ''}{self.what}, each a {self.item.describe()}"
 
 
+@dataclass(frozen=True)
+class GoalList(Check):
+    """The hard goals (:mod:`tuning.goals`): a list of ``{"metric", "stat", "bound"}`` objects
+    (``alpha`` with ``"cvar"``), a bound a positive number or one per axis/input; the domain value
+    is a tuple of :class:`tuning.goals.Goal`."""
+
+    def parse(self, v, key, ctx):
+        from tuning import goals
+
+        return v, goals.parse(v, key, len(ctx.plant.axes), ConfigError)
+
+    def describe(self):
+        from tuning import goals
+
+        return (
+            'list of `{"metric", "stat", "bound"}`: metric one of '
+            + ", ".join(f"`{m}`" for m in goals.METRICS)
+            + "; stat `mean`, `max` or `cvar` (with `alpha`, default 0.9); bound > 0, a number "
+            "or one per axis/input"
+        )
+
+
 def parse_range(v, key: str, *, positive=False, nonneg=False) -> Range:
     """A range from its JSON form; errors name the key."""
     if isinstance(v, dict):
@@ -852,6 +874,10 @@ class Config(Section):
         "the controller (tuning.registry)",
     )  # fmt: skip
     seed: int = key(0, Number(nonneg=True, whole=True), "seed of the tuning job (below 2**31 - 1)")
+    goals: tuple = key(
+        [], GoalList(),
+        "hard limits the tuned gains must meet on the training batch (docs/requirements.md)",
+    )  # fmt: skip
     simulation: SimulationConfig = section(SimulationConfig, "the rollout")
     actuator: ActuatorConfig = section(ActuatorConfig, "the actuator")
     objective: ObjectiveConfig = section(ObjectiveConfig, "the tuning cost")
@@ -980,7 +1006,8 @@ def markdown() -> str:
         "whole number of steps with `constraints.max_pole * simulation.control_period <= "
         f"{MAX_POLE_PERIOD:g}`, and",
         "`control_delay` 1 needs it; the plant's own checks (the arm's initial length); the",
-        "sizes of `tuning.limits` (docs/validation.md).",
+        "sizes of `tuning.limits` (docs/validation.md); a goal on `saturated_fraction` needs",
+        "`actuator.limit`.",
         "",
     ]
     first = declaration("plant").default
