@@ -29,6 +29,9 @@ from tuning.schema import ConstraintsConfig
 #: Generations without a feasible candidate after which a run gives up (reason
 #: ``"no_feasible"``) rather than loop forever.
 MAX_INFEASIBLE_GENERATIONS = 1000
+#: With goals, a rolled-out candidate that misses one is ranked at this plus its violation:
+#: after every candidate that meets them (a cost below it), before the unevaluated ones (1e6).
+GOAL_RANK = 5e5
 
 
 class MissingDependencyError(UserError, ValueError):
@@ -78,6 +81,7 @@ class Tuner:
     def compile(self) -> None:
         objective, scenarios, unravel = self._objective, self._scenarios, self._unravel
         c = self._constraints
+        goal_loss = objective.goal_loss
 
         def slack_of(x):
             return pz.slack(objective.param, unravel(x), max_pole=c.max_pole,
@@ -93,11 +97,16 @@ class Tuner:
                 x, r = args
 
                 def rollout():
+                    if goal_loss is not None:  # the goals' violation from the same rollout
+                        cost, info, gc = goal_loss(unravel(x), scenarios)
+                        short = jnp.sum(jnp.maximum(-gc, 0.0))
+                        return cost, info.diverged.astype(jnp.int32), short
                     cost, info = objective.batch_loss(unravel(x), scenarios)
-                    return cost, info.diverged.astype(jnp.int32)
+                    return cost, info.diverged.astype(jnp.int32), jnp.zeros((), x.dtype)
 
                 def skip():
-                    return jnp.asarray(jnp.nan, x.dtype), jnp.zeros((), jnp.int32)
+                    nan = jnp.asarray(jnp.nan, x.dtype)
+                    return nan, jnp.zeros((), jnp.int32), nan
 
                 return jax.lax.cond(r, rollout, skip)
 
@@ -132,9 +141,16 @@ class Tuner:
         # Roll out feasible candidates while the budget lasts; the rest rank last, unevaluated.
         allowed = (self.total - rollouts) // batch
         run = feasible & (np.cumsum(feasible) <= allowed)
-        cost, diverged = (np.asarray(v) for v in self._evaluate(jnp.asarray(X), jnp.asarray(run)))
+        cost, diverged, short = (
+            np.asarray(v) for v in self._evaluate(jnp.asarray(X), jnp.asarray(run))
+        )
         rollouts += int(run.sum()) * batch
         f = np.where(run & np.isfinite(cost), cost, 1e6 + np.maximum(-slack, 0.0))
+        if self._objective.goal_loss is not None:
+            # a candidate that misses a goal ranks after every one that meets them all, by its
+            # violation (sum of the constraints' shortfalls), and before the unevaluated ones
+            miss = run & np.isfinite(cost) & ~(short <= 0.0)
+            f = np.where(miss, GOAL_RANK + np.minimum(np.nan_to_num(short, nan=1e5), 1e5), f)
         es.tell(list(X), list(f))
         i = int(np.argmin(f))
         best_cost, best_x = state.best_cost, state.best_x
@@ -142,10 +158,17 @@ class Tuner:
             best_cost, best_x = float(f[i]), X[i]
         row = {
             "generation": state.generations, "rollouts": rollouts,
-            "cost": best_cost if np.isfinite(best_cost) else None, "diverged": int(diverged[i]),
+            "cost": self._shown(best_cost), "diverged": int(diverged[i]),
         }  # fmt: skip
         new = State(es, state.generations + 1, rollouts, best_cost, best_x, bool(feasible.any()))
         return new, driver.Step(row, new.generations, rollouts, f"cost {best_cost:.4g}")
+
+    def _shown(self, best: float) -> float | None:
+        """The best merit as a cost: None before a candidate was rolled out, and, with goals,
+        while none met them (the merit is then :data:`GOAL_RANK` plus the violation)."""
+        if not np.isfinite(best) or (self._objective.goal_loss is not None and best >= GOAL_RANK):
+            return None
+        return best
 
     def result(self, state: State) -> tuple[Any, dict[str, Any]]:
         summary = {
@@ -153,7 +176,7 @@ class Tuner:
             "generations": state.generations,
             "rollouts": state.rollouts,
             "initial_cost": None,
-            "final_cost": state.best_cost if np.isfinite(state.best_cost) else None,
+            "final_cost": self._shown(state.best_cost),
         }
         return self._unravel(jnp.asarray(state.best_x)), summary
 

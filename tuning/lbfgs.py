@@ -78,6 +78,9 @@ class Evaluation(NamedTuple):
     grad: np.ndarray  # (n,)
     diverged: int
     rms_error: np.ndarray  # (2,)
+    #: (k,) the goals' constraints ``1 - stat / bound`` (:mod:`tuning.goals`), None without goals
+    goals: np.ndarray | None = None
+    goal_jac: np.ndarray | None = None  # (k, n) their Jacobian
 
     @property
     def finite(self) -> bool:
@@ -108,6 +111,16 @@ class Start(NamedTuple):
     infeasible: int  # trial points rejected by their slack (never rolled out)
     costs: np.ndarray  # (stall_iterations + 1,) the last costs, for the stall test
     reason: str | None  # why it stopped; None while running
+    #: (k,) the goals' constraints at x (:mod:`tuning.goals`; empty without goals) and (k, n)
+    #: their Jacobian. While one is <= 0 the start is in its feasibility phase: ``f`` and ``g``
+    #: are then the violation's (:func:`_merit`), not the cost's.
+    gc: np.ndarray = np.zeros(0)
+    gJ: np.ndarray = np.zeros((0, 0))
+
+    @property
+    def outside_goals(self) -> bool:
+        """In the feasibility phase: a goal is not met at ``x``."""
+        return bool(self.gc.size and not np.all(self.gc > 0.0))
 
 
 #: Constraints below this count as active in the projected gradient.
@@ -116,6 +129,8 @@ ACTIVE = 0.1
 TARGET = 2e-3
 #: A trial whose gradient norm grew more than this is rejected.
 GRAD_GROWTH = 1e6
+#: The feasibility phase minimises the goals' shortfall below this (aims 1% inside each bound).
+GOAL_MARGIN = 0.01
 
 
 def _config_defaults() -> LbfgsConfig:
@@ -150,16 +165,35 @@ class Settings(NamedTuple):
         return cls(**{k: getattr(c, k) for k in cls._fields if hasattr(c, k)})
 
 
+def _merit(ev: Evaluation, feasibility: bool) -> Evaluation:
+    """The evaluation as the phase sees it: in the feasibility phase its cost and gradient are
+    those of the goals' violation (:func:`tuning.goals.violation`, below :data:`GOAL_MARGIN`)."""
+    if not feasibility or ev.goals is None:
+        return ev
+    from tuning.goals import violation
+
+    v, dv = violation(np.asarray(ev.goals, float), GOAL_MARGIN)
+    return ev._replace(cost=float(v), grad=np.asarray(ev.goal_jac, float).T @ dv)
+
+
+def _goals_met(ev: Evaluation) -> bool:
+    return ev.goals is None or bool(np.all(np.asarray(ev.goals) > 0.0))
+
+
 def new_start(x, ev: Evaluation, c, J, settings: Settings) -> Start:
     n = x.size
     m = settings.memory
+    goal = {}
+    if ev.goals is not None:
+        goal = dict(gc=np.asarray(ev.goals, float), gJ=np.asarray(ev.goal_jac, float))
+        ev = _merit(ev, not _goals_met(ev))
     return Start(
         x=np.asarray(x, float), f=float(ev.cost), g=np.asarray(ev.grad, float),
         diverged=int(ev.diverged), rms_error=np.asarray(ev.rms_error, float),
         c=np.asarray(c, float), J=np.asarray(J, float),
         S=np.zeros((m, n)), Y=np.zeros((m, n)), pairs=0, iteration=0, evaluations=1,
         infeasible=0, costs=np.full(settings.stall_iterations + 1, np.inf),
-        reason="iterations" if settings.iterations == 0 else None,
+        reason="iterations" if settings.iterations == 0 else None, **goal,
     )  # fmt: skip
 
 
@@ -264,13 +298,18 @@ def _inside(c0: np.ndarray, c1: np.ndarray, target: float, outside: int) -> floa
     return min(max(frac, 0.05), 0.9 * 0.5 ** (outside - 1))
 
 
-def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[int]):
+def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[int],
+            accept=None, correct=None):  # fmt: skip
     """Strong Wolfe bracketing along ``d`` from ``st`` (a generator of trial points, sent
     :class:`Trial` back). Returns the accepted step, or ``None`` when no trial had sufficient
     decrease. ``count`` accumulates ``[trials, infeasible trials]``.
 
     A trial outside the feasible set bounds the step from above, and the next trial aims
-    inside the boundary, not at it (:func:`_inside`).
+    inside the boundary, not at it (:func:`_inside`). ``accept(ev)``, if given, takes a trial
+    at once (the feasibility phase: one that meets every goal). ``correct(trial)``, if given,
+    is the second-order correction of a trial rolled out and rejected by a goal (a step back
+    onto the goals from the trial point, :func:`_correction`): the corrected point is tried
+    next and taken if it is feasible with sufficient decrease.
     """
     gd = float(st.g @ d)
     lo, hi = 0.0, np.inf
@@ -284,6 +323,15 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
         ev = trial.ev
         if ev is None:  # outside the feasible set: never rolled out
             count[1] += 1
+            dx = None if correct is None else correct(trial)
+            if dx is not None:
+                fixed = yield x + dx
+                count[0] += 1
+                e2 = fixed.ev
+                if e2 is None:
+                    count[1] += 1
+                elif e2.finite and e2.diverged <= st.diverged and e2.cost <= st.f + C1 * t * gd:
+                    return _Found(t, x + dx, fixed, False)
             hi, bounded = t, True
             outside += 1
             shorter = t * _inside(st.c, trial.c, settings.target, outside)
@@ -295,6 +343,8 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
             hi = t
             t = 0.5 * (lo + hi)
             continue
+        if accept is not None and ev.finite and ev.diverged <= st.diverged and accept(ev):
+            return _Found(t, x, trial, False)
         if ev.finite and ev.diverged < st.diverged:
             # fewer training scenarios diverge: a decrease of the merit (diverged, cost) taken
             # in lexicographic order, whatever the cost of the others did
@@ -324,14 +374,100 @@ def _search(st: Start, d: np.ndarray, t: float, settings: Settings, count: list[
     return best
 
 
+class _View(NamedTuple):
+    """How an iteration sees a start with goals: the constraints its direction keeps, how a
+    trial reads, and which trial the search takes at once."""
+
+    start: Start  # with c and J those the direction keeps
+    trial: Callable[[Trial], Trial] | None
+    accept: Callable[[Evaluation], bool] | None
+
+
+def _view(st: Start) -> _View:
+    """Without goals the start as it is. In the feasibility phase the structural constraints
+    only, a trial's cost and gradient those of the goals' violation, and a trial that meets
+    every goal taken at once. Once inside, the goals join the constraints: a trial that
+    violates one reads as outside the feasible set (after its rollout)."""
+    if not st.gc.size:
+        return _View(st, None, None)
+    if st.outside_goals:
+
+        def merit(trial: Trial) -> Trial:
+            return trial if trial.ev is None else trial._replace(ev=_merit(trial.ev, True))
+
+        return _View(st, merit, _goals_met)
+    k, n = st.gJ.shape
+
+    def joined(trial: Trial) -> Trial:
+        ev = trial.ev
+        if ev is None:  # outside a structural constraint: its goals are unknown
+            gc, gJ = np.full(k, np.inf), np.zeros((k, n))
+        else:
+            gc, gJ = np.asarray(ev.goals, float), np.asarray(ev.goal_jac, float)
+        c, J = np.concatenate([trial.c, gc]), np.concatenate([trial.J, gJ])
+        return Trial(c, J, ev if ev is not None and _goals_met(ev) else None)
+
+    both = st._replace(c=np.concatenate([st.c, st.gc]), J=np.concatenate([st.J, st.gJ]))
+    return _View(both, joined, None)
+
+
+def _correction(sv: Start, H, m: int, target: float):
+    """The second-order correction of a trial that met the structural constraints (the first
+    ``m``) and missed a goal: the step ``H J_W^T lam`` of least ``H^-1`` norm that brings
+    each goal below ``target`` at the trial back to ``target``, and each structural constraint
+    below ``target`` back to ``min(c, target)`` of the start, to first order with the Jacobian
+    at the start (the goals curve away from their tangent, so that a step along it leaves
+    them)."""
+
+    def correct(trial: Trial):
+        c1 = np.asarray(trial.c, float)
+        if not (np.all(np.isfinite(c1)) and np.all(c1[:m] > 0.0)):
+            return None
+        goals = m + np.flatnonzero(c1[m:] < target)
+        if goals.size == 0:
+            return None
+        # the structural constraints below target at the trial come back to where they were
+        # (or to target), so that the correction does not trade a goal for a pole bound
+        aim = np.minimum(sv.c, target)
+        aim[m:] = target
+        W = np.concatenate([np.flatnonzero(c1[:m] < target), goals])
+        JW = sv.J[W]
+        HJ = np.stack([H(row) for row in JW], axis=1)
+        lam = np.linalg.lstsq(JW @ HJ, aim[W] - c1[W], rcond=None)[0]
+        return HJ @ lam
+
+    return correct
+
+
+def _mapped(search, read: Callable[[Trial], Trial] | None, seen: dict):
+    """The search generator with each trial sent back through ``read``; ``seen`` maps the
+    id of a trial as read to the trial as sent."""
+    if read is None:
+        return (yield from search)
+    try:
+        x = next(search)
+        while True:
+            trial = yield x
+            mine = read(trial)
+            seen[id(mine)] = (mine, trial)
+            x = search.send(mine)
+    except StopIteration as stop:
+        return stop.value
+
+
 def iterate(st: Start, settings: Settings):
     """One iteration of one start, as a generator of trial points (see :class:`Trial`).
 
-    Returns the start after the iteration and a row for the history.
+    Returns the start after the iteration and a row for the history. With goals a start in
+    its feasibility phase minimises their violation, under the structural constraints; once
+    inside, it minimises the cost with the goals among its constraints (:func:`_view`).
     """
     restarted = False
     count = [0, 0]
     S, Y, pairs = st.S, st.Y, st.pairs
+    view = _view(st)
+    seen: dict = {}
+    sv = view.start  # the start as the direction and the search see it
     while True:
         if pairs:
 
@@ -346,7 +482,7 @@ def iterate(st: Start, settings: Settings):
         # every constraint enters the model, linearised: a far one binds only where the step
         # would take it below ``target`` (the margin of the DOB's correction gain falls from
         # 1.05 to 0 within a step of 0.02 from the paper's gains)
-        d, pg = direction(st.g, H, st.c, st.J, active=np.inf, target=settings.target)
+        d, pg = direction(st.g, H, sv.c, sv.J, active=np.inf, target=settings.target)
         if float(np.linalg.norm(pg)) <= settings.grad_tol:
             found = "converged"
             break
@@ -357,7 +493,12 @@ def iterate(st: Start, settings: Settings):
         if not float(st.g @ d) < 0.0:
             found = None  # the constraints leave no descent direction
             break
-        found = yield from _search(st, d, 1.0, settings, count)
+        correct = None
+        if view.trial is not None and not st.outside_goals:
+            correct = _correction(sv, H, st.c.size, settings.target)
+        found = yield from _mapped(
+            _search(sv, d, 1.0, settings, count, view.accept, correct), view.trial, seen
+        )
         if found is not None or pairs == 0:
             break
         # the quasi-Newton direction found no decrease: once more from a fresh memory
@@ -372,24 +513,37 @@ def iterate(st: Start, settings: Settings):
         reason = "grad_tol" if found else "line_search_failed"
         new = st._replace(**spent, reason=reason)
         return new, _row(new, pg, step=0.0, trials=count[0], wolfe=False, restarted=restarted)
-    ev = found.trial.ev
+    trial = found.trial
+    goal = {}
+    switched = False
+    if view.trial is not None:  # goals: the trial as sent, and the phase it is in
+        trial = seen[id(found.trial)][1]
+        inside = _goals_met(trial.ev)
+        switched = st.outside_goals and inside
+        goal = dict(gc=np.asarray(trial.ev.goals, float), gJ=np.asarray(trial.ev.goal_jac, float))
+        ev = _merit(trial.ev, not inside)
+    else:
+        ev = trial.ev
     s, y = found.x - st.x, ev.grad - st.g
-    if ev.diverged != st.diverged:  # another function beyond the jump: forget the old curvature
+    if ev.diverged != st.diverged or switched:
+        # another function beyond the jump (or the cost after the violation): forget the old
+        # curvature
         S, Y, pairs = np.zeros_like(S), np.zeros_like(Y), 0
     elif float(s @ y) > 1e-12 * float(np.linalg.norm(s) * np.linalg.norm(y)):
         S, Y, pairs = _push(S, Y, pairs, s, y)
-    if ev.diverged != st.diverged:  # the stall test starts again after a jump
+    if ev.diverged != st.diverged or switched:  # the stall test starts again after a jump
         costs = np.full_like(st.costs, np.inf)
         costs[-1] = float(ev.cost)
     else:
         costs = np.concatenate([st.costs[1:], [float(ev.cost)]])
     new = Start(
         x=found.x, f=float(ev.cost), g=np.asarray(ev.grad, float), diverged=int(ev.diverged),
-        rms_error=np.asarray(ev.rms_error, float), c=np.asarray(found.trial.c, float),
-        J=np.asarray(found.trial.J, float), S=S, Y=Y, pairs=pairs, costs=costs, reason=None,
-        **spent,
+        rms_error=np.asarray(ev.rms_error, float), c=np.asarray(trial.c, float),
+        J=np.asarray(trial.J, float), S=S, Y=Y, pairs=pairs, costs=costs, reason=None,
+        **spent, **goal,
     )  # fmt: skip
-    _, pg = direction(new.g, lambda v: v, new.c, new.J, active=settings.active, target=0.0)
+    nv = _view(new).start
+    _, pg = direction(new.g, lambda v: v, nv.c, nv.J, active=settings.active, target=0.0)
     reason = None
     if it >= settings.iterations:
         reason = "iterations"
@@ -418,7 +572,16 @@ def _row(st: Start, pg, *, step: float, trials: int, wolfe: bool, restarted: boo
         "slack": float(st.c.min()),
         "rms_error": st.rms_error.tolist(),
         "reason": st.reason,
+        **_goal_row(st),
     }
+
+
+def _goal_row(st: Start) -> dict:
+    """The row's goal entries: the phase and the least goal constraint (none without goals)."""
+    if not st.gc.size:
+        return {}
+    phase = "feasibility" if st.outside_goals else "optimisation"
+    return {"phase": phase, "goal_slack": float(st.gc.min())}
 
 
 def run_iteration(
@@ -557,6 +720,9 @@ class Tuner:
             "final_cost": starts[best].f,
             "final_costs": [st.f for st in starts],
         }
+        if starts[best].outside_goals:  # its f is the goals' violation, not the cost
+            summary["final_cost"] = None
+            summary["final_violation"] = starts[best].f
         return self._unravel(starts[best].x), summary
 
     def save(self, state: State):
@@ -577,12 +743,16 @@ class Tuner:
                 if k == "reason":
                     fields[k] = reason
                     continue
-                v = arrays[f"s{i}_{k}"]
+                name = f"s{i}_{k}"
+                if k in ("gc", "gJ") and name not in arrays:  # a checkpoint from before goals
+                    continue
+                v = arrays[name]
                 fields[k] = v.item() if v.ndim == 0 else np.array(v)
             starts.append(Start(**fields))
         return State(starts, int(meta["rollouts"]), list(meta["initial"]), list(meta["last"]))
 
 
 def _best(starts: list[Start]) -> int:
-    """The start with the lowest cost (the first of equals)."""
-    return min(range(len(starts)), key=lambda i: starts[i].f)
+    """The start with the lowest cost (the first of equals); with goals, one that meets them
+    before any that does not (whose ``f`` is its violation)."""
+    return min(range(len(starts)), key=lambda i: (starts[i].outside_goals, starts[i].f))

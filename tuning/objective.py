@@ -31,13 +31,14 @@ import jax.numpy as jnp
 from jax import Array
 
 from dobjax.controllers import base
+from dobjax.metrics import from_summary
 from dobjax.sampling import ScenarioDistribution, sample_noise_at, sample_scenarios
 from dobjax.scenario import MeasurementNoise, Scenario
-from dobjax.simulation import Checkpoint, SaveSummary, Summary, simulate
+from dobjax.simulation import Checkpoint, SaveInputs, SaveSummary, Summary, simulate
 from tuning import config as cfglib
+from tuning import goals, registry
 from tuning import loop as tloop
 from tuning import parameterisation as pz
-from tuning import registry
 from tuning.checkpointing import (  # noqa: F401 - read from here by the bench and the tests
     BLOCK_CARRY_BYTES,
     BLOCKS_MIN_BATCH,
@@ -110,6 +111,9 @@ class Objective(NamedTuple):
     batch_loss: Any  # loss(z, scenarios) on a given batch
     sample: Any  # key -> batch of scenarios
     param: pz.Parameterisation
+    #: ``goal_loss(z, scenarios) -> (cost, LossInfo, c)`` with the config's goals' constraints
+    #: from the same rollout (:mod:`tuning.goals`); None without goals
+    goal_loss: Any = None
 
 
 def make_objective(cfg: Config, dist: ScenarioDistribution, *, batch: int | None = None):
@@ -120,13 +124,19 @@ def make_objective(cfg: Config, dist: ScenarioDistribution, *, batch: int | None
     batch = cfg.training.batch if batch is None else batch
     noise_dist = cfglib.training_noise_distribution(cfg)
 
-    def summary(gains, scenario, checkpoint, noise):
+    goal_list = cfg.parsed["goals"]
+    record = SaveSummary()
+    if goal_list:  # the metrics of the goals: the input's peak and time at the limit too
+        record = {"summary": SaveSummary(), "inputs": SaveInputs()}
+
+    def summary(gains, scenario, checkpoint, noise, record):
         return simulate(
             tloop.with_noise(loop, noise), gains, scenario, horizon=sim.horizon, dt=sim.dt,
-            record=SaveSummary(), adjoint=Checkpoint.of(checkpoint),
+            record=record, adjoint=Checkpoint.of(checkpoint),
         )  # fmt: skip
 
-    def batch_loss(z, scenarios):
+    def rollouts(z, scenarios, record):
+        """The batch's cost, its :class:`LossInfo` and the rollouts' records."""
         scenarios = spread_batch(scenarios)
         noise = None
         if isinstance(scenarios, NoisyBatch):
@@ -139,9 +149,12 @@ def make_objective(cfg: Config, dist: ScenarioDistribution, *, batch: int | None
         gains = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), gains)
         checkpoint = checkpoint_policy(sim.checkpoint, n, sim.horizon, sim.dt)
         if noise is None:
-            s = jax.vmap(lambda g, sc: summary(g, sc, checkpoint, None))(gains, scenarios)
+            out = jax.vmap(lambda g, sc: summary(g, sc, checkpoint, None, record))(gains, scenarios)
         else:
-            s = jax.vmap(lambda g, sc, nz: summary(g, sc, checkpoint, nz))(gains, scenarios, noise)
+            out = jax.vmap(lambda g, sc, nz: summary(g, sc, checkpoint, nz, record))(
+                gains, scenarios, noise
+            )
+        s = out["summary"] if isinstance(out, dict) else out
         J = jax.vmap(
             lambda si: scenario_cost(si, obj.error_weights, obj.control_weight,
                                      obj.smoothness_weight)
@@ -155,7 +168,21 @@ def make_objective(cfg: Config, dist: ScenarioDistribution, *, batch: int | None
         rms = jnp.sum(ok * jnp.sqrt(s.sq_error / s.horizon[:, None]), axis=0) / jnp.maximum(
             jnp.sum(ok), 1.0
         )
-        return cost, LossInfo(J, jnp.sum(s.diverged), rms)
+        return cost, LossInfo(J, jnp.sum(s.diverged), rms), out
+
+    def batch_loss(z, scenarios):
+        cost, info, _ = rollouts(z, scenarios, SaveSummary())
+        return cost, info
+
+    goal_loss = None
+    if goal_list:
+
+        def goal_loss(z, scenarios):
+            """``(cost, LossInfo, c)`` from one rollout of the batch: ``c`` the goals'
+            constraints ``1 - stat / bound`` (:func:`tuning.goals.values`)."""
+            cost, info, out = rollouts(z, scenarios, record)
+            m = jax.vmap(from_summary)(out["summary"], out["inputs"])
+            return cost, info, goals.values(goal_list, m, ~out["summary"].diverged)
 
     def sample(key):
         scenarios = sample_scenarios(dist, key, batch)
@@ -166,4 +193,4 @@ def make_objective(cfg: Config, dist: ScenarioDistribution, *, batch: int | None
     def loss(z, key):
         return batch_loss(z, sample(key))
 
-    return Objective(loss, batch_loss, sample, param)
+    return Objective(loss, batch_loss, sample, param, goal_loss)

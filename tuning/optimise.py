@@ -30,7 +30,7 @@ import numpy as np
 import optax
 from jax import Array
 
-from tuning import driver
+from tuning import driver, goals
 from tuning import parameterisation as pz
 from tuning.objective import Objective
 from tuning.schema import ConstraintsConfig, OptimizerConfig
@@ -48,6 +48,9 @@ class TuneState(NamedTuple):
     best_z: Any
     best_cost: Array  # () lowest valid training cost seen
     good_diverged: Array  # () diverged training scenarios at the last valid point
+    #: with goals (:mod:`tuning.goals`): whether the last valid point met them, whether the best
+    #: point does, and the best point's violation; () without goals
+    goals: Any = ()
 
 
 class StepInfo(NamedTuple):
@@ -58,6 +61,7 @@ class StepInfo(NamedTuple):
     backtracks: Array  # () halvings needed to satisfy the constraints (BACKTRACK+1 = stayed)
     slack: Array  # () constraint slack of the new variables
     rms_error: Array  # (2,) batch-mean per-axis RMS tracking error at z
+    goal_slack: Any = ()  # () the least goal constraint at z; () without goals
 
 
 def make_optimizer(opt: OptimizerConfig) -> optax.GradientTransformation:
@@ -84,19 +88,26 @@ def _finite_tree(tree) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in jax.tree.leaves(tree)]))
 
 
-def init_state(z0, optimizer: optax.GradientTransformation) -> TuneState:
+def init_state(z0, optimizer: optax.GradientTransformation, *, goals: bool = False) -> TuneState:
     opt_state = optimizer.init(z0)
     dtype = jax.tree.leaves(z0)[0].dtype
+    extra = ()
+    if goals:
+        no = jnp.zeros((), bool)
+        extra = (no, no, jnp.asarray(jnp.inf, dtype))
     return TuneState(
         step=jnp.zeros((), jnp.int32), z=z0, opt_state=opt_state, good_z=z0,
         good_opt_state=opt_state, scale=jnp.ones((), dtype), best_z=z0,
         best_cost=jnp.asarray(jnp.inf, dtype),
-        good_diverged=jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32),
+        good_diverged=jnp.asarray(jnp.iinfo(jnp.int32).max, jnp.int32), goals=extra,
     )  # fmt: skip
 
 
 def make_step(objective: Objective, optimizer, scenarios, *, constraints: ConstraintsConfig):
-    """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch."""
+    """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch (with
+    the config's goals, :func:`make_goal_step`)."""
+    if objective.goal_loss is not None:
+        return make_goal_step(objective, optimizer, scenarios, constraints=constraints)
     param = objective.param
 
     limits = dict(max_pole=constraints.max_pole, min_margin=constraints.min_margin)
@@ -153,6 +164,94 @@ def make_step(objective: Objective, optimizer, scenarios, *, constraints: Constr
     return step
 
 
+#: The feasibility phase minimises the goals' shortfall below this (as L-BFGS's).
+GOAL_MARGIN = 0.01
+
+
+def make_goal_step(objective: Objective, optimizer, scenarios, *, constraints: ConstraintsConfig):
+    """:func:`make_step` with goals (:mod:`tuning.goals`), from one rollout of the batch that
+    gives the cost and the goals' constraints ``c``:
+
+    - while the last valid point misses a goal (a start outside), the gradient is that of the
+      goals' violation (:func:`tuning.goals.violation`): the feasibility phase;
+    - once a valid point meets them, the goals join the log-barrier (``-log c``, weighted as the
+      structural constraints'), and an evaluation that misses one is rejected as a divergence
+      is: back to the last valid point, the step scale halved;
+    - the best point is the lowest cost among those that meet every goal, before any that do
+      not (those by their violation).
+    """
+    param = objective.param
+    limits = dict(max_pole=constraints.max_pole, min_margin=constraints.min_margin)
+    mu = constraints.barrier
+
+    def slack(z):
+        return pz.slack(param, z, **limits)
+
+    def loss(z, scenarios):
+        cost, info, c = objective.goal_loss(z, scenarios)
+        inside = jnp.all(c > 0.0)
+        tiny = jnp.finfo(c.dtype).tiny
+        bar = pz.barrier(param, z, **limits) - jnp.sum(jnp.log(jnp.maximum(c, tiny)))
+        kept = cost + mu * jax.lax.stop_gradient(cost) * bar
+        short, _ = goals.violation(c, GOAL_MARGIN)
+        return jnp.where(inside, kept, short), (cost, info, c, short)
+
+    @jax.jit
+    def step(state: TuneState):
+        good_met, best_met, best_short = state.goals
+        (_, (cost, info, c, short)), g = jax.value_and_grad(loss, has_aux=True)(state.z, scenarios)
+        inside = jnp.all(c > 0.0)
+        valid = (
+            jnp.isfinite(cost) & _finite_tree(g) & jnp.all(jnp.isfinite(c))
+            & (info.diverged <= state.good_diverged) & (inside | ~good_met)
+        )  # fmt: skip
+        grad_norm = optax.tree.norm(g)
+        g = _select(valid, g, jax.tree.map(jnp.zeros_like, g))
+        updates, new_opt = optimizer.update(g, state.opt_state, state.z)
+        fractions = state.scale * 0.5 ** jnp.arange(BACKTRACK + 1, dtype=state.scale.dtype)
+
+        def candidate(f):
+            return jax.tree.map(lambda z, u: z + f * u, state.z, updates)
+
+        slacks = jax.vmap(lambda f: slack(candidate(f)))(fractions)
+        ok = slacks > 0.0
+        first = jnp.argmax(ok)
+        moved = jnp.any(ok)
+        z_new = _select(moved, candidate(fractions[first]), state.z)
+        better = valid & jnp.where(
+            inside, ~best_met | (cost < state.best_cost), ~best_met & (short < best_short)
+        )
+        new_state = TuneState(
+            step=state.step + 1,
+            z=_select(valid, z_new, state.good_z),
+            opt_state=_select(valid, new_opt, state.good_opt_state),
+            good_z=_select(valid, state.z, state.good_z),
+            good_opt_state=_select(valid, state.opt_state, state.good_opt_state),
+            scale=jnp.where(valid, state.scale, 0.5 * state.scale),
+            best_z=_select(better, state.z, state.best_z),
+            best_cost=jnp.where(better, cost, state.best_cost),
+            good_diverged=jnp.where(valid, info.diverged, state.good_diverged).astype(jnp.int32),
+            goals=(
+                jnp.where(valid, inside, good_met),
+                jnp.where(better, inside, best_met),
+                jnp.where(better, jnp.where(inside, 0.0, short), best_short),
+            ),
+        )
+        step_info = StepInfo(
+            cost=jnp.where(valid, cost, jnp.nan),
+            grad_norm=grad_norm,
+            valid=valid,
+            diverged=info.diverged,
+            backtracks=jnp.where(moved, first, BACKTRACK + 1),
+            slack=jnp.where(moved, slacks[first], slack(state.z)),
+            rms_error=info.rms_error,
+            goal_slack=jnp.min(c),
+        )
+        return new_state, step_info
+
+    return step
+
+
 class State(NamedTuple):
     """The driver's state of an Adam run: the step's state and what the summary needs of the
     steps taken (the first valid cost, the rejected evaluations)."""
@@ -194,6 +293,8 @@ class Tuner:
             "backtracks": int(info.backtracks), "slack": float(info.slack),
             "rms_error": np.asarray(info.rms_error).tolist(), "rollouts": done * self.batch,
         }  # fmt: skip
+        if not isinstance(info.goal_slack, tuple):  # with goals: the least goal constraint
+            row["goal_slack"] = float(info.goal_slack)
         if not row["valid"]:  # the file writes its cost (NaN) as null: say why
             row["rejected"] = _rejection(row, int(tune.good_diverged))
         initial = state.initial_cost
@@ -241,6 +342,8 @@ def _rejection(row: dict, good_diverged: int) -> str:
             f"{row['diverged']} training scenarios diverged, more than the {good_diverged} "
             "of the last valid point"
         )
+    if row.get("goal_slack", 1.0) <= 0.0 and np.isfinite(row["grad_norm"]):
+        return "a goal is missed (goal_slack <= 0) where the last valid point met every goal"
     if not np.isfinite(row["grad_norm"]):
         return "the gradient is not finite"
     return "the cost is not finite"

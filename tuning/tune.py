@@ -29,7 +29,7 @@ from dobjax.metrics import from_summary
 from dobjax.sampling import sample_scenarios
 from dobjax.simulation import SaveInputs, SaveSummary, simulate
 from tuning import config as cfglib
-from tuning import driver, gainset, lbfgs, optimise, plants, programs
+from tuning import driver, gainset, goals, lbfgs, optimise, plants, programs
 from tuning import loop as tloop
 from tuning import parameterisation as pz
 from tuning.driver import CheckpointError, InfeasibleStart  # noqa: F401 - the errors of tune
@@ -249,6 +249,11 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
     if outcome is None:
         return {}
     z, history, summary = outcome.z, outcome.history, outcome.summary
+    goal_doc = None
+    if cfg.parsed["goals"]:
+        goal_doc, missed = goal_report(cfg, objective, z, train, heldout)
+        if missed is not None:  # the run ends with the goals it could not meet
+            summary = {**summary, "method_reason": outcome.reason, "reason": missed}
     wall = time.perf_counter() - t0
     gains = param.to_gains(z)
     gains0 = param.to_gains(z_report)
@@ -277,14 +282,33 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
             "rms_error_change_at_quarter_step": step_change,
         },
     }
+    if goal_doc is not None:
+        doc["goals"] = goal_doc
     return doc
+
+
+def goal_report(cfg: Config, objective, z, train, heldout) -> tuple[list[dict], str | None]:
+    """The gain file's ``goals`` list (:func:`tuning.goals.report`) of the variables ``z``: each
+    goal's statistic on the training batch, from the tuner's own objective
+    (``objective.goal_loss``), and on the held-out batch; and the reason the run ends with
+    when a goal is missed on the training batch (None when all are met)."""
+    goal_list = cfg.parsed["goals"]
+    _, _, c = jax.jit(objective.goal_loss)(z, train)
+    training = (1.0 - np.asarray(c, float)) * goals.bounds(goal_list)
+    ho_scenarios, noise = heldout if isinstance(heldout, NoisyBatch) else (heldout, None)
+    run = _batch_metrics(cfg.controller, cfg.plant, cfg.simulation, cfg.actuator,
+                         cfg.simulation.dt)  # fmt: skip
+    m = run(objective.param.to_gains(z), ho_scenarios, noise)
+    held = np.asarray(goals.statistics(goal_list, m, ~m.diverged), float)
+    axes = plants.get(cfg.plant).axes
+    return goals.report(goal_list, training, held), goals.unmet(goal_list, training, axes)
 
 
 def adam_step(cfg: Config, objective, train, z0):
     """Adam's jitted step (:func:`tuning.optimise.make_step`) through the program cache, and
     its initial state."""
     optimizer = optimise.make_optimizer(cfg.optimizer)
-    state = optimise.init_state(z0, optimizer)
+    state = optimise.init_state(z0, optimizer, goals=objective.goal_loss is not None)
     step = optimise.make_step(objective, optimizer, train, constraints=cfg.constraints)
     step = programs.cached_jit(
         step, (state,), key={"program": "tune_step", "config": cfg.to_dict()},
@@ -315,6 +339,24 @@ def lbfgs_programs(cfg: Config, objective, train, x0, unravel, starts: int):
     def evaluate(X):
         (cost, info), g = jax.vmap(jax.value_and_grad(loss, has_aux=True))(X)
         return cost, g, info.diverged, info.rms_error
+
+    if objective.goal_loss is not None:
+
+        def both(x):
+            cost, info, c = objective.goal_loss(unravel(x), train)
+            return jnp.concatenate([cost[None], c]), info
+
+        @jax.jit
+        def evaluate(X):  # with goals: the goals' constraints and their Jacobian
+            """One forward rollout per point and a reverse pass per row of ``[cost, c]``."""
+
+            def one(x):
+                out, vjp, info = jax.vjp(both, x, has_aux=True)
+                rows = jax.vmap(lambda e: vjp(e)[0])(jnp.eye(out.size, dtype=out.dtype))
+                return out, rows, info
+
+            out, rows, info = jax.vmap(one)(X)
+            return out[:, 0], rows[:, 0], info.diverged, info.rms_error, out[:, 1:], rows[:, 1:]
 
     X = jnp.zeros((starts, x0.size), x0.dtype)
     key = {"config": cfg.to_dict(), "starts": starts}
@@ -351,7 +393,13 @@ def _start_points(x0, cfg: Config, constraints_fn) -> np.ndarray:
 
 
 def _evaluations(raw) -> list:
-    cost, g, diverged, rms = (np.asarray(a) for a in raw)
+    cost, g, diverged, rms, *goal = (np.asarray(a) for a in raw)
+    if goal:  # the goals' constraints and their Jacobian
+        gc, gJ = goal
+        return [
+            lbfgs.Evaluation(float(cost[i]), g[i], int(diverged[i]), rms[i], gc[i], gJ[i])
+            for i in range(cost.shape[0])
+        ]
     return [
         lbfgs.Evaluation(float(cost[i]), g[i], int(diverged[i]), rms[i])
         for i in range(cost.shape[0])
@@ -427,6 +475,17 @@ def report(doc: dict[str, Any]) -> str:
             f"| {fmt(m['control_variation_per_s'])} | {fmt(m.get('max_abs_control'))} "
             f"| {fmt(m.get('saturated_fraction'))} | {m['diverged']}/{m['n']} |"
         )
+    if doc.get("goals"):
+        rows += ["", "| goal | bound | training | held-out | met |", "|---|---|---|---|---|"]
+        for g in doc["goals"]:
+            label = g["metric"] + " " + g["stat"]
+            rows.append(
+                f"| {label} | {fmt(g['bound'])} | {fmt(g['training'])} | {fmt(g['heldout'])} "
+                f"| {'yes' if g['met'] else 'no'} |"
+            )
+    reason = doc.get("history", {}).get("reason")
+    if isinstance(reason, str) and reason.startswith("goal_unmet"):
+        rows += ["", f"the tuner could not meet every goal: {reason}"]
     change = h["rms_error_change_at_quarter_step"]
     rows.append("")
     rows.append(
