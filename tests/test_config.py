@@ -76,6 +76,7 @@ def test_file_then_overrides_are_merged(tmp_path):
     zeros = dict.fromkeys(("phi", "dphi", "l", "dl"), 0.0)
     assert cfg.training.to_dict() == {
         "batch": 2, "heldout_batch": 64, "measurement_noise": zeros, "continuation": False,
+        "worst_case_rounds": 0, "worst_cases": 4,
     }  # fmt: skip
     assert cfg.seed == 4
 

@@ -112,7 +112,7 @@ def cmd_tune(args) -> int:
             args.init, expect_controller=cfg.controller, expect_plant=cfg.plant
         )
     method = cfg.optimizer.method
-    total = tune.progress_steps(cfg) * (2 if cfg.training.continuation else 1)  # ideal stage first
+    total = tune.progress_steps(cfg) * tune.stages(cfg)  # the ideal stage or the robust rounds
     # nothing exists yet: the folder is made at the first checkpoint, and on an error of the
     # user's (an infeasible start, found after the compile) what this run made is removed
     made = io.missing_folders(out.parent)

@@ -674,6 +674,14 @@ class TrainingConfig(Section):
         False, Flag(got=True),
         "tune the ideal loop first (no period, delay, limit or noise), then this one from it",
     )  # fmt: skip
+    worst_case_rounds: int = key(
+        0, Number(nonneg=True, whole=True, limit=(100, "each round is a whole tune")),
+        "robust rounds: add the worst cases found for the tuned gains to the batch, tune again",
+    )  # fmt: skip
+    worst_cases: int = key(
+        4, Number(positive=True, whole=True, limit=(1024, "one ascent each, in one batch")),
+        "worst cases each robust round searches for and adds (from the costliest scenarios)",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

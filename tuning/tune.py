@@ -116,6 +116,18 @@ def heldout_metrics(cfg: Config, gains, scenarios, *, dt: float | None = None, n
     }
 
 
+def batch_digest(batch) -> str:
+    """SHA-256 of a training batch's arrays: the programs close over the batch, so the program
+    cache (:mod:`tuning.programs`) keys on it beside the config (the robust rounds of
+    :mod:`tuning.robust` tune one config on growing batches)."""
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(batch):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
 def _fingerprint(cfg: Config, z0) -> str:
     blob = json.dumps(
         {"config": cfg.to_dict(), "z0": gainset.variables_to_json(z0)}, sort_keys=True
@@ -148,6 +160,28 @@ def tune(
     ``stop_after`` applies to the stage that is running. The held-out ``start`` stays the
     job's start, so the report compares the result with it.
     """
+    if cfg.training.worst_case_rounds:
+        name, plant = cfg.controller, cfg.plant
+        start = init_z
+        if start is None:
+            start = pz.for_controller(name, plant).from_gains(pz.paper_gains(name, plant))
+        from tuning import robust
+
+        each, done = progress_steps(cfg), []
+
+        def once(c, *, progress, **kw):
+            r = len(done)
+            done.append(r)
+            shifted = None if progress is None else (
+                lambda d, t, text: progress(r * each + d, t, f"round {r}: {text}"))  # fmt: skip
+            keep: dict = {}
+            doc = _tune(c, progress=shifted, keep=keep, **kw)
+            return doc, (keep.get("train"), keep.get("heldout"), keep.get("z"))
+
+        return robust.tune_rounds(
+            cfg, tune_once=once, init_z=init_z, start_z=start, out=out, resume=resume,
+            progress=progress, stop_after=stop_after,
+        )  # fmt: skip
     if cfg.training.continuation:
         first = _first_stage(cfg, init_z, out, resume, progress, stop_after)
         if first is None:
@@ -171,6 +205,12 @@ def tune(
         return doc
     return _tune(cfg, init_z=init_z, out=out, resume=resume, progress=progress,
                  stop_after=stop_after)  # fmt: skip
+
+
+def stages(cfg) -> int:
+    """The stages a job runs: two with ``training.continuation``, one per robust round and the
+    first (``training.worst_case_rounds``), else one."""
+    return 2 if cfg.training.continuation else 1 + cfg.training.worst_case_rounds
 
 
 def progress_steps(cfg) -> int:
@@ -224,8 +264,10 @@ def _stage_summary(path: Path, doc: dict) -> dict:
 
 
 def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
-          stop_after=None):  # fmt: skip
-    """One stage: the run from ``init_z``; the held-out ``start`` is ``start_z`` when given."""
+          stop_after=None, extra=None, keep=None):  # fmt: skip
+    """One stage: the run from ``init_z``; the held-out ``start`` is ``start_z`` when given.
+    ``extra`` scenarios (a batch like the training batch) join the training batch (the robust
+    rounds of :mod:`tuning.robust`); ``keep``, a dict, receives the batches and the result."""
     name, plant = cfg.controller, cfg.plant
     dist = cfglib.distribution(cfg)
     objective = make_objective(cfg, dist)
@@ -235,6 +277,8 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
     z_report = z0 if start_z is None else start_z
     train_key, heldout_key = _keys(cfg.seed)
     train = objective.sample(train_key)
+    if extra is not None:
+        train = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), train, extra)
     n_heldout = cfg.training.heldout_batch
     heldout = sample_scenarios(dist, heldout_key, n_heldout)
     noise_dist = cfglib.training_noise_distribution(cfg)
@@ -249,6 +293,8 @@ def _tune(cfg, *, init_z=None, start_z=None, out, resume=False, progress=None,
     if outcome is None:
         return {}
     z, history, summary = outcome.z, outcome.history, outcome.summary
+    if keep is not None:
+        keep.update(train=train, heldout=heldout, z=z)
     goal_doc = None
     if cfg.parsed["goals"]:
         goal_doc, missed = goal_report(cfg, objective, z, train, heldout)
@@ -311,7 +357,8 @@ def adam_step(cfg: Config, objective, train, z0):
     state = optimise.init_state(z0, optimizer, goals=objective.goal_loss is not None)
     step = optimise.make_step(objective, optimizer, train, constraints=cfg.constraints)
     step = programs.cached_jit(
-        step, (state,), key={"program": "tune_step", "config": cfg.to_dict()},
+        step, (state,), key={"program": "tune_step", "config": cfg.to_dict(),
+                             "batch": batch_digest(train)},
         compiler_options=programs.quick_compile_options(),
     )  # fmt: skip
     return step, state
@@ -359,7 +406,7 @@ def lbfgs_programs(cfg: Config, objective, train, x0, unravel, starts: int):
             return out[:, 0], rows[:, 0], info.diverged, info.rms_error, out[:, 1:], rows[:, 1:]
 
     X = jnp.zeros((starts, x0.size), x0.dtype)
-    key = {"config": cfg.to_dict(), "starts": starts}
+    key = {"config": cfg.to_dict(), "starts": starts, "batch": batch_digest(train)}
     constraints = programs.cached_jit(
         constraints, (X,), key={"program": "lbfgs_constraints", **key}
     )
