@@ -263,3 +263,43 @@ def test_an_unmeetable_goal_ends_with_its_name_and_the_miss(tmp_path):
     assert doc["goals"][0]["met"] is False
     assert doc["history"]["method_reason"] in lbfgs.REASONS
     assert "the tuner could not meet every goal: goal_unmet" in tune.report(doc)
+
+
+# ----------------------------------------------------------------------------- evaluate
+
+
+@pytest.mark.expensive
+def test_evaluate_bounds_the_probability_of_violating_each_goal(tmp_path):
+    """summary.json gives each gain set, per goal, the scenarios beyond its bound on any
+    input (or diverged) and the Clopper-Pearson bound of that count; the counts agree with the
+    per-scenario table (a bound below every peak, one above every peak, one between)."""
+    import csv
+
+    from tuning import evaluate
+    from tuning.evaluate import statistics
+
+    bounds = [[400.0, 300.0], [1e6, 1e6], [465.0, 1e6]]
+    cfg = config.load(None, {
+        "simulation": {"horizon": 0.2}, "evaluation": {"scenarios": 8, "chunk": 4, "seed": 3},
+        "goals": [{"metric": "max_abs_control", "stat": "max", "bound": b} for b in bounds],
+    })  # fmt: skip
+    sets = evaluate.load_gain_sets([], "dob", include_paper=True)
+    doc = evaluate.evaluate(cfg, sets, tmp_path, engine=evaluate.make_engine(cfg), plots=False)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    found = summary["gain_sets"]["paper"]["goals"]
+    assert found == doc["gain_sets"]["paper"]["goals"]
+    with (tmp_path / "scenarios.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    counts = []
+    for g, b in zip(found, bounds, strict=True):
+        beyond = sum(
+            r["diverged"] in ("1", "True", "true")
+            or float(r["max_abs_control_u1"] or "inf") > b[0]
+            or float(r["max_abs_control_u2"] or "inf") > b[1]
+            for r in rows
+        )
+        assert g["violated"] == beyond, (g, beyond)
+        assert g["failure_bound"] == statistics.failure_bound(beyond, 8)
+        assert g["metric"] == "max_abs_control" and g["bound"] == b
+        counts.append(beyond)
+    assert counts[:2] == [8, 0], counts

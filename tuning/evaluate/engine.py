@@ -94,6 +94,7 @@ class Engine:
         self.controls = tuple(f"u{i + 1}" for i in range(spec.plant.dof))
         self.dist, self.noise = cfglib.distribution(cfg), cfglib.noise_distribution(cfg)
         self.horizon, self.dt = cfg.simulation.horizon, cfg.simulation.dt
+        self.goals = cfg.parsed["goals"]  # the config's goals (tuning.goals): violations counted
         self.error_weights = tuple(float(w) for w in cfg.objective.error_weights)
         # the objective's per-scenario cost J (tuning.objective.scenario_cost) and its weights
         self.cost_weights = (
@@ -275,6 +276,10 @@ class Results(NamedTuple):
     memory_bytes: int | None
     wall_s: float
     cost: list[np.ndarray] | None = None  # (N,) the objective's J as simulated (no penalty)
+    #: the config's goals (tuning.goals) and, per gain set, the scenarios that violate each:
+    #: a per-scenario metric beyond the goal's bound on any axis/input, or diverged
+    goals: tuple = ()
+    goal_violations: list[list[int]] | None = None
 
 
 def run(
@@ -307,6 +312,8 @@ def run(
         for _ in sets
     ]
     kept: dict[str, list[np.ndarray]] = {}
+    goal_list = tuple(getattr(engine, "goals", ()))
+    violations = [[0] * len(goal_list) for _ in sets]
     done = 0
     for c in range(n_chunks):
         start = c * size
@@ -330,6 +337,9 @@ def run(
                 s["count"] += fin.sum(axis=0)
                 if v.size:
                     s["max"] = np.maximum(s["max"], np.where(fin, v, -np.inf).max(axis=0))
+            for j, goal in enumerate(goal_list):
+                beyond = ~(m[goal.metric] <= np.asarray(goal.bound)[None, :])
+                violations[g][j] += int(np.sum(m["diverged"] | np.any(beyond, axis=1)))
             per_set.append(m)
             done += 1
             if progress is not None:
@@ -350,5 +360,5 @@ def run(
     params = {k: np.concatenate(v) for k, v in kept.items()}
     return Results(
         [s.label for s in sets], rms, weighted, diverged, diverged_at, sums, params, size,
-        n_chunks, mem, time.perf_counter() - t0, cost,
+        n_chunks, mem, time.perf_counter() - t0, cost, goal_list, violations,
     )  # fmt: skip

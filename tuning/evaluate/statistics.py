@@ -169,4 +169,19 @@ def summarise(res: Results, sets: list[GainSet], confidence: float = CONFIDENCE)
             "worst": worst_index(res.weighted[g], div, res.diverged_at[g]),
             "influence": influence(res.params, res.weighted[g], ok),
         }
+        if getattr(res, "goals", ()):
+            out[s.label]["goals"] = goal_bounds(res, g, confidence)
     return out
+
+
+def goal_bounds(res: Results, g: int, confidence: float = CONFIDENCE) -> list[dict[str, Any]]:
+    """Per goal of the config (:mod:`tuning.goals`): the goal, the scenarios of gain set ``g``
+    that violate it (a per-scenario metric beyond its bound on any axis/input, or diverged)
+    and the bound on the probability of a violation (:func:`failure_bound`)."""
+    from tuning import goals
+
+    n = int(res.diverged[g].size)
+    return [
+        {**goals.as_json(goal), "violated": k, "failure_bound": failure_bound(k, n, confidence)}
+        for goal, k in zip(res.goals, res.goal_violations[g], strict=True)
+    ]
