@@ -30,3 +30,24 @@ def test_no_failure_in_n_gives_the_closed_form_and_all_failures_give_one():
 def test_bad_arguments_are_refused(k, n, c):
     with pytest.raises(ValueError, match=r"need 0 <= k <= n|confidence must be in"):
         clopper_pearson_upper(k, n, c)
+
+
+@pytest.mark.expensive
+def test_confidence_flag_reaches_the_summary_and_a_bad_one_is_refused(tmp_path, capsys):
+    import json
+    from pathlib import Path
+
+    from tuning import cli
+
+    gains = Path(__file__).resolve().parents[1] / "results" / "tuned_dob.json"
+
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"simulation": {"horizon": 0.2}, "evaluation": {"scenarios": 8}}))
+    out = tmp_path / "ev"
+    bad = ["evaluate", "--gains", str(gains), "--config", str(cfg)]
+    assert cli.main([*bad, "--confidence", "1.0", "--out", str(out)]) == 2
+    assert "--confidence must be in (0, 1)" in capsys.readouterr().err and not out.exists()
+    assert cli.main([*bad, "--confidence", "0.95", "--no-paper", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())["gain_sets"]["tuned_dob"]
+    assert s["failure_bound"] == failure_bound(s["diverged"], 8, 0.95)
+    assert s["failure_bound"]["confidence"] == 0.95

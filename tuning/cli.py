@@ -181,6 +181,8 @@ def cmd_evaluate(args) -> int:
         math.isfinite(args.memory_budget) and args.memory_budget > 0
     ):
         raise UsageError(f"--memory-budget must be positive and finite, got {args.memory_budget}")
+    if args.confidence is not None and not 0.0 < args.confidence < 1.0:
+        raise UsageError(f"--confidence must be in (0, 1), got {args.confidence}")
     out = io.check_out_path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} exists and is not a folder")
@@ -196,6 +198,7 @@ def cmd_evaluate(args) -> int:
     ev = {
         "scenarios": args.scenarios, "seed": args.seed, "chunk": args.chunk,
         "memory_budget_mib": args.memory_budget, "include_paper": False if args.no_paper else None,
+        "confidence": args.confidence,
     }  # fmt: skip
     ev = {k: v for k, v in ev.items() if v is not None}
     if ev:
@@ -349,6 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="memory per device for one chunk (default 1024 MiB)",
     )  # fmt: skip
     e.add_argument("--no-paper", action="store_true", help="leave out the paper's gains")
+    e.add_argument(
+        "--confidence", type=float, default=None, metavar="C",
+        help="confidence of each gain set's bound on P(divergence) (default 0.999)",
+    )  # fmt: skip
     e.add_argument(
         "--worst-case", type=whole, default=None, metavar="K",
         help="also search the box for each gain set's worst case, by gradient ascent from its K "

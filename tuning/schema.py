@@ -863,6 +863,10 @@ class EvaluationConfig(Section):
         1024, Number(positive=True), "memory per device for one chunk [MiB]"
     )
     include_paper: bool = key(True, Flag(got=False), "evaluate the paper's gains too")
+    confidence: float = key(
+        0.999, Number(positive=True, below=1.0),
+        "confidence of the bound on the failure rate (one-sided Clopper-Pearson)",
+    )  # fmt: skip
     measurement_noise: Mapping[str, RangeSpec] = key(
         lambda spec: dict.fromkeys(spec.components, 0.0),
         PerComponent(RangeOf(nonneg=True, within=(0.0, PHYSICAL_MAX, _SIMULABLE)), noise=True),

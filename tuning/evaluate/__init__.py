@@ -245,7 +245,7 @@ def _document(cfg: Config, engine: Engine, sets, res: Results) -> dict[str, Any]
             "wall_s": res.wall_s,
         },
         "influence_sample": min(e["scenarios"], INFLUENCE_SAMPLE),
-        "gain_sets": summarise(res, sets),
+        "gain_sets": summarise(res, sets, cfg.evaluation.confidence),
         "config": c,
         "versions": gainset.versions(),
     }
