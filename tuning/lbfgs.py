@@ -246,6 +246,7 @@ def _kept(g, Hg, H, J, near, rhs_all):
     """The active-set loop of :func:`direction` for ``J_j d >= rhs_j``, ``j`` in ``near``."""
     W: list[int] = []
     lam = np.zeros(0)
+    used: list[int] = []  # the working set of ``d`` and ``lam`` (W may grow after the last)
     HJ = {j: H(J[j]) for j in near}
     for _ in range(2 * near.size + 1):
         if W:
@@ -256,15 +257,17 @@ def _kept(g, Hg, H, J, near, rhs_all):
                 W.pop(int(np.argmin(lam)))
                 continue
             d = -Hg + np.stack([HJ[j] for j in W], axis=1) @ lam
+            used = list(W)
         else:
             d = -Hg
+            used = []
         gap = J[near] @ d - rhs_all[near]
         gap[[k for k, j in enumerate(near) if j in W]] = 0.0
         worst = int(np.argmin(gap))
         if gap[worst] >= -1e-12 * (1.0 + np.abs(rhs_all[near]).max()):
             break
         W.append(int(near[worst]))
-    pg = g - (J[W].T @ lam if W else 0.0)
+    pg = g - (J[used].T @ lam if used else 0.0)
     return d, pg
 
 
