@@ -444,17 +444,17 @@ ARM_TASK = {
 
 def test_reproduce_gains_takes_the_files_task(tmp_path, capsys):
     from dobjax import paper
-    from tuning import cli, tasks
+    from tuning import cli, reproduce
 
     path, doc = _arm_gain_file(tmp_path, ARM_TASK)
-    sc = tasks.gain_file_scenario(doc, path, 1.0, ValueError)
+    sc = reproduce.gain_file_scenario(doc, path, 1.0, ValueError)
     assert isinstance(sc.reference, S.Piecewise)
     np.testing.assert_allclose(S.reference_at(sc.reference, 0.5).q, [3.5, 1.1], atol=1e-12)
     np.testing.assert_array_equal(sc.disturbance.bias, paper.scenario().disturbance.bias)
     plain, plain_doc = _arm_gain_file(
         tmp_path, {"reference": {"kind": "sinusoid"}, "disturbance": None}, "plain.json"
     )
-    assert tasks.gain_file_scenario(plain_doc, plain, 1.0, ValueError) is None
+    assert reproduce.gain_file_scenario(plain_doc, plain, 1.0, ValueError) is None
     # a horizon short of the task: one line, nothing written
     out = tmp_path / "out"
     args = ["reproduce", "--gains", path, "--horizon", "0.8", "--out", str(out)]

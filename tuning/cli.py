@@ -32,7 +32,7 @@ def cmd_reproduce(args) -> int:
     setups = paper.setups()
     scenario = None
     if args.gains is not None:
-        from tuning import gainset, tasks
+        from tuning import gainset
 
         name, _, gains, doc = gainset.read(args.gains, expect_plant="arm")
         # the paper's setup of that controller (its model and converged step), these gains
@@ -40,7 +40,7 @@ def cmd_reproduce(args) -> int:
             gains=gains, description=f"{name} with the gains of {args.gains}"
         )
         # the task the file was tuned on, if any: every setup runs on it (docs/tasks.md)
-        scenario = tasks.gain_file_scenario(doc, args.gains, args.horizon, UsageError)
+        scenario = reproduce.gain_file_scenario(doc, args.gains, args.horizon, UsageError)
     for name, setup in setups.items():
         if not args.horizon / setup.dt <= limits.MAX_STEPS:
             raise UsageError(

@@ -64,10 +64,11 @@ class Goal(NamedTuple):
         return f"{self.metric} {self.stat}{tail}"
 
 
-def parse(v, key: str, n: int, error) -> tuple[Goal, ...]:
+def parse(v, key: str, n: int, error, *, number, show) -> tuple[Goal, ...]:
     """The goals of the JSON list ``v`` for a plant of ``n`` axes; ``error(message)`` is the
-    exception to raise (one line, naming the key)."""
-    from tuning.schema import number, show
+    exception to raise (one line, naming the key); ``number`` and ``show`` are the config's
+    number check and value display (:mod:`tuning.schema`'s, which calls this: passed in, so
+    that this module does not import the schema that imports it)."""
 
     if not isinstance(v, list):
         raise error(f"config key '{key}' must be a list of goals, got {show(v)}")

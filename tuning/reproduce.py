@@ -16,7 +16,7 @@ import numpy as np
 
 import dobjax
 from dobjax import paper
-from tuning import io, programs
+from tuning import config, io, programs, tasks
 
 #: Metrics written per controller, in this order.
 METRIC_FIELDS = (
@@ -345,3 +345,26 @@ def write_outputs(out_dir, results: dict[str, Result], claims: list[Claim]) -> l
 
 def _is_figure(name: str) -> bool:
     return name.startswith("fig_") and name.endswith(".png")
+
+
+def gain_file_scenario(doc: dict, path: str, horizon: float, error) -> Any:
+    """The paper's scenario with the task of a gain file's recorded config (``dobjax reproduce
+    --gains``), or None where it records none (or the default sinusoid). The task must fit the
+    arm and the horizon cover it; one-line errors of class ``error``."""
+    recorded = doc.get("config") if isinstance(doc, dict) else None
+    if not isinstance(recorded, dict) or "task" not in recorded:
+        return None
+    try:
+        cfg = config.load(None, recorded)
+    except config.ConfigError as e:
+        raise error(f"gain file '{path}': its recorded config: {e}") from None
+    ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
+    if ref is None and not terms:
+        return None
+    end = tasks.end_time(ref, terms)
+    if end > horizon + 1e-12:
+        raise error(
+            f"--horizon {horizon:g} does not cover the task of gain file '{path}', which runs "
+            f"to t = {end:g} s"
+        )
+    return tasks.apply(paper.scenario(), ref, terms)

@@ -14,8 +14,8 @@ of the worst cases found and the held-out mean and worst case (mean RMS error, l
 and largest ``J``).
 
 The rounds' own checkpoints sit beside ``out`` (``<out>.round<r>.json.ckpt.npz``): a
-``--resume`` repeats finished rounds from them without a step, and they are removed when the
-job ends.
+``--resume`` repeats finished rounds from them without a step, and :func:`tuning.tune.tune`
+removes them when the job ends.
 """
 
 from __future__ import annotations
@@ -124,9 +124,5 @@ def tune_rounds(cfg: Config, *, tune_once, init_z, start_z, out: Path, resume: b
             row.update(record)
             extra = _concat(extra, found) if extra is not None else found
         rows.append(row)
-    for r in range(rounds):  # the rounds' checkpoints: the job is done
-        from tuning.tune import checkpoint_path
-
-        checkpoint_path(round_path(out, r, rounds)).unlink(missing_ok=True)
     doc["history"]["robust_rounds"] = rows
     return doc

@@ -367,7 +367,7 @@ class GoalList(Check):
     def parse(self, v, key, ctx):
         from tuning import goals
 
-        return v, goals.parse(v, key, len(ctx.plant.axes), ConfigError)
+        return v, goals.parse(v, key, len(ctx.plant.axes), ConfigError, number=number, show=show)
 
     def describe(self):
         from tuning import goals

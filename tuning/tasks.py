@@ -290,29 +290,3 @@ def apply(centre: Any, reference_spec, terms) -> Any:
             disturbance=S.with_terms(centre.disturbance, *(term(t) for t in terms))
         )
     return centre
-
-
-def gain_file_scenario(doc: dict, path: str, horizon: float, error) -> Any:
-    """The paper's scenario with the task of a gain file's recorded config (``dobjax reproduce
-    --gains``), or None where it records none (or the default sinusoid). The task must fit the
-    arm and the horizon cover it; one-line errors of class ``error``."""
-    recorded = doc.get("config") if isinstance(doc, dict) else None
-    if not isinstance(recorded, dict) or "task" not in recorded:
-        return None
-    from dobjax import paper
-    from tuning import config
-
-    try:
-        cfg = config.load(None, recorded)
-    except config.ConfigError as e:
-        raise error(f"gain file '{path}': its recorded config: {e}") from None
-    ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
-    if ref is None and not terms:
-        return None
-    end = end_time(ref, terms)
-    if end > horizon + 1e-12:
-        raise error(
-            f"--horizon {horizon:g} does not cover the task of gain file '{path}', which runs "
-            f"to t = {end:g} s"
-        )
-    return apply(paper.scenario(), ref, terms)

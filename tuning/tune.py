@@ -178,10 +178,15 @@ def tune(
             doc = _tune(c, progress=shifted, keep=keep, **kw)
             return doc, (keep.get("train"), keep.get("heldout"), keep.get("z"))
 
-        return robust.tune_rounds(
+        doc = robust.tune_rounds(
             cfg, tune_once=once, init_z=init_z, start_z=start, out=out, resume=resume,
             progress=progress, stop_after=stop_after,
         )  # fmt: skip
+        if doc:  # the job is done: the earlier rounds' checkpoints go
+            rounds = cfg.training.worst_case_rounds
+            for r in range(rounds):
+                checkpoint_path(robust.round_path(out, r, rounds)).unlink(missing_ok=True)
+        return doc
     if cfg.training.continuation:
         first = _first_stage(cfg, init_z, out, resume, progress, stop_after)
         if first is None:
