@@ -36,7 +36,7 @@ def test_round_paths_sit_beside_the_output(tmp_path):
     assert robust.round_path(tmp_path / "t.json", 2, 2) == tmp_path / "t.json"
 
 
-@pytest.mark.expensive
+@pytest.mark.slow  # a whole tune of two rounds (a minute): in .ci/run's -m slow step
 def test_each_round_adds_the_worst_cases_found(tmp_path, capsys):
     cfg_file = tmp_path / "robust.json"
     cfg_file.write_text(json.dumps(TINY))

@@ -227,6 +227,7 @@ def command(tmp_path_factory):
 
 
 @pytest.mark.expensive
+@pytest.mark.slow  # the whole command (its fixture: a minute): in .ci/run's -m slow step
 def test_command_writes_worst_case_json_with_the_documented_keys(command):
     rc, out, _ = command
     assert rc == 0
@@ -257,6 +258,7 @@ def test_command_writes_worst_case_json_with_the_documented_keys(command):
 
 
 @pytest.mark.expensive
+@pytest.mark.slow  # the whole command (its fixture: a minute): in .ci/run's -m slow step
 def test_the_file_rebuilds_the_scenarios_and_their_costs(command):
     """Re-simulated from worst_case.json alone, the found worst case and the sampled worst give
     the file's costs (the noise draw rebuilt too)."""
