@@ -1,0 +1,313 @@
+"""A plant from a URDF file: a fixed-base serial chain read with the standard library.
+
+:func:`from_urdf` parses the file (``xml.etree.ElementTree``), walks the chain from its root
+link, merges the links behind ``fixed`` joints into their parents (their inertias moved by
+rotation and the parallel-axis theorem) and hands the geometry and the nominal inertial
+parameters to :mod:`dobjax.plants.rigid_body`. Revolute and prismatic joints are movable,
+``continuous`` joints are revolute joints without limits; the joint limits become the plant's
+valid region. What it refuses is a :class:`UrdfError`, one line naming the problem. The
+conventions: docs/urdf.md.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from dobjax.plants import rigid_body
+from dobjax.plants.base import Plant
+from tuning.errors import UserError
+
+__all__ = ["UrdfError", "from_urdf", "read_chain"]
+
+_MOVABLE = {"revolute": rigid_body.REVOLUTE, "continuous": rigid_body.REVOLUTE}
+_MOVABLE["prismatic"] = rigid_body.PRISMATIC
+_REFUSED = ("floating", "planar")
+
+
+class UrdfError(UserError, ValueError):
+    """A URDF file this toolkit cannot read as a fixed-base serial chain; one line says why."""
+
+
+def _floats(text: str | None, count: int, default: Sequence[float], where: str) -> np.ndarray:
+    if text is None:
+        return np.asarray(default, dtype=float)
+    try:
+        values = [float(v) for v in text.split()]
+    except ValueError:
+        raise UrdfError(f"{where}: not {count} numbers: {text!r}") from None
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise UrdfError(f"{where}: not {count} finite numbers: {text!r}")
+    return np.asarray(values)
+
+
+def _number(element: ET.Element, key: str, where: str, default: float | None = None) -> float:
+    text = element.get(key)
+    if text is None:
+        if default is None:
+            raise UrdfError(f"{where}: missing attribute {key!r}")
+        return default
+    return float(_floats(text, 1, (), f"{where} {key}")[0])
+
+
+def _rpy(rpy: np.ndarray) -> np.ndarray:
+    """URDF's fixed-axis roll-pitch-yaw: ``Rz(yaw) Ry(pitch) Rx(roll)``."""
+    (sr, cr), (sp, cp), (sy, cy) = ((math.sin(a), math.cos(a)) for a in rpy)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _origin(element: ET.Element, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, p)`` of an element's ``<origin>`` (identity if absent)."""
+    origin = element.find("origin")
+    if origin is None:
+        return np.eye(3), np.zeros(3)
+    p = _floats(origin.get("xyz"), 3, (0, 0, 0), f"{where} origin xyz")
+    rpy = _floats(origin.get("rpy"), 3, (0, 0, 0), f"{where} origin rpy")
+    return _rpy(rpy), p
+
+
+def _inertial(link: ET.Element) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """``(mass, com, inertia about the com)`` of a link in its own frame, or None."""
+    where = f"link {link.get('name')!r} inertial"
+    inertial = link.find("inertial")
+    if inertial is None:
+        return None
+    rot, com = _origin(inertial, where)
+    mass_el, inertia_el = inertial.find("mass"), inertial.find("inertia")
+    if mass_el is None:
+        raise UrdfError(f"{where}: no <mass>")
+    mass = _number(mass_el, "value", f"{where} mass")
+    if mass < 0:
+        raise UrdfError(f"{where}: negative mass {mass}")
+    if inertia_el is None:
+        raise UrdfError(f"{where}: no <inertia>")
+    keys = ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")
+    ixx, ixy, ixz, iyy, iyz, izz = (_number(inertia_el, k, f"{where} inertia", 0.0) for k in keys)
+    inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
+    return mass, com, rot @ inertia @ rot.T
+
+
+def _merge(bodies):
+    """One ``(mass, com, inertia)`` from several in the same frame (parallel-axis theorem)."""
+    mass = sum(m for m, _, _ in bodies)
+    if mass <= 0:
+        return 0.0, np.zeros(3), sum((i for _, _, i in bodies), np.zeros((3, 3)))
+    com = sum(m * c for m, c, _ in bodies) / mass
+    inertia = np.zeros((3, 3))
+    for m, c, i in bodies:
+        r = c - com
+        inertia = inertia + i + m * (r @ r * np.eye(3) - np.outer(r, r))
+    return mass, com, inertia
+
+
+def _parse(path: Path) -> ET.Element:
+    if not path.is_file():
+        raise UrdfError(f"no URDF file at {str(path)!r}")
+    try:
+        root = ET.parse(path).getroot()
+    except ET.ParseError as exc:
+        raise UrdfError(f"{path}: malformed XML ({exc})") from None
+    if root.tag != "robot":
+        raise UrdfError(f"{path}: the root element is <{root.tag}>, not <robot>")
+    return root
+
+
+def _chain_joints(root: ET.Element, path: Path):
+    """The links by name and the joints in order from the root link to the tip."""
+    links = {}
+    for link in root.findall("link"):
+        name = link.get("name")
+        if not name:
+            raise UrdfError(f"{path}: a <link> without a name")
+        if name in links:
+            raise UrdfError(f"{path}: link {name!r} is defined twice")
+        links[name] = link
+    if not links:
+        raise UrdfError(f"{path}: no <link>")
+    by_parent: dict[str, list[ET.Element]] = {}
+    parent_of: dict[str, str] = {}
+    for joint in root.findall("joint"):
+        name, kind = joint.get("name"), joint.get("type")
+        if not name:
+            raise UrdfError(f"{path}: a <joint> without a name")
+        if kind in _REFUSED:
+            raise UrdfError(f"{path}: joint {name!r} is {kind}; only fixed-base chains are read")
+        if kind not in (*_MOVABLE, "fixed"):
+            raise UrdfError(f"{path}: joint {name!r} has the unknown type {kind!r}")
+        parent, child = joint.find("parent"), joint.find("child")
+        if parent is None or child is None:
+            raise UrdfError(f"{path}: joint {name!r} needs a <parent> and a <child>")
+        p, c = parent.get("link"), child.get("link")
+        for role, link in (("parent", p), ("child", c)):
+            if link not in links:
+                raise UrdfError(f"{path}: joint {name!r} names the unknown {role} link {link!r}")
+        if c in parent_of:
+            raise UrdfError(f"{path}: link {c!r} has two parent joints (a closed chain)")
+        parent_of[c] = p
+        by_parent.setdefault(p, []).append(joint)
+    roots = [name for name in links if name not in parent_of]
+    if not roots:
+        raise UrdfError(f"{path}: every link has a parent (a closed chain)")
+    if len(roots) > 1:
+        raise UrdfError(f"{path}: {len(roots)} root links {roots} (not one connected chain)")
+    order, link, seen = [], roots[0], {roots[0]}
+    while link in by_parent:
+        children = by_parent[link]
+        if len(children) > 1:
+            names = [j.get("name") for j in children]
+            raise UrdfError(f"{path}: link {link!r} branches into joints {names} (not a chain)")
+        joint = children[0]
+        link = joint.find("child").get("link")
+        if link in seen:
+            raise UrdfError(f"{path}: link {link!r} closes a loop (a closed chain)")
+        seen.add(link)
+        order.append(joint)
+    if len(seen) != len(links):
+        raise UrdfError(f"{path}: links {sorted(set(links) - seen)} are not on the chain (a loop)")
+    return links, order
+
+
+def read_chain(
+    path, *, joints: Sequence[str] | None = None, gravity=(0.0, 0.0, -9.81)
+) -> tuple[rigid_body.Chain, str]:
+    """The :class:`rigid_body.Chain` of a URDF file and the robot's name.
+
+    ``joints`` names the movable joints to keep, in chain order; the others are locked at zero
+    (treated as ``fixed``). By default every revolute, continuous and prismatic joint moves.
+    """
+    path = Path(path)
+    root = _parse(path)
+    links, order = _chain_joints(root, path)
+    movable = [j.get("name") for j in order if j.get("type") in _MOVABLE]
+    if joints is not None:
+        joints = list(joints)
+        unknown = [j for j in joints if j not in movable]
+        if unknown:
+            raise UrdfError(f"{path}: {unknown} are not movable joints of the chain {movable}")
+        if joints != [j for j in movable if j in joints]:
+            raise UrdfError(f"{path}: joints {joints} are not in chain order {movable}")
+        movable = joints
+    if not movable:
+        raise UrdfError(f"{path}: the chain has no movable joint")
+    g = np.asarray(gravity, dtype=float)
+    if g.shape != (3,) or not np.all(np.isfinite(g)):
+        raise UrdfError(f"gravity must be 3 finite numbers: {gravity!r}")
+
+    # Walk the chain: (R, p) is the current link's frame in the frame of the body it belongs to
+    # (the base before the first movable joint).
+    rot, trans = np.eye(3), np.zeros(3)
+    bodies: list[dict] = []
+    for joint in order:
+        name = joint.get("name")
+        where = f"joint {name!r}"
+        r0, p0 = _origin(joint, where)
+        child = links[joint.find("child").get("link")]
+        r_joint, p_joint = rot @ r0, trans + rot @ p0  # the joint frame in the body's frame
+        if name in movable:
+            kind = _MOVABLE[joint.get("type")]
+            axis_el = joint.find("axis")
+            axis = _floats(None if axis_el is None else axis_el.get("xyz"), 3, (1, 0, 0), where)
+            norm = float(np.linalg.norm(axis))
+            if norm == 0.0:
+                raise UrdfError(f"{path}: {where} has a zero axis")
+            lower, upper = -math.inf, math.inf
+            if joint.get("type") != "continuous":
+                limit = joint.find("limit")
+                if limit is not None:
+                    lower = _number(limit, "lower", f"{where} limit", 0.0)
+                    upper = _number(limit, "upper", f"{where} limit", 0.0)
+                    if lower == upper == 0.0:  # URDF's default: no range given
+                        lower, upper = -math.inf, math.inf
+                    elif lower > upper:
+                        raise UrdfError(f"{path}: {where} has lower limit {lower} > {upper}")
+            dyn = joint.find("dynamics")
+            damping = 0.0 if dyn is None else _number(dyn, "damping", f"{where} dynamics", 0.0)
+            if damping < 0:
+                raise UrdfError(f"{path}: {where} has negative damping {damping}")
+            inertial = _inertial(child)
+            if inertial is None:
+                raise UrdfError(
+                    f"{path}: link {child.get('name')!r} (moved by {where}) has no <inertial>"
+                )
+            bodies.append(
+                dict(
+                    name=name,
+                    kind=kind,
+                    axis=axis / norm,
+                    rotation=r_joint,
+                    translation=p_joint,
+                    lower=lower,
+                    upper=upper,
+                    damping=damping,
+                    parts=[inertial],
+                )
+            )
+            rot, trans = np.eye(3), np.zeros(3)
+        else:  # fixed (or locked): the child link belongs to the current body
+            rot, trans = r_joint, p_joint
+            inertial = _inertial(child)
+            if inertial is not None and bodies:
+                m, c, i = inertial
+                bodies[-1]["parts"].append((m, trans + rot @ c, rot @ i @ rot.T))
+    masses, coms, inertias = [], [], []
+    for body in bodies:
+        m, c, i = _merge(body["parts"])
+        if m <= 0:
+            raise UrdfError(f"{path}: the body moved by joint {body['name']!r} has no mass")
+        masses.append(m)
+        coms.append(c)
+        inertias.append(i)
+
+    def stack(key):
+        return np.stack([np.asarray(b[key], dtype=float) for b in bodies])
+
+    params = rigid_body.RigidBodyParams(
+        mass=np.asarray(masses),
+        com=np.stack(coms),
+        inertia=np.stack(inertias),
+        damping=stack("damping"),
+    )
+    chain = rigid_body.Chain(
+        axes=stack("axis"),
+        rotations=stack("rotation"),
+        translations=stack("translation"),
+        gravity=g,
+        lower=stack("lower"),
+        upper=stack("upper"),
+        params=params,
+        joint_types=tuple(b["kind"] for b in bodies),
+        names=tuple(b["name"] for b in bodies),
+    )
+    return chain, root.get("name") or path.stem
+
+
+def from_urdf(
+    path, *, joints: Sequence[str] | None = None, gravity=(0.0, 0.0, -9.81)
+) -> tuple[Plant, rigid_body.RigidBodyParams]:
+    """The :class:`Plant` of a fixed-base serial chain in a URDF file and its nominal
+    parameters (the file's masses, centres of mass, inertias and damping), as JAX arrays.
+
+    ``gravity`` is the gravitational acceleration in the root link's frame. The plant's axes
+    are the movable joints' names; its valid region is the joints' limits.
+    """
+    chain, name = read_chain(path, joints=joints, gravity=gravity)
+    chain = rigid_body.Chain(
+        axes=jnp.asarray(chain.axes),
+        rotations=jnp.asarray(chain.rotations),
+        translations=jnp.asarray(chain.translations),
+        gravity=jnp.asarray(chain.gravity),
+        lower=jnp.asarray(chain.lower),
+        upper=jnp.asarray(chain.upper),
+        params=rigid_body.RigidBodyParams(*(jnp.asarray(v) for v in chain.params)),
+        joint_types=chain.joint_types,
+        names=chain.names,
+    )
+    return rigid_body.plant(chain, name=name)
