@@ -227,7 +227,7 @@ def _start_value(cfg, metric: str, stat: str):
     return (1 - np.asarray(c)) * 1e9
 
 
-@pytest.mark.expensive
+@pytest.mark.slow  # a whole tune per method (20-30 s each): in .ci/run's -m slow step
 @pytest.mark.parametrize("method", ["lbfgs", "adam", "cmaes"])
 def test_each_method_meets_a_goal_the_start_violates(method, tmp_path):
     """The paper's gains violate the goal (a mean RMS error 20% below theirs on each axis):
@@ -252,7 +252,7 @@ def test_each_method_meets_a_goal_the_start_violates(method, tmp_path):
     assert json.loads(path.read_text())["goals"] == doc["goals"]
 
 
-@pytest.mark.expensive
+@pytest.mark.slow  # a whole tune: in .ci/run's -m slow step
 def test_an_unmeetable_goal_ends_with_its_name_and_the_miss(tmp_path):
     cfg = _job([{"metric": "rms_error", "stat": "mean", "bound": [1e-9, 1e-9]}],
                lbfgs={"iterations": 3})  # fmt: skip

@@ -315,7 +315,7 @@ def _rollout_cost(plant, nominal, steps=100, dt=2e-3):
     return cost
 
 
-@pytest.mark.expensive  # about 10 s: compiling the gradients
+@pytest.mark.slow  # 16 s compiling the gradients: in .ci/run's -m slow step
 def test_gradient_of_a_rollout_wrt_a_link_mass():
     plant, nominal = from_urdf(PLANAR3)
     cost = _rollout_cost(plant, nominal)
