@@ -290,7 +290,7 @@ def ideal_loop(cfg: Config) -> Config:
 def observer_limit(cfg: Config) -> tuple[float, ...] | None:
     """The input limit the controller's anti-windup reads: the actuator's, unless
     ``actuator.anti_windup`` is false (then None, as without a limit)."""
-    return cfg.parsed["actuator.limit"] if cfg.actuator.anti_windup else None
+    return cfg.actuator.observer_limit()
 
 
 def training_noise_distribution(cfg: Config) -> NoiseDistribution | None:

@@ -37,8 +37,7 @@ def loop_of(
     controller: str, plant: str, simulation: SimulationConfig, actuator: ActuatorConfig
 ) -> ClosedLoop:
     """:func:`closed_loop` from the four entries of a config it reads (hashable: a cache key)."""
-    limit = actuator.limit if actuator.anti_windup else None
-    ctl = registry.controller(controller, plant=plant, input_limit=limit)
+    ctl = registry.controller(controller, plant=plant, input_limit=actuator.observer_limit())
     return ClosedLoop(ctl, plants.get(plant).plant, parts(simulation, actuator))
 
 

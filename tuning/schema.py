@@ -629,6 +629,13 @@ class ActuatorConfig(Section):
         True, Flag(), "the DOB's observer is driven by the applied input (docs/deployment.md)"
     )
 
+    def observer_limit(self) -> tuple[float, ...] | None:
+        """The input limit the controller's anti-windup reads: the actuator's, unless
+        ``anti_windup`` is false (then None, as without a limit)."""
+        if self.limit is None or not self.anti_windup:
+            return None
+        return tuple(float(v) for v in self.limit)
+
 
 def _weight(doc: str):
     return key(0.0, Number(nonneg=True, within=(0.0, WEIGHT_MAX, _OVERFLOW)), doc)
