@@ -103,6 +103,51 @@ def init_state(z0, optimizer: optax.GradientTransformation, *, goals: bool = Fal
     )  # fmt: skip
 
 
+def _advance(optimizer, slack, state: TuneState, g, valid, better, cost, info, *, goals=None,
+             goal_slack=None):  # fmt: skip
+    """The step after an evaluation, with or without goals: the optax update from the gradient
+    ``g`` (zero for a rejected evaluation), backtracked (halving up to :data:`BACKTRACK` times)
+    until ``slack`` of the new variables is positive; the new state (back to the last valid point
+    and the scale halved unless ``valid``; the best point where ``better``) and its
+    :class:`StepInfo`. ``goals`` is the new state's goal record (:func:`make_goal_step`)."""
+    grad_norm = optax.tree.norm(g)
+    g = _select(valid, g, jax.tree.map(jnp.zeros_like, g))
+    updates, new_opt = optimizer.update(g, state.opt_state, state.z)
+    fractions = state.scale * 0.5 ** jnp.arange(BACKTRACK + 1, dtype=state.scale.dtype)
+
+    def candidate(f):
+        return jax.tree.map(lambda z, u: z + f * u, state.z, updates)
+
+    slacks = jax.vmap(lambda f: slack(candidate(f)))(fractions)
+    ok = slacks > 0.0
+    first = jnp.argmax(ok)
+    moved = jnp.any(ok)
+    z_new = _select(moved, candidate(fractions[first]), state.z)
+    new_state = TuneState(
+        step=state.step + 1,
+        z=_select(valid, z_new, state.good_z),
+        opt_state=_select(valid, new_opt, state.good_opt_state),
+        good_z=_select(valid, state.z, state.good_z),
+        good_opt_state=_select(valid, state.opt_state, state.good_opt_state),
+        scale=jnp.where(valid, state.scale, 0.5 * state.scale),
+        best_z=_select(better, state.z, state.best_z),
+        best_cost=jnp.where(better, cost, state.best_cost),
+        good_diverged=jnp.where(valid, info.diverged, state.good_diverged).astype(jnp.int32),
+        **({} if goals is None else {"goals": goals}),
+    )
+    step_info = StepInfo(
+        cost=jnp.where(valid, cost, jnp.nan),
+        grad_norm=grad_norm,
+        valid=valid,
+        diverged=info.diverged,
+        backtracks=jnp.where(moved, first, BACKTRACK + 1),
+        slack=jnp.where(moved, slacks[first], slack(state.z)),
+        rms_error=info.rms_error,
+        **({} if goal_slack is None else {"goal_slack": goal_slack}),
+    )
+    return new_state, step_info
+
+
 def make_step(objective: Objective, optimizer, scenarios, *, constraints: ConstraintsConfig):
     """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch (with
     the config's goals, :func:`make_goal_step`)."""
@@ -125,41 +170,8 @@ def make_step(objective: Objective, optimizer, scenarios, *, constraints: Constr
     def step(state: TuneState):
         (_, (cost, info)), g = jax.value_and_grad(loss, has_aux=True)(state.z, scenarios)
         valid = jnp.isfinite(cost) & _finite_tree(g) & (info.diverged <= state.good_diverged)
-        grad_norm = optax.tree.norm(g)
-        g = _select(valid, g, jax.tree.map(jnp.zeros_like, g))
-        updates, new_opt = optimizer.update(g, state.opt_state, state.z)
-        fractions = state.scale * 0.5 ** jnp.arange(BACKTRACK + 1, dtype=state.scale.dtype)
-
-        def candidate(f):
-            return jax.tree.map(lambda z, u: z + f * u, state.z, updates)
-
-        slacks = jax.vmap(lambda f: slack(candidate(f)))(fractions)
-        ok = slacks > 0.0
-        first = jnp.argmax(ok)
-        moved = jnp.any(ok)
-        z_new = _select(moved, candidate(fractions[first]), state.z)
         better = valid & (cost < state.best_cost)
-        new_state = TuneState(
-            step=state.step + 1,
-            z=_select(valid, z_new, state.good_z),
-            opt_state=_select(valid, new_opt, state.good_opt_state),
-            good_z=_select(valid, state.z, state.good_z),
-            good_opt_state=_select(valid, state.opt_state, state.good_opt_state),
-            scale=jnp.where(valid, state.scale, 0.5 * state.scale),
-            best_z=_select(better, state.z, state.best_z),
-            best_cost=jnp.where(better, cost, state.best_cost),
-            good_diverged=jnp.where(valid, info.diverged, state.good_diverged).astype(jnp.int32),
-        )
-        step_info = StepInfo(
-            cost=jnp.where(valid, cost, jnp.nan),
-            grad_norm=grad_norm,
-            valid=valid,
-            diverged=info.diverged,
-            backtracks=jnp.where(moved, first, BACKTRACK + 1),
-            slack=jnp.where(moved, slacks[first], slack(state.z)),
-            rms_error=info.rms_error,
-        )
-        return new_state, step_info
+        return _advance(optimizer, slack, state, g, valid, better, cost, info)
 
     return step
 
@@ -205,49 +217,18 @@ def make_goal_step(objective: Objective, optimizer, scenarios, *, constraints: C
             jnp.isfinite(cost) & _finite_tree(g) & jnp.all(jnp.isfinite(c))
             & (info.diverged <= state.good_diverged) & (inside | ~good_met)
         )  # fmt: skip
-        grad_norm = optax.tree.norm(g)
-        g = _select(valid, g, jax.tree.map(jnp.zeros_like, g))
-        updates, new_opt = optimizer.update(g, state.opt_state, state.z)
-        fractions = state.scale * 0.5 ** jnp.arange(BACKTRACK + 1, dtype=state.scale.dtype)
-
-        def candidate(f):
-            return jax.tree.map(lambda z, u: z + f * u, state.z, updates)
-
-        slacks = jax.vmap(lambda f: slack(candidate(f)))(fractions)
-        ok = slacks > 0.0
-        first = jnp.argmax(ok)
-        moved = jnp.any(ok)
-        z_new = _select(moved, candidate(fractions[first]), state.z)
         better = valid & jnp.where(
             inside, ~best_met | (cost < state.best_cost), ~best_met & (short < best_short)
         )
-        new_state = TuneState(
-            step=state.step + 1,
-            z=_select(valid, z_new, state.good_z),
-            opt_state=_select(valid, new_opt, state.good_opt_state),
-            good_z=_select(valid, state.z, state.good_z),
-            good_opt_state=_select(valid, state.opt_state, state.good_opt_state),
-            scale=jnp.where(valid, state.scale, 0.5 * state.scale),
-            best_z=_select(better, state.z, state.best_z),
-            best_cost=jnp.where(better, cost, state.best_cost),
-            good_diverged=jnp.where(valid, info.diverged, state.good_diverged).astype(jnp.int32),
-            goals=(
-                jnp.where(valid, inside, good_met),
-                jnp.where(better, inside, best_met),
-                jnp.where(better, jnp.where(inside, 0.0, short), best_short),
-            ),
+        goal_state = (
+            jnp.where(valid, inside, good_met),
+            jnp.where(better, inside, best_met),
+            jnp.where(better, jnp.where(inside, 0.0, short), best_short),
         )
-        step_info = StepInfo(
-            cost=jnp.where(valid, cost, jnp.nan),
-            grad_norm=grad_norm,
-            valid=valid,
-            diverged=info.diverged,
-            backtracks=jnp.where(moved, first, BACKTRACK + 1),
-            slack=jnp.where(moved, slacks[first], slack(state.z)),
-            rms_error=info.rms_error,
+        return _advance(
+            optimizer, slack, state, g, valid, better, cost, info, goals=goal_state,
             goal_slack=jnp.min(c),
-        )
-        return new_state, step_info
+        )  # fmt: skip
 
     return step
 
