@@ -147,11 +147,14 @@ def tune(
     resume: bool = False,
     progress=None,
     stop_after: int | None = None,
+    keep: dict | None = None,
 ) -> dict[str, Any]:
     """Runs the job of a validated config; see the module docstring.
 
     ``stop_after`` ends the run after that many steps without writing a result (as an
-    interruption would, leaving the checkpoint): for testing ``--resume``.
+    interruption would, leaving the checkpoint): for testing ``--resume``. ``keep``, a dict,
+    receives the final stage's training and held-out batches and variables (``train``,
+    ``heldout``, ``z``; not with robust rounds): :mod:`tuning.pareto` evaluates a goal there.
 
     With ``training.continuation`` the job runs in two stages: first on the ideal loop
     (:func:`tuning.config.ideal_loop`: no control period, limit or noise), written to
@@ -202,14 +205,14 @@ def tune(
                 cfg, training=dataclasses.replace(cfg.training, continuation=False)
             ),
             init_z=first["z"], start_z=start, out=out, resume=resume, progress=later,
-            stop_after=stop_after,
+            stop_after=stop_after, keep=keep,
         )  # fmt: skip
         if doc:
             doc["config"] = cfg.to_dict()
             doc["history"]["continuation"] = first["summary"]
         return doc
     return _tune(cfg, init_z=init_z, out=out, resume=resume, progress=progress,
-                 stop_after=stop_after)  # fmt: skip
+                 stop_after=stop_after, keep=keep)  # fmt: skip
 
 
 def stages(cfg) -> int:
