@@ -29,10 +29,11 @@ from dobjax.metrics import from_summary
 from dobjax.sampling import sample_scenarios
 from dobjax.simulation import SaveInputs, SaveSummary, simulate
 from tuning import config as cfglib
-from tuning import driver, gainset, goals, lbfgs, optimise, plants, programs
+from tuning import driver, epigraph, gainset, goals, lbfgs, optimise, plants, programs
 from tuning import loop as tloop
 from tuning import parameterisation as pz
 from tuning.driver import CheckpointError, InfeasibleStart  # noqa: F401 - the errors of tune
+from tuning.errors import UserError
 from tuning.objective import NoisyBatch, make_objective, sample_noise
 from tuning.schema import Config
 
@@ -425,6 +426,44 @@ def lbfgs_programs(cfg: Config, objective, train, x0, unravel, starts: int):
     return constraints, evaluate, X
 
 
+def epigraph_programs(cfg: Config, objective, train, x0, unravel):
+    """The two programs of :mod:`tuning.epigraph` for one point, through the program cache:
+    ``constraints(x) -> (c, A)`` and ``evaluate(x) -> (J, G, diverged, rms_error)``, each
+    training scenario's cost and gradient from one vmapped ``value_and_grad`` over the batch."""
+    param, c = objective.param, cfg.constraints
+
+    def con(x):
+        return pz.constraints(param, unravel(x), max_pole=c.max_pole, min_margin=c.min_margin)
+
+    @jax.jit
+    def constraints(x):
+        return con(x), jax.jacfwd(con)(x)
+
+    def one(x, scenario):  # the cost of one scenario: a batch of one
+        cost, info = objective.batch_loss(unravel(x), jax.tree.map(lambda a: a[None], scenario))
+        return cost, info
+
+    @jax.jit
+    def evaluate(x):
+        (J, info), G = jax.vmap(
+            jax.value_and_grad(one, has_aux=True), in_axes=(None, 0)
+        )(x, train)  # fmt: skip
+        diverged = info.diverged > 0
+        ok = (~diverged).astype(J.dtype)[:, None]
+        rms = jnp.sum(ok * info.rms_error, axis=0) / jnp.maximum(jnp.sum(ok), 1.0)
+        return J, G, diverged, rms
+
+    key = {"config": cfg.to_dict(), "batch": batch_digest(train)}
+    constraints = programs.cached_jit(
+        constraints, (x0,), key={"program": "epigraph_constraints", **key}
+    )
+    evaluate = programs.cached_jit(
+        evaluate, (x0,), key={"program": "epigraph_evaluate", **key},
+        compiler_options=programs.quick_compile_options(),
+    )  # fmt: skip
+    return constraints, evaluate
+
+
 def _start_points(x0, cfg: Config, constraints_fn) -> np.ndarray:
     """``lbfgs.starts`` feasible starting points: ``x0``, then seeded perturbations of it by
     ``start_spread`` standard deviations in the unconstrained variables (halved until
@@ -469,6 +508,8 @@ def make_method(cfg: Config, objective, z0, train) -> driver.Method:
 
 def _lbfgs(cfg: Config, objective, z0, train) -> lbfgs.Tuner:
     x0, unravel = ravel_pytree(z0)
+    if cfg.objective.aggregate == "max":
+        return _epigraph(cfg, objective, x0, unravel, train)
     constraints, evaluate, X = lbfgs_programs(cfg, objective, train, x0, unravel, cfg.lbfgs.starts)
 
     def compile_programs():
@@ -482,6 +523,40 @@ def _lbfgs(cfg: Config, objective, z0, train) -> lbfgs.Tuner:
         lbfgs.Settings.from_config(cfg.lbfgs), constraint_fn=constraint_fn,
         evaluate_fn=lambda Xs: _evaluations(evaluate(jnp.asarray(Xs))),
         points=lambda: _start_points(x0, cfg, constraints),
+        unravel=lambda x: jax.tree.map(np.asarray, unravel(jnp.asarray(x))),
+        batch=cfg.training.batch, compile=compile_programs,
+    )  # fmt: skip
+
+
+def _epigraph(cfg: Config, objective, x0, unravel, train) -> epigraph.Tuner:
+    """L-BFGS on the worst case (``objective.aggregate: "max"``): :mod:`tuning.epigraph`."""
+    if objective.goal_loss is not None:
+        raise UserError(
+            'goals with objective.aggregate "max" need optimizer.method adam or cmaes: '
+            "lbfgs tunes the worst case as an epigraph, without goals"
+        )
+    constraints, evaluate = epigraph_programs(cfg, objective, train, x0, unravel)
+    x0 = jnp.asarray(x0)
+
+    def compile_programs():
+        constraints.compile(x0)
+        evaluate.compile(x0)
+
+    def constraint_fn(x):
+        return tuple(np.asarray(a, float) for a in constraints(jnp.asarray(x)))
+
+    def evaluate_fn(x):
+        J, G, diverged, rms = (np.asarray(a) for a in evaluate(jnp.asarray(x)))
+        return epigraph.ScenarioEvaluation(J.astype(float), G.astype(float), diverged, rms)
+
+    def points():
+        return _start_points(
+            x0, cfg, lambda X: (np.stack([np.asarray(constraints(x)[0]) for x in X]), None)
+        )
+
+    return epigraph.Tuner(
+        lbfgs.Settings.from_config(cfg.lbfgs), constraint_fn=constraint_fn,
+        evaluate_fn=evaluate_fn, points=points,
         unravel=lambda x: jax.tree.map(np.asarray, unravel(jnp.asarray(x))),
         batch=cfg.training.batch, compile=compile_programs,
     )  # fmt: skip
