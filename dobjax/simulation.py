@@ -682,79 +682,41 @@ def _nested_scan(body, init, xs, seg):
 
 
 def rollout(
-    controller: Controller,
-    gains: Any,
-    scenario: Scenario,
-    *,
-    horizon: float = 5.0,
-    dt: float = 1e-3,
-    integrator: str = "rk4",
-    plant: Plant = ARM,
-    noise: MeasurementNoise | None = None,
-    control_period: float | None = None,
-    control_delay: int = 0,
-    input_limit=None,
-) -> Trajectory:
+    controller: Controller, gains: Any, scenario: Scenario, *, horizon: float = 5.0,
+    dt: float = 1e-3, integrator: str = "rk4", plant: Plant = ARM, **loop_parts,
+) -> Trajectory:  # fmt: skip
     """The sampled :class:`Trajectory` of one scenario: :func:`simulate` with
     :class:`~dobjax.record.SaveTrajectory`, the loop's parts given as keywords
     (:func:`dobjax.loop.parts`: ``noise``, ``control_period``, ``control_delay``,
     ``input_limit``)."""
-    loop = ClosedLoop(controller, plant, parts(noise=noise, control_period=control_period,
-                                               control_delay=control_delay,
-                                               input_limit=input_limit))  # fmt: skip
+    loop = ClosedLoop(controller, plant, parts(**loop_parts))
     return simulate(loop, gains, scenario, horizon=horizon, dt=dt, integrator=integrator,
                     record=SaveTrajectory())  # fmt: skip
 
 
 def rollout_final(
-    controller: Controller,
-    gains: Any,
-    scenario: Scenario,
-    *,
-    horizon: float = 5.0,
-    dt: float = 1e-3,
-    integrator: str = "rk4",
-    plant: Plant = ARM,
-    noise: MeasurementNoise | None = None,
-    control_period: float | None = None,
-    control_delay: int = 0,
-    input_limit=None,
-) -> FinalState:
+    controller: Controller, gains: Any, scenario: Scenario, *, horizon: float = 5.0,
+    dt: float = 1e-3, integrator: str = "rk4", plant: Plant = ARM, **loop_parts,
+) -> FinalState:  # fmt: skip
     """The :class:`FinalState` of one scenario: :func:`simulate` with
     :class:`~dobjax.record.SaveFinal` (no sample is built: the work of a plain ODE solve), the
     keywords as for :func:`rollout`."""
-    loop = ClosedLoop(controller, plant, parts(noise=noise, control_period=control_period,
-                                               control_delay=control_delay,
-                                               input_limit=input_limit))  # fmt: skip
+    loop = ClosedLoop(controller, plant, parts(**loop_parts))
     return simulate(loop, gains, scenario, horizon=horizon, dt=dt, integrator=integrator,
                     record=SaveFinal())  # fmt: skip
 
 
 def rollout_summary(
-    controller: Controller,
-    gains: Any,
-    scenario: Scenario,
-    *,
-    horizon: float = 5.0,
-    dt: float = 1e-3,
-    settle_time: float = 1.0,
-    integrator: str = "rk4",
-    plant: Plant = ARM,
-    checkpoint: bool | str = False,
-    noise: MeasurementNoise | None = None,
-    control_period: float | None = None,
-    control_delay: int = 0,
-    input_limit=None,
-    inputs: bool = False,
-) -> Summary | tuple[Summary, InputSummary]:
+    controller: Controller, gains: Any, scenario: Scenario, *, horizon: float = 5.0,
+    dt: float = 1e-3, settle_time: float = 1.0, integrator: str = "rk4", plant: Plant = ARM,
+    checkpoint: bool | str = False, inputs: bool = False, **loop_parts,
+) -> Summary | tuple[Summary, InputSummary]:  # fmt: skip
     """The :class:`Summary` of one scenario: :func:`simulate` with
     :class:`~dobjax.record.SaveSummary` and ``adjoint=Checkpoint.of(checkpoint)``, the
     keywords as for :func:`rollout`; with ``inputs=True`` also the
     :class:`~dobjax.record.InputSummary` (``(summary, inputs)``; :func:`simulate` with a dict
     of records names them instead)."""
-    loop = ClosedLoop(controller, plant, parts(noise=noise, control_period=control_period,
-                                               control_delay=control_delay,
-                                               input_limit=input_limit))  # fmt: skip
+    loop = ClosedLoop(controller, plant, parts(**loop_parts))
     summary = SaveSummary(settle_time)
     record = {"summary": summary, "inputs": SaveInputs()} if inputs else summary
     out = simulate(loop, gains, scenario, horizon=horizon, dt=dt, integrator=integrator,

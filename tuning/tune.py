@@ -17,7 +17,7 @@ import hashlib
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -225,7 +225,9 @@ def stages(cfg) -> int:
 def progress_steps(cfg) -> int:
     """The steps one stage reports to ``progress``: iterations, Adam's steps, or CMA-ES's
     evaluations (a generation counts its batch)."""
-    return cfglib.budget(cfg) * (cfg.training.batch if cfg.optimizer.method == "cmaes" else 1)
+    return cfglib.budget(cfg) * (
+        cfg.training.batch if _METHODS[cfg.optimizer.method].counts_rollouts else 1
+    )
 
 
 def stage_path(out: Path) -> Path:
@@ -503,7 +505,7 @@ def _evaluations(raw) -> list:
 def make_method(cfg: Config, objective, z0, train) -> driver.Method:
     """The config's method (``optimizer.method``) on the objective, from ``z0``, on the
     training batch, with its settings from the config: a :class:`tuning.driver.Method`."""
-    return _METHODS[cfg.optimizer.method](cfg, objective, z0, train)
+    return _METHODS[cfg.optimizer.method].make(cfg, objective, z0, train)
 
 
 def _lbfgs(cfg: Config, objective, z0, train) -> lbfgs.Tuner:
@@ -577,7 +579,16 @@ def _cmaes(cfg: Config, objective, z0, train) -> driver.Method:
     )  # fmt: skip
 
 
-_METHODS = {"lbfgs": _lbfgs, "adam": _adam, "cmaes": _cmaes}
+class _MethodSpec(NamedTuple):
+    make: Any  # (cfg, objective, z0, train) -> driver.Method
+    counts_rollouts: bool = False  # its progress counts rollouts (a generation its batch)
+
+
+_METHODS = {
+    "lbfgs": _MethodSpec(_lbfgs),
+    "adam": _MethodSpec(_adam),
+    "cmaes": _MethodSpec(_cmaes, counts_rollouts=True),
+}
 
 
 def report(doc: dict[str, Any]) -> str:
