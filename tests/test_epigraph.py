@@ -44,6 +44,7 @@ def test_qp_matches_scipy(seed):
     A = rng.normal(size=(m, n))
     r = np.full(m, 0.002)
     qp = epigraph.solve_qp(logs, grads, c, A, B, r=r)
+    assert qp is not None
     d_ref, f_ref = _scipy_qp(logs, grads, c, A, B, r)
     np.testing.assert_allclose(qp.d, d_ref, atol=1e-6)
     assert qp.model + 0.5 * qp.d @ B @ qp.d == pytest.approx(f_ref, abs=1e-8)
@@ -168,3 +169,11 @@ def test_tune_max_is_the_epigraph(tmp_path):
     with pytest.raises(UserError, match="aggregate"):
         tunelib.tune(bad, out=tmp_path / "h.json")
     assert not (tmp_path / "h.json").exists()
+
+
+def test_qp_reports_unreachable_targets():
+    # c + a.d >= r and c + (-a).d >= r cannot both hold with c = 0 < r
+    grads = np.array([[1.0, 0.0]])
+    A = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    qp = epigraph.solve_qp(np.zeros(1), grads, np.zeros(2), A, np.eye(2), r=np.full(2, 0.1))
+    assert qp is None

@@ -16,10 +16,10 @@ programming step for the minimax problem (Han's method):
 
 with ``l_i = log J_i``, ``g_i`` its gradient, ``a_j`` the constraints' Jacobian and ``r_j`` the
 lbfgs ``target`` (a constraint nearer its bound is led back out; if that finds no step, it is only
-held where it is, ``r_j = c_j``, as in :func:`tuning.lbfgs.direction`). Its dual is a
-small concave QP over ``lam`` on the simplex (one weight per scenario) and ``mu >= 0`` (one per
-constraint), solved on the host by accelerated projected gradient ascent (:func:`solve_qp`); the
-step is ``d = -B^-1 (G^T lam - A^T mu)``. A line search halves the step until the worst cost
+held where it is, ``r_j = c_j``, as in :func:`tuning.lbfgs.direction`). It is a small QP,
+solved on the host by an interior-point method (:func:`solve_qp`); its multipliers
+are ``lam`` on the simplex (one weight per scenario) and ``mu >= 0`` (one per constraint), and
+the step is ``d = -B^-1 (G^T lam - A^T mu)``. A line search halves the step until the worst cost
 falls by ``C1`` times the model's predicted decrease and the trial meets every constraint (one
 that does not is rejected from its slack alone, never rolled out, as in :mod:`tuning.lbfgs`);
 a full step that leaves a linearised constraint first tries its second-order correction (the
@@ -116,15 +116,6 @@ def _identity(ev: ScenarioEvaluation, n: int, first_step: float) -> np.ndarray:
     return max(float(np.linalg.norm(g)), 1e-12) / first_step * np.eye(n)
 
 
-def _simplex(v: np.ndarray) -> np.ndarray:
-    """The Euclidean projection of ``v`` onto the probability simplex."""
-    u = np.sort(v)[::-1]
-    css = np.cumsum(u) - 1.0
-    k = np.arange(1, v.size + 1)
-    rho = np.nonzero(u - css / k > 0)[0][-1]
-    return np.maximum(v - css[rho] / (rho + 1.0), 0.0)
-
-
 class QPSolution(NamedTuple):
     d: np.ndarray  # the step
     lam: np.ndarray  # (k,) scenario weights, on the simplex
@@ -132,96 +123,74 @@ class QPSolution(NamedTuple):
     model: float  # max_i (l_i + g_i.d): the model's worst log cost after the step
 
 
-def solve_qp(logs, grads, c, A, B, *, r, iterations: int = 20000, tol: float = 1e-12) -> QPSolution:
-    """The step of one iteration (see the module docstring): the dual QP
+def solve_qp(logs, grads, c, A, B, *, r, iterations: int = 100, tol: float = 1e-11):
+    """The step of one iteration (see the module docstring), or ``None`` when the constraints'
+    targets cannot be met (the QP is infeasible): the QP in ``x = (d, t)``,
 
-        maximise  lam.l - mu.(c - r) - |K^T w|^2_H / 2,   w = (lam, mu),  K = [G; -A]
+        minimise  t + d.B d / 2   subject to   l_i + g_i.d <= t,   c_j + a_j.d >= r_j,
 
-    over the simplex and ``mu >= 0`` by FISTA with adaptive restart, ``H = B^-1``, until the
-    duality gap and the primal constraints' violation are below ``tol`` (relative)."""
-    k, m = logs.size, c.size
-    K = np.concatenate([grads, -A]) if m else grads
-    H = np.linalg.inv(B)
-    H = (H + H.T) / 2
-    Q = K @ H @ K.T
-    b = np.concatenate([logs, -(c - r)])
-    L = max(float(np.linalg.eigvalsh(Q)[-1]), 1e-300)
-    w = np.concatenate([np.full(k, 1.0 / k), np.zeros(m)])
-    lam_of = slice(0, k)
+    by a primal-dual interior-point method with Mehrotra's predictor-corrector (dense: a few
+    dozen rows and columns). The scenario rows' multipliers are ``lam`` (they sum to one),
+    the constraint rows' ``mu``."""
+    k, n = grads.shape
+    m = c.size
+    # C x <= h with x = (d, t)
+    C = np.zeros((k + m, n + 1))
+    C[:k, :n], C[:k, n] = grads, -1.0
+    C[k:, :n] = -A
+    h = np.concatenate([-logs, c - r])
+    P = np.zeros((n + 1, n + 1))
+    P[:n, :n] = B
+    q = np.zeros(n + 1)
+    q[n] = 1.0
+    x = np.zeros(n + 1)
+    x[n] = float(np.max(logs)) + 1.0
+    s = np.maximum(h - C @ x, 1.0)
+    z = np.ones(k + m)
+    scale = 1.0 + float(np.max(np.abs(logs))) + float(np.max(np.abs(c), initial=0.0))
 
-    def project(v):
-        out = v.copy()
-        out[lam_of] = _simplex(v[lam_of])
-        out[k:] = np.maximum(v[k:], 0.0)
-        return out
+    with np.errstate(all="ignore"):  # an infeasible QP drives s to zero: caught below
+        return _ipm(logs, grads, C, h, P, q, x, s, z, scale, iterations, tol)
 
-    def dual(w):
-        return float(b @ w - 0.5 * w @ Q @ w)
 
-    def primal(w):
-        d = -H @ (K.T @ w)
-        model = float(np.max(logs + grads @ d))
-        viol = float(np.max(r - c - A @ d, initial=0.0))
-        return d, model, model + 0.5 * float(d @ B @ d), viol
+def _ipm(logs, grads, C, h, P, q, x, s, z, scale, iterations, tol):
+    k, n = grads.shape
+    rows = C.shape[0]
 
-    y, w_old, t = w.copy(), w.copy(), 1.0
-    scale = 1.0 + float(np.max(np.abs(logs)))
-    for it in range(iterations):
-        if it % 100 == 99:  # the active set may be right long before the gap closes
-            polished = _polish(logs, grads, c, A, B, r, w[lam_of], w[k:])
-            if polished is not None:
-                return polished
-        w = project(y + (b - Q @ y) / L)
-        if dual(w) < dual(w_old):  # restart the momentum
-            y, t = w_old.copy(), 1.0
-            w = project(y + (b - Q @ y) / L)
-        t_next = (1.0 + np.sqrt(1.0 + 4.0 * t * t)) / 2.0
-        y = w + (t - 1.0) / t_next * (w - w_old)
-        w_old, t = w, t_next
-        d, model, p, viol = primal(w)
-        if p - dual(w) <= tol * scale and viol <= tol * (1.0 + float(np.max(np.abs(c)))):
+    def newton(rd, rp, rc):
+        W = z / s
+        M = P + C.T @ (W[:, None] * C)
+        dx = np.linalg.solve(M, -rd - C.T @ (W * rp + rc / s))
+        dz = W * (C @ dx + rp) + rc / s
+        ds = (rc - s * dz) / z
+        return dx, ds, dz
+
+    def longest(v, dv):
+        neg = dv < 0
+        return min(1.0, float(np.min(-v[neg] / dv[neg]))) if neg.any() else 1.0
+
+    for _ in range(iterations):
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(z))):
+            return None
+        rd = P @ x + q + C.T @ z
+        rp = C @ x + s - h
+        mu_gap = float(s @ z) / rows
+        if max(np.max(np.abs(rd)), np.max(np.abs(rp))) <= tol * scale and mu_gap <= tol * scale:
             break
-    polished = _polish(logs, grads, c, A, B, r, w[lam_of], w[k:])
-    if polished is not None:
-        return polished
-    d, model, _, _ = primal(w)
-    return QPSolution(d, w[lam_of].copy(), w[k:].copy(), model)
-
-
-def _polish(logs, grads, c, A, B, r, lam, mu, tol: float = 1e-10) -> QPSolution | None:
-    """The exact solution on the active set that the iterative solve points to: the scenarios
-    with weight and the constraints with a multiplier, their KKT system solved directly (as
-    OSQP polishes its solutions); ``None`` if that is not optimal (a negative multiplier or a
-    violated row), when the iterative solution stands."""
-    n = grads.shape[1]
-    S = np.flatnonzero(lam > 1e-9 * max(float(lam.max()), 1e-300))
-    W = np.flatnonzero(mu > 1e-9 * max(float(mu.max(initial=0.0)), 1e-300))
-    s, w = S.size, W.size
-    K = np.zeros((n + 1 + s + w, n + 1 + s + w))
-    rhs = np.zeros(n + 1 + s + w)
-    K[:n, :n] = B
-    K[:n, n + 1 : n + 1 + s] = grads[S].T
-    K[:n, n + 1 + s :] = -A[W].T
-    K[n + 1 : n + 1 + s, :n] = grads[S]
-    K[n + 1 : n + 1 + s, n] = -1.0
-    rhs[n + 1 : n + 1 + s] = -logs[S]
-    K[n + 1 + s :, :n] = A[W]
-    rhs[n + 1 + s :] = r[W] - c[W]
-    K[n, n + 1 : n + 1 + s] = 1.0  # the weights sum to one
-    rhs[n] = 1.0
-    try:
-        v = np.linalg.solve(K, rhs)
-    except np.linalg.LinAlgError:
+        try:
+            dx, ds, dz = newton(rd, rp, -s * z)
+            alpha = min(longest(s, ds), longest(z, dz))
+            mu_aff = float((s + alpha * ds) @ (z + alpha * dz)) / rows
+            sigma = (mu_aff / mu_gap) ** 3
+            dx, ds, dz = newton(rd, rp, -s * z - ds * dz + sigma * mu_gap)
+        except np.linalg.LinAlgError:
+            return None
+        alpha = 0.99 * min(longest(s, ds), longest(z, dz))
+        x, s, z = x + alpha * dx, s + alpha * ds, z + alpha * dz
+    else:
         return None
-    d, tau, lam_s, mu_w = v[:n], v[n], v[n + 1 : n + 1 + s], v[n + 1 + s :]
-    scale = 1.0 + float(np.max(np.abs(logs)))
-    if not (np.all(np.isfinite(v)) and np.all(lam_s >= -tol) and np.all(mu_w >= -tol)):
-        return None
-    if np.max(logs + grads @ d) > tau + tol * scale or np.any(c + A @ d < r - tol):
-        return None
-    lam_full, mu_full = np.zeros_like(lam), np.zeros_like(mu)
-    lam_full[S], mu_full[W] = np.maximum(lam_s, 0.0), np.maximum(mu_w, 0.0)
-    return QPSolution(d, lam_full, mu_full, float(np.max(logs + grads @ d)))
+    d = x[:n]
+    return QPSolution(d, z[:k].copy(), z[k:].copy(), float(np.max(logs + grads @ d)))
 
 
 def _lagrangian_grad(ev: ScenarioEvaluation, A, lam_full: np.ndarray, mu: np.ndarray):
@@ -259,6 +228,11 @@ def iterate(
         r = np.full_like(st.c, settings.target) if back else np.minimum(st.c, settings.target)
         qp = solve_qp(logs, grads, st.c, st.A, B, r=r)
         worst = float(np.max(logs))
+        if qp is None:  # the targets cannot be met to first order: hold the constraints
+            if back:
+                back = False
+                continue
+            qp = QPSolution(np.zeros(n), np.zeros(logs.size), np.zeros(st.c.size), worst)
         predicted = qp.model - worst  # < 0: the model's decrease of log max J
         if not predicted < -DECREASE_TOL:
             if back and np.any(st.c < settings.target):  # no descent that moves back out
