@@ -173,6 +173,20 @@ def test_bounds_replace_a_config_goal_on_the_same_metric(tmp_path, monkeypatch):
     assert len(strict_json(out)["points"]) == 2
 
 
+def test_cold_points_keep_or_drop_the_continuation(tmp_path, monkeypatch):
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({**TINY, "training": {**TINY["training"], "continuation": True}}))
+    monkeypatch.setattr(pareto, "measure", lambda cfg, keep: ([1.0, 1.0], [1.0, 1.0]))
+    args = ["--config", str(cfg), "--metric", "rms_error", "--fractions", "0.5", "--out",
+            str(tmp_path / "p.json"), "--no-warm-start"]  # fmt: skip
+    for extra, constrained in (([], True), (["--no-continuation"], False)):
+        calls = []
+        monkeypatch.setattr(tune, "tune", fake_tune(calls))
+        assert pareto.main([*args, *extra]) == 0
+        assert [c["cfg"].training.continuation for c in calls] == [True, constrained]
+        assert [c["init_z"] for c in calls] == [None, None]
+
+
 # ----------------------------------------------------------------------------- a real sweep
 
 

@@ -2,8 +2,9 @@
 held-out tracking error against it.
 
     python -m tuning.pareto --config configs/deployable.json \\
-        --metric control_variation_per_s --stat mean --fractions 0.8,0.6,0.4 \\
-        --out results/pareto_deployable.json --figure docs/pareto_deployable.png
+        --metric control_variation_per_s --stat mean \\
+        --fractions 0.8:1.5,0.6:1.5,0.4:1.5,0.2:1.5 --no-warm-start --no-continuation \\
+        --out results/pareto_deployable_cold.json --figure docs/pareto_deployable_cold.png
 
 Each point is one ``dobjax tune`` (:func:`tuning.tune.tune`, in this process) of the config
 with one more goal (:mod:`tuning.goals`): ``metric`` / ``stat`` bounded by the point's bound;
@@ -14,7 +15,10 @@ gives one per input) or a fraction of the unconstrained gains' training value of
 (``--fractions 0.8,0.6``, per input). The points run from the loosest bound to the tightest;
 with the warm start (the default) each starts from the previous point's gains, on the
 configured loop without ``training.continuation`` (the unconstrained point runs the config as
-it is, from its start).
+it is, from its start). ``--no-warm-start`` starts every point from the config's start, and
+``--no-continuation`` then runs the constrained points directly on the configured loop: under
+``configs/deployable.json`` that is the sweep that traces the trade-off (docs/tradeoff.md),
+the warm start's feasibility phase stalls there.
 
 Per point the output holds the bound, the tuned gains' training and held-out values of the
 goal's statistic (per input; the unconstrained point's from :func:`tuning.tune.goal_report`,
@@ -169,6 +173,7 @@ def sweep(
     fractions: Sequence[float | list[float]] | None = None,
     bounds: Sequence[float | list[float]] | None = None,
     warm: bool = True,
+    continuation: bool | None = None,
     init_z=None,
     work: Path,
     progress: Callable[[str], Any] | None = None,
@@ -178,7 +183,8 @@ def sweep(
     """The points of the sweep (see the module docstring) of the config ``base`` (a config's
     ``to_dict()``), each tune writing its checkpoints under ``work``. ``on_point(points)`` is
     called after each point; ``progress(text)`` before each; ``tune_progress(label, total)``
-    returns the ``progress`` callback of that point's tune."""
+    returns the ``progress`` callback of that point's tune. Without ``warm``, ``continuation``
+    (when given) sets ``training.continuation`` of the constrained points."""
     from tuning import plants, tune
 
     if (fractions is None) == (bounds is None):
@@ -242,7 +248,7 @@ def sweep(
             label = ":".join(f"{v:g}" for v in bound) if isinstance(s, list) else f"{s:g}"
             fraction = None
         goal = goal_json(metric, stat, alpha, bound)
-        cfg = config_with(base, goal, continuation=False if warm else None)
+        cfg = config_with(base, goal, continuation=False if warm else continuation)
         say(f"point {i + 2}/{total}: bound {', '.join(f'{b:.5g}' for b in bound)}")
         init = z_prev if warm else init_z
         doc, keep, wall = run(cfg, label, init)
@@ -282,6 +288,7 @@ def document(
     points: list[dict],
     complete: bool,
     wall: float,
+    no_continuation: bool = False,
 ) -> dict:
     """The results file."""
     from tuning import gainset
@@ -298,7 +305,13 @@ def document(
             "after the looser), on the configured loop without training.continuation; the "
             "unconstrained point runs the config as it is"
             if warm
-            else "every point starts from the config's start and runs the config as it is"
+            else "every point starts from the config's start"
+            + (
+                "; the constrained points without training.continuation (directly on the "
+                "configured loop)"
+                if no_continuation
+                else " and runs the config as it is"
+            )
         ),
         "reference_training": points[0]["training"] if points else None,
         "seed": cfg.seed,
@@ -340,6 +353,16 @@ def _num(v) -> float:
     return math.nan if v is None else float(v)
 
 
+def _labels(pts: list[dict], x, y) -> dict:
+    """``{(x, y): "label / label"}``: the points' labels, joined where points coincide."""
+    out: dict = {}
+    for p, xv, yv in zip(pts, x, y, strict=True):
+        key = next((k for k in out if math.isclose(k[0], xv, rel_tol=1e-6)
+                    and math.isclose(k[1], yv, rel_tol=1e-6)), (xv, yv))  # fmt: skip
+        out[key] = f"{out[key]} / {p['label']}" if key in out else p["label"]
+    return out
+
+
 def figure(doc: dict, path: Path, *, xscale: str = "linear", yscale: str = "log") -> Path:
     """Held-out mean RMS error (each axis) against the held-out statistic of the goal (each
     input), one panel per input, each point labelled with its bound (hollow: goal not met)."""
@@ -373,10 +396,9 @@ def figure(doc: dict, path: Path, *, xscale: str = "linear", yscale: str = "log"
                     mfc="white" if hollow else colours[i % 4],
                     label=f"{name} [{units[i]}]" if p is pts[0] else None,
                 )
-                if i == 0:
-                    ax.annotate(
-                        p["label"], (xv, yv), textcoords="offset points", xytext=(4, 6), fontsize=7
-                    )
+            if i == 0:  # one label per place: points that coincide share it
+                for xy, text in _labels(pts, x, y).items():
+                    ax.annotate(text, xy, textcoords="offset points", xytext=(4, 6), fontsize=7)
         what = f"u{j + 1}" if g["metric"] in goals.INPUT_METRICS else axes[j]
         ax.set_xlabel(f"held-out {g['metric']} ({g['stat']}) [{what}]")
         ax.set_ylabel("held-out mean RMS error")
@@ -387,7 +409,7 @@ def figure(doc: dict, path: Path, *, xscale: str = "linear", yscale: str = "log"
     name = Path(doc["config"]).name if doc.get("config") else "default config"
     by = "fraction of the unconstrained training value" if doc["mode"] == "fractions" else "bound"
     fig.suptitle(
-        f"Trade-off: {g['metric']} {g['stat']} bound swept ({name}); labels: {by}; "
+        f"Trade-off: {g['metric']} {g['stat']} bound swept ({name})\nlabels: {by}; "
         "hollow: goal not met on the training batch",
         fontsize=9,
     )
@@ -428,6 +450,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-warm-start",
         action="store_true",
         help="start every point from the config's start (default: the previous point's gains)",
+    )
+    p.add_argument(
+        "--no-continuation",
+        action="store_true",
+        help="with --no-warm-start: the constrained points without training.continuation, "
+        "from the config's start directly on the configured loop",
     )
     p.add_argument(
         "--steps",
@@ -541,6 +569,7 @@ def _main(args, argv: list[str]) -> int:
             points,
             complete,
             time.perf_counter() - t0,
+            args.no_continuation,
         )
         io.write_text_atomic(out, io.dumps_strict(doc, indent=2) + "\n")
         return doc
@@ -558,6 +587,7 @@ def _main(args, argv: list[str]) -> int:
             fractions=values if mode == "fractions" else None,
             bounds=values if mode == "bounds" else None,
             warm=warm,
+            continuation=False if args.no_continuation else None,
             init_z=init_z,
             work=Path(work),
             progress=lambda s: print(f"{PROG}: {s}", file=sys.stderr, flush=True),
