@@ -354,12 +354,16 @@ def _num(v) -> float:
 
 
 def _labels(pts: list[dict], x, y) -> dict:
-    """``{(x, y): "label / label"}``: the points' labels, joined where points coincide."""
+    """``{(x, y): "label / label"}``: the points' labels (with their held-out divergences),
+    joined where points coincide."""
     out: dict = {}
     for p, xv, yv in zip(pts, x, y, strict=True):
         key = next((k for k in out if math.isclose(k[0], xv, rel_tol=1e-6)
                     and math.isclose(k[1], yv, rel_tol=1e-6)), (xv, yv))  # fmt: skip
-        out[key] = f"{out[key]} / {p['label']}" if key in out else p["label"]
+        text = p["label"]
+        if p.get("heldout_diverged"):
+            text += f" ({p['heldout_diverged']}/{p['heldout_n']} diverged)"
+        out[key] = f"{out[key]} / {text}" if key in out else text
     return out
 
 
@@ -404,6 +408,8 @@ def figure(doc: dict, path: Path, *, xscale: str = "linear", yscale: str = "log"
         ax.set_ylabel("held-out mean RMS error")
         ax.set_xscale(xscale)
         ax.set_yscale(yscale)
+        if xscale == "linear":
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     name = Path(doc["config"]).name if doc.get("config") else "default config"
