@@ -43,6 +43,7 @@ __all__ = [
     "bias",
     "forward",
     "inverse_dynamics",
+    "mass_and_bias",
     "mass_matrix",
     "plant",
     "rnea",
@@ -108,17 +109,32 @@ def _axis_rotation(axis: Array, angle: Array) -> Array:
 # parent coordinates (Featherstone's ``X = [E 0; -E r x  E]``), applied without 6x6 matrices.
 
 
+# The 3 x 3 products are written as elementwise products and sums, not ``@``: inside the rollout's
+# scan over time, vmapped over scenarios, XLA's CPU backend (jaxlib 0.10) aborts on the dots of
+# the bodies' scan (a layout check in its dot emitter); the sums also avoid a dot call per body.
+
+
+def _mv(a, b):
+    """``a @ b`` for a ``(3, 3)`` matrix and a 3-vector."""
+    return jnp.sum(a * b[None, :], axis=1)
+
+
+def _mtv(a, b):
+    """``a.T @ b`` for a ``(3, 3)`` matrix and a 3-vector."""
+    return jnp.sum(a * b[:, None], axis=0)
+
+
 def _motion(x, m):
     """``X m``: a motion vector from parent to link coordinates."""
     e, r = x
     w, v = m
-    return e @ w, e @ (v - jnp.cross(r, w))
+    return _mv(e, w), _mv(e, v - jnp.cross(r, w))
 
 
 def _force_back(x, f):
     """``X^T f``: a force from link to parent coordinates."""
     e, r = x
-    n, lin = e.T @ f[0], e.T @ f[1]
+    n, lin = _mtv(e, f[0]), _mtv(e, f[1])
     return n + jnp.cross(r, lin), lin
 
 
@@ -137,7 +153,7 @@ def _inertia_times(body, m):
     mass, com, inertia = body
     w, v = m
     p = mass * (v + jnp.cross(w, com))
-    return inertia @ w + jnp.cross(com, p), p
+    return _mv(inertia, w) + jnp.cross(com, p), p
 
 
 def _kinds(chain: Chain) -> tuple[Array, Array]:
@@ -153,9 +169,10 @@ def _transforms(chain: Chain, q: Array) -> tuple[Array, Array]:
     A revolute joint turns by ``q_i``, a prismatic one slides by it (the other part is zero)."""
     revolute, prismatic = _kinds(chain)
     turn = jax.vmap(_axis_rotation)(chain.axes, q * revolute)
-    e = jnp.swapaxes(chain.rotations @ turn, -1, -2)
+    rot = jnp.asarray(chain.rotations)
+    e = jnp.swapaxes(jnp.sum(rot[:, :, :, None] * turn[:, None, :, :], axis=2), -1, -2)
     slide = chain.axes * (q * prismatic)[:, None]
-    r = chain.translations + jnp.einsum("nij,nj->ni", chain.rotations, slide)
+    r = chain.translations + jnp.sum(rot * slide[:, None, :], axis=2)
     return e, r
 
 
@@ -188,7 +205,7 @@ def _rnea(chain, params, xs, qd, qdd, base_acceleration):
     def inward(child, body):
         e, r, axis, rev, pri, force = body
         total = (force[0] + child[0], force[1] + child[1])
-        tau = rev * (axis @ total[0]) + pri * (axis @ total[1])
+        tau = rev * jnp.sum(axis * total[0]) + pri * jnp.sum(axis * total[1])
         return _force_back((e, r), total), tau
 
     back = (*xs, chain.axes, revolute, prismatic, forces)
@@ -229,10 +246,26 @@ def mass_matrix(chain: Chain, params: RigidBodyParams, q: Array) -> Array:
     return 0.5 * (m + m.T)
 
 
+def mass_and_bias(chain: Chain, params: RigidBodyParams, q: Array, qd: Array):
+    """``(M(q), h(q, q'))`` from one RNEA batched over ``n + 1`` right-hand sides: the ``n``
+    columns of :func:`mass_matrix` and :func:`bias`'s ``(q', 0, gravity)``, sharing the
+    joints' transforms (one traced RNEA instead of two)."""
+    n = chain.dof
+    xs = _transforms(chain, q)
+    qd = jnp.asarray(qd)
+    rates = jnp.concatenate([jnp.zeros((n, n), qd.dtype), qd[None]])
+    accels = jnp.concatenate([jnp.eye(n, dtype=qd.dtype), jnp.zeros((1, n), qd.dtype)])
+    g = jnp.asarray(chain.gravity)
+    bases = jnp.concatenate([jnp.zeros((n, 3), g.dtype), -g[None]])
+    out = jax.vmap(lambda r, a, b: _rnea(chain, params, xs, r, a, b))(rates, accels, bases)
+    m = out[:n].T
+    return 0.5 * (m + m.T), out[n] + params.damping * qd
+
+
 def forward(chain: Chain, params: RigidBodyParams, q, qd, u, d) -> Array:
     """``q'' = M(q)^-1 (u - d - h(q, q'))`` by a Cholesky solve."""
-    m = mass_matrix(chain, params, q)
-    rhs = jnp.asarray(u) - jnp.asarray(d) - bias(chain, params, q, qd)
+    m, h = mass_and_bias(chain, params, q, qd)
+    rhs = jnp.asarray(u) - jnp.asarray(d) - h
     return cho_solve((jnp.linalg.cholesky(m), True), rhs)
 
 
