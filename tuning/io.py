@@ -60,10 +60,11 @@ def finite_or_none(obj):
     """``obj`` with every non-finite float (NaN, +-inf, numpy's too) replaced by ``None``;
     numpy scalars and arrays become plain Python numbers and lists."""
     import math
+    from collections.abc import Mapping
 
     import numpy as np
 
-    if isinstance(obj, dict):
+    if isinstance(obj, Mapping):  # a dict, or a config's frozen one (a URDF plant's "plant")
         return {k: finite_or_none(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
         return [finite_or_none(v) for v in obj]

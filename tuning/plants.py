@@ -12,7 +12,7 @@ which ``tune``, ``evaluate`` and the Python API take it by name (docs/plants.md)
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple
 
 from dobjax import paper
@@ -35,6 +35,10 @@ class PlantSpec(NamedTuple):
     # checks of the config's distribution (a ScenarioDistribution, centred on the scenario):
     # each returns None, or the one-line problem naming the config key
     checks: tuple[Callable[[Any], str | None], ...] = ()
+    # the diagonal of the nominal mass matrix at the default scenario's start (kg m^2 or kg per
+    # joint), from which the controllers' per-joint start gains are derived (tuning.registry);
+    # None: the paper's per-axis design on every axis
+    inertia: tuple[float, ...] | None = None
 
     @property
     def axes(self) -> tuple[str, ...]:
@@ -154,8 +158,14 @@ def names() -> tuple[str, ...]:
     return tuple(_PLANTS)
 
 
-def get(name: str) -> PlantSpec:
-    """The spec of that name; ``ValueError`` naming it if there is none."""
+def get(name) -> PlantSpec:
+    """The spec of that name, or of a URDF file's robot for ``{"urdf": path}``
+    (:func:`tuning.urdf.plant_spec`, built once per file version); ``ValueError`` naming it if
+    there is none."""
+    if isinstance(name, Mapping):
+        from tuning import urdf
+
+        return urdf.plant_spec(name)
     try:
         return _PLANTS[name]
     except (KeyError, TypeError):

@@ -32,7 +32,9 @@ class Entry(NamedTuple):
     # the tuner's default start on the plants the paper designs it for, by plant name (the
     # gains of Section 5 on the arm)
     gains: Mapping[str, Callable[[], Any]]
-    per_axis: Callable[[int], Any] | None = None  # the start on any other plant of n axes
+    # the start on any other plant, from each axis's bandwidth factor (start_bandwidth: ones
+    # unless the plant gives its inertias), one per axis
+    per_axis: Callable[[tuple[float, ...]], Any] | None = None
     anti_windup: bool = False  # factory(..., input_limit=) drives its states by the applied input
 
     def paper_gains(self) -> Any:
@@ -48,12 +50,12 @@ CONTROLLERS: dict[str, Entry] = {
     for e in (
         Entry(
             "dob", "DOB", ctl.dob, "dob", paper.DT, {plants.ARM_SPEC.name: paper.dob_gains},
-            lambda n: _dob_per_axis(n), anti_windup=True,
+            lambda r: _dob_per_axis(r), anti_windup=True,
         ),
         Entry(
             "sliding_mode", "sliding mode", ctl.sliding_mode, "sliding_mode", paper.DT,
             {plants.ARM_SPEC.name: paper.sliding_mode_gains},
-            lambda n: ctl.SlidingModeGains(*(jnp.full(n, v) for v in (15.0, 25.0, 0.05))),
+            lambda r: ctl.SlidingModeGains(*(jnp.full(len(r), v) for v in (15.0, 25.0, 0.05))),
         ),
         Entry(
             "adaptive", "adaptive", ctl.adaptive, "adaptive", 2.5e-4,
@@ -62,7 +64,7 @@ CONTROLLERS: dict[str, Entry] = {
         Entry(
             "computed_torque", "computed torque", ctl.computed_torque, "computed_torque",
             paper.DT, {plants.ARM_SPEC.name: paper.computed_torque_gains},
-            lambda n: ctl.ComputedTorqueGains(jnp.tile(jnp.asarray(paper.K_TRACKING[:2]), n)),
+            lambda r: ctl.ComputedTorqueGains(_tracking(r)),
         ),
     )
 }  # fmt: skip
@@ -79,14 +81,40 @@ def get(name: str) -> Entry:
         raise ValueError(f"unknown controller {name!r}") from None
 
 
-def _dob_per_axis(n: int) -> ctl.DOBGains:
-    """The paper's DOB design on every axis: gains 28 and 400, poles (-6, -8), Q = 20 I."""
-    c = jnp.asarray(coefficients_from_poles(*paper.DOB_OBSERVER_POLES))
+def _tracking(r: tuple[float, ...]) -> jnp.ndarray:
+    """The paper's tracking gains (28, 400: a natural frequency of 20 1/s, damping 0.7) with
+    each axis's poles scaled by its factor: ``[28 r_i, 400 r_i^2]`` per axis."""
+    kv, kp = paper.K_TRACKING[:2]
+    return jnp.asarray([g for f in r for g in (kv * f, kp * f * f)])
+
+
+def _dob_per_axis(r: tuple[float, ...]) -> ctl.DOBGains:
+    """The paper's DOB design on every axis: gains 28 and 400, poles (-6, -8), Q = 20 I, each
+    axis's tracking and observer poles scaled by its factor ``r_i`` (1: the paper's)."""
+    obs = [jnp.asarray(coefficients_from_poles(*(f * p for p in paper.DOB_OBSERVER_POLES)))
+           for f in r]  # fmt: skip
     return ctl.make_dob_gains(
-        jnp.tile(jnp.asarray(paper.K_TRACKING[:2]), n),
-        jnp.stack([c] * n),
-        paper.DOB_Q_SCALE * jnp.stack([jnp.eye(2)] * n),
+        _tracking(r), jnp.stack(obs), paper.DOB_Q_SCALE * jnp.stack([jnp.eye(2)] * len(r))
     )
+
+
+#: The largest factor :func:`start_bandwidth` gives an axis (its tracking poles then have a
+#: natural frequency of 80 1/s, its observer poles -24 and -32: within the default pole bound).
+MAX_BANDWIDTH = 4.0
+
+
+def start_bandwidth(spec: plants.PlantSpec) -> tuple[float, ...]:
+    """Each axis's bandwidth factor for the per-axis start: ones, unless the plant gives the
+    diagonal of its nominal mass matrix at the start (``spec.inertia``, a URDF plant's); then
+    ``(M_max / M_ii)^(1/4)``, at most :data:`MAX_BANDWIDTH`: the joint with the largest inertia
+    keeps the paper's design, a lighter one, which the same torque accelerates more, is made
+    faster (docs/urdf.md#start-gains)."""
+    n = spec.plant.dof
+    if spec.inertia is None:
+        return (1.0,) * n
+    m = [float(v) for v in spec.inertia]
+    top = max(m)
+    return tuple(min(MAX_BANDWIDTH, (top / v) ** 0.25) for v in m)
 
 
 def controller(name: str, model: Any = None, *, plant: str = "arm", input_limit=None) -> Controller:
@@ -108,7 +136,17 @@ def available(name: str, plant: str = "arm") -> bool:
     """Whether the controller of that name has gains, and so a start, on that plant (without
     computing them; ``ValueError`` for an unknown name)."""
     entry, spec = get(name), plants.get(plant)
-    return spec.name in entry.gains or entry.per_axis is not None
+    return _paper(entry, spec) is not None or entry.per_axis is not None
+
+
+def _paper(entry: Entry, spec: plants.PlantSpec):
+    """The entry's gains for the plant the paper designs it for, if ``spec`` is that plant (not
+    a URDF robot of the same name)."""
+    try:
+        known = plants.get(spec.name) is spec
+    except ValueError:
+        known = False
+    return entry.gains.get(spec.name) if known else None
 
 
 def paper_gains(name: str, plant: str = "arm"):
@@ -120,5 +158,5 @@ def paper_gains(name: str, plant: str = "arm"):
     if not available(name, plant):
         raise ValueError(f"controller {name!r} has no gains for plant {plant!r}")
     entry, spec = get(name), plants.get(plant)
-    start = entry.gains.get(spec.name)
-    return start() if start is not None else entry.per_axis(spec.plant.dof)
+    start = _paper(entry, spec)
+    return start() if start is not None else entry.per_axis(start_bandwidth(spec))

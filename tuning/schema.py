@@ -280,6 +280,20 @@ class Choice(Check):
 
 
 @dataclass(frozen=True)
+class PlantChoice(Choice):
+    """A plant's name (:class:`Choice`), or ``{"urdf": path}``: the robot of a URDF file
+    (:func:`tuning.urdf.plant_spec`; the path relative to the current folder)."""
+
+    def parse(self, v, key, ctx):
+        if isinstance(v, Mapping):
+            return dict(v), plants.get(v)
+        return super().parse(v, key, ctx)
+
+    def describe(self):
+        return super().describe() + ', or `{"urdf": "path/to/robot.urdf"}` (docs/urdf.md)'
+
+
+@dataclass(frozen=True)
 class Flag(Check):
     """``true`` or ``false`` (``got``: the message shows the value)."""
 
@@ -810,8 +824,11 @@ class DistributionConfig(Section):
     is the :class:`~dobjax.sampling.ScenarioDistribution` centred on the plant's scenario."""
 
     params: Mapping[str, RangeSpec] = key(
-        _from_distribution("params"), Params(), "range of each parameter of the plant"
-    )
+        _from_distribution("params"), Params(),
+        "range of each parameter of the plant; a URDF robot's: each body's mass m1..mn [kg] "
+        "(20% either side of the file's), each joint's damping f1..fn (the same), a payload "
+        "[kg] on the last body (0 to half its mass) (docs/urdf.md)",
+    )  # fmt: skip
     amplitude_scale: RangeSpec = key(
         _from_distribution("amplitude_scale"), RangeOf(nonneg=True, within=_SIM),
         "factor on each disturbance harmonic's amplitude",
@@ -885,9 +902,10 @@ class EvaluationConfig(Section):
 class Config(Section):
     """A validated job configuration (:func:`tuning.config.load`)."""
 
-    plant: str = key(
-        "arm", Choice(names=plants.names, lookup=plants.get), "the plant (tuning.plants)"
-    )
+    plant: str | Mapping[str, str] = key(
+        "arm", PlantChoice(names=plants.names, lookup=plants.get),
+        "the plant (tuning.plants), or a robot from a URDF file (a path from the current folder)",
+    )  # fmt: skip
     controller: str = key(
         "dob", Choice(names=lambda: registry.NAMES, lookup=registry.get),
         "the controller (tuning.registry)",

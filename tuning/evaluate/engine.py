@@ -265,7 +265,7 @@ class Results(NamedTuple):
     """Per gain set: per-scenario arrays (length N) and streamed sums of the other metrics."""
 
     labels: list[str]
-    rms_error: list[np.ndarray]  # (N, 2)
+    rms_error: list[np.ndarray]  # (N, n) for the plant's n axes
     weighted: list[np.ndarray]  # (N,)
     diverged: list[np.ndarray]  # (N,) bool
     diverged_at: list[np.ndarray]  # (N,)
@@ -301,14 +301,18 @@ def run(
     size, mem = chunk_for(engine, n, sets[0].gains, requested=chunk, budget_mib=budget_mib)
     n_chunks = math.ceil(n / size)
     G = len(sets)
-    rms = [np.empty((n, 2)) for _ in sets]
+    dof = engine.plant.dof  # axes (and inputs) of the plant
+    rms = [np.empty((n, dof)) for _ in sets]
     weighted = [np.empty(n) for _ in sets]
     diverged = [np.zeros(n, bool) for _ in sets]
     diverged_at = [np.empty(n) for _ in sets]
     cost = [np.empty(n) for _ in sets]
     others = [k for k in PER_AXIS if k != "rms_error"]
     sums = [
-        {k: {"sum": np.zeros(2), "max": np.full(2, -np.inf), "count": np.zeros(2)} for k in others}
+        {
+            k: {"sum": np.zeros(dof), "max": np.full(dof, -np.inf), "count": np.zeros(dof)}
+            for k in others
+        }
         for _ in sets
     ]
     kept: dict[str, list[np.ndarray]] = {}

@@ -62,7 +62,7 @@ class TableWriter:
             div = m["diverged"]
             mcols = []
             for k in PER_AXIS:
-                for a in range(2):
+                for a in range(m[k].shape[1]):  # the plant's axes (inputs)
                     mcols.append([_fmt(float(x)) for x in m[k][:, a]])
             mcols.append([_fmt(float(x)) for x in m["weighted_rms_error"]])
             m["_cols"] = (mcols, div, m["diverged_at"])
