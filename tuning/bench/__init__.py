@@ -24,7 +24,10 @@ this machine:
 4. cold and warm compile time of the forward rollout and of the tuning step
    (``tuning.optimise.make_step``), each in a fresh process with the command line's persistent
    compilation cache: empty folder, then the folder the cold run filled;
-5. float32 throughput and its deviation from float64.
+5. float32 throughput and its deviation from float64;
+6. per plant, from its config (the arm's defaults and ``configs/urdf_planar3.json``, a URDF
+   robot): forward and gradient throughput and compile time of its own loop and start gains
+   (worker ``plants``, run from the repository's root).
 
 The modules, one job each: :mod:`~tuning.bench.cases` (the batches and the programs measured),
 :mod:`~tuning.bench.baselines` and :mod:`~tuning.bench.agreement` (the independent

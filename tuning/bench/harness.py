@@ -52,6 +52,8 @@ SIZES: dict[bool, dict[str, Any]] = {
         memory_parallel=False,
         compile_rollout=dict(batch=64, horizon=5.0),  # the held-out evaluation of dobjax tune
         compile_tune=dict(batch=16, horizon=5.0),  # the default training batch and horizon
+        # each plant's loop from its config (workers' "plants"): the arm, the URDF example
+        plants=dict(configs=(None, "configs/urdf_planar3.json"), batch=64, horizon=1.0),
         min_time_s=1.0,  # repeat a timing until this much time is spent (at least twice)
         max_repeats=5,
     ),
@@ -69,6 +71,7 @@ SIZES: dict[bool, dict[str, Any]] = {
         memory_parallel=True,
         compile_rollout=dict(batch=2, horizon=0.05),
         compile_tune=dict(batch=2, horizon=0.05),
+        plants=dict(configs=(None, "configs/urdf_planar3.json"), batch=2, horizon=0.05),
         min_time_s=0.0,
         max_repeats=2,
     ),
@@ -271,6 +274,19 @@ def bench_compile(sz, dt, say) -> tuple[dict, dict]:
     return out, detail
 
 
+def bench_plants(sz, say) -> list[dict]:
+    """Each plant's forward and gradient throughput (:func:`tuning.bench.workers` ``plants``),
+    in a fresh process run from the repository's root (the configs' paths, and the URDF path in
+    them, are from there)."""
+    size = sz["plants"]
+    say(f"plants: {', '.join(str(c) for c in size['configs'])}, batch {size['batch']}")
+    params = {**size, "configs": list(size["configs"]), "min_time_s": sz["min_time_s"],
+              "max_repeats": sz["max_repeats"]}  # fmt: skip
+    return workers.run_worker("plants", params, cache_dir=workers.cache_dir(), cwd=machine.ROOT)[
+        "rows"
+    ]
+
+
 def run_bench(
     quick: bool = False, *, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
@@ -320,6 +336,7 @@ def run_bench(
     doc["grad_ratio"] = timed("grad_ratio", bench_grad, sz, times, dt, say)
     doc["memory"] = timed("memory", bench_memory, sz, dt, say)
     doc["compile_s"], doc["compile_detail"] = timed("compile", bench_compile, sz, dt, say)
+    doc["plants"] = timed("plants", bench_plants, sz, say)
     doc["machine"]["load_average_end"] = machine.load()
     doc["section_s"] = sections
     doc["wall_s"] = time.perf_counter() - t_start

@@ -123,7 +123,31 @@ def table(doc: dict[str, Any]) -> str:
         f"| forward rollout | {c['rollout_cold']:.3g} | {c['rollout_warm']:.3g} |",
         f"| tuning step | {c['tune_step_cold']:.3g} | {c['tune_step_warm']:.3g} |",
     ]
+    lines += plants_table(doc.get("plants"))
     return "\n".join(lines)
+
+
+def plants_table(rows: list[dict] | None) -> list[str]:
+    """The per-plant rows (workers' ``plants``: the arm beside a URDF robot), or none for a
+    document without them (one written before they were measured)."""
+    if not rows:
+        return []
+    out = [
+        "",
+        "Per plant (the config's loop and start gains on a batch of its distribution):",
+        "",
+        "| plant | joints | batch | horizon [s] | forward [scenario-steps/s] | value_and_grad "
+        "[scenario-steps/s] | grad / cost | compile forward / grad [s] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        out.append(
+            f"| {r['plant']} | {r['dof']} | {r['batch']} | {r['horizon_s']:g} | "
+            f"{_fmt_rate(r['forward_scenario_steps_per_s'])} | "
+            f"{_fmt_rate(r['grad_scenario_steps_per_s'])} | {r['grad_ratio']:.3g} | "
+            f"{r['forward_compile_s']:.3g} / {r['grad_compile_s']:.3g} |"
+        )
+    return out
 
 
 if __name__ == "__main__":

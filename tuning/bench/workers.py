@@ -4,7 +4,8 @@
 with its own compilation cache folder and reads back the one ``BENCH_RESULT`` line that
 :func:`main` prints there. The kinds (:data:`WORKERS`): ``memory`` (the gradient's peak memory),
 ``compile_rollout`` and ``compile_tune_step`` (cold or warm compile time, by the cache folder
-given), and ``grad_split`` (the gradient's forward and backward passes timed apart; not part of
+given), ``plants`` (throughput of each plant's loop, from its config: the arm beside a URDF
+robot) and ``grad_split`` (the gradient's forward and backward passes timed apart; not part of
 the bench run).
 """
 
@@ -156,7 +157,53 @@ def _worker_grad_split(p: dict) -> dict:
     }  # fmt: skip
 
 
+def _worker_plants(p: dict) -> dict:
+    """Throughput per plant (``plants``): for each config of ``p["configs"]`` (a path, from the
+    current folder as the config's URDF path is, or None for the defaults: the arm), its closed
+    loop (:func:`tuning.loop.closed_loop`, the controller's start gains) on ``p["batch"]``
+    scenarios of its distribution over ``p["horizon"]`` s at its step: the forward summary
+    rollout as ``dobjax evaluate`` runs it, and ``value_and_grad`` of the tuner's cost beside the
+    cost, each the best of a few warm calls; a first call's excess over a warm one is the
+    compile."""
+    reps = dict(min_time_s=p.get("min_time_s", 1.0), max_repeats=p.get("max_repeats", 5))
+    return {"rows": [_plant_row(c, p["batch"], p["horizon"], reps) for c in p["configs"]]}
+
+
+def _plant_row(path, B: int, H: float, reps: dict) -> dict:
+    from dobjax.sampling import sample_scenarios
+    from dobjax.simulation import SaveSummary, num_steps, simulate
+    from tuning import loop as tloop
+    from tuning import plants, registry
+    from tuning.bench.cases import shard
+
+    cfg = config.load(path, {"simulation": {"horizon": H}})
+    dt, spec = cfg.simulation.dt, plants.get(cfg.plant)
+    sc = shard(sample_scenarios(config.distribution(cfg), jax.random.PRNGKey(0), B))
+    loop, rec = tloop.closed_loop(cfg), SaveSummary()
+    gains = registry.paper_gains(cfg.controller, cfg.plant)
+    forward = jax.jit(jax.vmap(lambda s: simulate(loop, gains, s, horizon=H, dt=dt, record=rec)))
+    first = first_and_steady(lambda: forward(sc))
+    t_forward = best_time(lambda: forward(sc), **reps)
+    obj = make_objective(cfg, config.distribution(cfg))
+    z0 = obj.param.from_gains(gains)
+    cost = jax.jit(lambda z, s: obj.batch_loss(z, s)[0])
+    vg = jax.jit(jax.value_and_grad(lambda z, s: obj.batch_loss(z, s)[0]))
+    grad_first = first_and_steady(lambda: vg(z0, sc))
+    t_grad = best_time(lambda: vg(z0, sc), **reps)
+    t_cost = best_time(lambda: cost(z0, sc), **reps)
+    n = num_steps(H, dt)
+    return {
+        "plant": spec.name, "config": path, "dof": spec.plant.dof, "controller": cfg.controller,
+        "batch": B, "horizon_s": H, "dt": dt, "steps": n,
+        "forward_seconds": t_forward, "forward_scenario_steps_per_s": B * n / t_forward,
+        "forward_compile_s": first["compile_s"],
+        "grad_seconds": t_grad, "cost_seconds": t_cost, "grad_ratio": t_grad / t_cost,
+        "grad_scenario_steps_per_s": B * n / t_grad, "grad_compile_s": grad_first["compile_s"],
+    }  # fmt: skip
+
+
 WORKERS = {
+    "plants": _worker_plants,
     "grad_split": _worker_grad_split,
     "memory": _worker_memory,
     "compile_rollout": _worker_compile_rollout,
@@ -181,11 +228,14 @@ def _worker_env(cache_dir: str | None) -> dict[str, str]:
     return env
 
 
-def run_worker(kind: str, params: dict, *, cache_dir: str | None = None) -> dict[str, Any]:
-    """Runs one measurement in a fresh ``python -m tuning.bench`` process; its JSON result."""
+def run_worker(
+    kind: str, params: dict, *, cache_dir: str | None = None, cwd: str | Path | None = None
+) -> dict[str, Any]:
+    """Runs one measurement in a fresh ``python -m tuning.bench`` process (in the folder
+    ``cwd``, by default this one's); its JSON result."""
     proc = subprocess.run(
         [sys.executable, "-m", "tuning.bench", kind, json.dumps(params)],
-        capture_output=True, text=True, env=_worker_env(cache_dir),
+        capture_output=True, text=True, env=_worker_env(cache_dir), cwd=cwd,
     )  # fmt: skip
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(RESULT)]
     if proc.returncode != 0 or not lines:
