@@ -10,7 +10,9 @@ import pytest
 
 from tuning.bench import harness, report, workers
 
-pytestmark = pytest.mark.expensive  # compiles the URDF arm's gradient (about 30 s)
+# compiles both plants' rollouts and gradients: 87 s on the loaded 2-core machine, so in
+# .ci/run's -m slow step, not the default run
+pytestmark = [pytest.mark.expensive, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parents[1]
 
