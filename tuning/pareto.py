@@ -295,7 +295,7 @@ def document(
 
     return {
         "command": f"{PROG} {args_text}".strip(),
-        "config": None if config_path is None else str(config_path),
+        "config_file": None if config_path is None else str(config_path),
         "overrides": overrides,
         "goal": goal,
         "mode": mode,
@@ -316,7 +316,7 @@ def document(
         "reference_training": points[0]["training"] if points else None,
         "seed": cfg.seed,
         "heldout_seed": cfg.seed + 1,
-        "effective_config": cfg.to_dict(),
+        "config": cfg.to_dict(),  # the effective config, as a gain file records it
         "points": points,
         "complete": complete,
         "wall_s": wall,
@@ -376,7 +376,7 @@ def figure(doc: dict, path: Path, *, xscale: str = "linear", yscale: str = "log"
     from tuning.plots import _save
 
     g = doc["goal"]
-    cfg = doc["effective_config"]
+    cfg = doc["config"]
     axes = plants.get(cfg.get("plant", "arm")).axes
     units = ("rad", "m") if tuple(axes) == ("phi", "l") else ("",) * len(axes)
     pts = [p for p in doc["points"] if p["heldout"] is not None and p["heldout_rms_error"]]
@@ -412,7 +412,7 @@ def figure(doc: dict, path: Path, *, xscale: str = "linear", yscale: str = "log"
             ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4))
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
-    name = Path(doc["config"]).name if doc.get("config") else "default config"
+    name = Path(doc["config_file"]).name if doc.get("config_file") else "default config"
     by = "fraction of the unconstrained training value" if doc["mode"] == "fractions" else "bound"
     fig.suptitle(
         f"Trade-off: {g['metric']} {g['stat']} bound swept ({name})\nlabels: {by}; "
