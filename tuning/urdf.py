@@ -537,7 +537,7 @@ def plant_spec(ref):
     """The :class:`tuning.plants.PlantSpec` of a config's ``"plant": {"urdf": path}`` (a path
     relative to the current folder), built once per file version (its modification time and
     size) and cached. :class:`UrdfError` for a file it cannot read, one line."""
-    from tuning.plants import PlantSpec
+    from tuning.plantspec import PlantSpec
 
     path = Path(_urdf_path(ref))
     try:
