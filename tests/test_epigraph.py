@@ -177,3 +177,31 @@ def test_qp_reports_unreachable_targets():
     A = np.array([[1.0, 0.0], [-1.0, 0.0]])
     qp = epigraph.solve_qp(np.zeros(1), grads, np.zeros(2), A, np.eye(2), r=np.full(2, 0.1))
     assert qp is None
+
+
+def test_two_starts_stopped_and_resumed_repeat_the_uninterrupted_run(tmp_path):
+    """Through tuning.driver: two starts, stopped after two iterations and resumed from the
+    checkpoint, end on the uninterrupted run's point, history and summary."""
+    from tuning import driver
+
+    pts = np.array([[0.0, 0.0], [4.0, 0.0], [1.0, 3.0]])
+    con, ev = _enclosing(pts)
+
+    def tuner():
+        return epigraph.Tuner(SETTINGS._replace(iterations=12), constraint_fn=con,
+                              evaluate_fn=ev, points=lambda: np.array([[3.0, 2.5], [0.5, 2.0]]),
+                              unravel=lambda x: x, batch=3)  # fmt: skip
+
+    def run(path, **kw):
+        return driver.run(tuner(), checkpoint=path, fingerprint="f", checkpoint_every=1, **kw)
+
+    whole = run(tmp_path / "a.npz")
+    assert run(tmp_path / "b.npz", stop_after=2) is None
+    resumed = run(tmp_path / "b.npz", resume=True)
+    np.testing.assert_array_equal(whole.z, resumed.z)
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in whole.history]
+    assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in resumed.history]
+    assert {k: v for k, v in whole.summary.items() if k != "compile_s"} == {
+        k: v for k, v in resumed.summary.items() if k != "compile_s"
+    }
+    assert len(whole.summary["final_costs"]) == 2
