@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import cli_env, run_cli
 
@@ -129,3 +130,24 @@ def test_a_bug_keeps_its_traceback(monkeypatch, error):
     monkeypatch.setattr(cli, "cmd_reproduce", fail)
     with pytest.raises(type(error)):
         cli.main(["reproduce"])
+
+
+def test_reproduce_on_another_plant_runs_its_controllers_starts(tmp_path, capsys):
+    """``--config`` with a plant other than the arm: every controller with a start there, with
+    that start, on the config's scenario; metrics.json names the plant; a gain file of another
+    plant is refused in one line with nothing written."""
+    out = tmp_path / "two_link"
+    root = Path(__file__).parents[1]
+    argv = ["reproduce", "--config", str(root / "configs/two_link.json"), "--horizon", "0.2",
+            "--no-step-check", "--out", str(out)]  # fmt: skip
+    assert cli.main(argv) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["plant"] == "two_link"
+    assert set(doc["controllers"]) == {"dob", "sliding_mode", "computed_torque"}
+    for m in doc["controllers"].values():
+        assert not m["diverged"] and all(np.isfinite(m["rms_error"])) and len(m["rms_error"]) == 2
+    assert "| dob |" in capsys.readouterr().out
+    bad = tmp_path / "bad"
+    code = cli.main([*argv[:-1], str(bad), "--gains", str(root / "results/tuned_dob.json")])
+    assert code == 2 and not bad.exists()
+    assert "not 'two_link'" in capsys.readouterr().err

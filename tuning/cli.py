@@ -29,6 +29,12 @@ def cmd_reproduce(args) -> int:
         raise UsageError(f"--out {str(out)!r} exists and is not a folder")
     from dobjax import paper, simulation
 
+    if args.config is not None:
+        from tuning import config, plants
+
+        cfg = config.load(args.config)
+        if plants.get(cfg.plant) is not plants.ARM_SPEC:
+            return _reproduce_on_plant(args, cfg, out, t0)
     setups = paper.setups()
     scenario = None
     if args.gains is not None:
@@ -72,6 +78,68 @@ def cmd_reproduce(args) -> int:
     print()
     for c in claims:
         print(f"- [{'holds' if c.holds else 'does not hold'}] {c.claim}")
+    print()
+    print(f"wrote {len(written)} files to {out} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _check_horizon(setups, horizon: float) -> None:
+    from dobjax import simulation
+    from tuning import limits
+
+    for name, setup in setups.items():
+        if not horizon / setup.dt <= limits.MAX_STEPS:
+            raise UsageError(
+                f"--horizon {horizon:g} is {horizon / setup.dt:.3g} steps of dt = "
+                f"{setup.dt:g} for {name}, beyond the limit of {limits.MAX_STEPS:g} steps per "
+                "rollout"
+            )
+        try:
+            simulation.num_steps(horizon, setup.dt)
+        except ValueError as e:
+            raise UsageError(f"--horizon {horizon}: {e}") from None
+
+
+def _reproduce_on_plant(args, cfg, out, t0) -> int:
+    """``dobjax reproduce --config`` on a plant other than the arm: every controller with a
+    start there, with that start (the paper's per-axis design), on the config's scenario (the
+    distribution's centre, with its task), and with ``--gains`` a gain file of that plant."""
+    from tuning import io, limits, plants, reproduce, tasks
+
+    spec = plants.get(cfg.plant)
+    setups = reproduce.plant_setups(cfg.plant, cfg.simulation.dt)
+    if args.gains is not None:
+        from tuning import gainset
+
+        name, _, gains, _ = gainset.read(args.gains, expect_plant=cfg.plant)
+        setups[f"{name}_tuned"] = setups[name]._replace(
+            gains=gains, description=f"{name} with the gains of {args.gains}"
+        )
+    scenario = spec.scenario()
+    ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
+    if ref is not None or terms:
+        end = tasks.end_time(ref, terms)
+        if end > args.horizon + 1e-12:
+            raise UsageError(
+                f"--horizon {args.horizon:g} does not cover the config's task, which runs to "
+                f"t = {end:g} s"
+            )
+        scenario = tasks.apply(scenario, ref, terms)
+    _check_horizon(setups, args.horizon)
+    limits.check_reproduce(setups, args.horizon, not args.no_step_check)
+    results = reproduce.reproduce(
+        setups, scenario, horizon=args.horizon, check_step=not args.no_step_check,
+        progress=lambda name: print(f"  simulating {name} ...", file=sys.stderr, flush=True),
+        plant=spec.plant,
+    )  # fmt: skip
+    made = io.missing_folders(out)
+    try:
+        io.prepare_out_dir(out)
+        written = reproduce.write_plant_outputs(out, results, cfg.to_dict()["plant"])
+    except BaseException:
+        io.remove_empty_folders(made)
+        raise
+    print(reproduce.plant_metrics_table(results, spec.axis_labels))
     print()
     print(f"wrote {len(written)} files to {out} in {time.perf_counter() - t0:.1f} s")
     return 0
@@ -308,6 +376,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="skip the rerun at a quarter of the step that shows the step is converged",
     )
     r.add_argument("--gains", default=None, help="also run a gain-set file from dobjax tune")
+    r.add_argument(
+        "--config", default=None,
+        help="a config whose plant is not the arm: its controllers' starts on its scenario",
+    )  # fmt: skip
     r.set_defaults(func=cmd_reproduce)
 
     t = sub.add_parser(

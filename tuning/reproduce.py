@@ -71,10 +71,14 @@ def _relative_change(a: dobjax.Metrics, b: dobjax.Metrics) -> float:
     return worst
 
 
-def simulate(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HORIZON):
-    """One jitted rollout and its metrics."""
+def simulate(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HORIZON, plant=None):
+    """One jitted rollout and its metrics (on ``plant``, the arm by default)."""
 
-    loop = dobjax.ClosedLoop(setup.controller)
+    loop = (
+        dobjax.ClosedLoop(setup.controller)
+        if plant is None
+        else dobjax.ClosedLoop(setup.controller, plant)
+    )
 
     @functools.partial(jax.jit, compiler_options=programs.quick_compile_options())
     def run(gains, scenario):
@@ -91,18 +95,20 @@ def reproduce(
     horizon: float = paper.HORIZON,
     check_step: bool = True,
     progress=None,
+    plant=None,
 ) -> dict[str, Result]:
-    """Runs every setup on the scenario; with ``check_step`` also at a quarter of its step."""
+    """Runs every setup on the scenario (on ``plant``, the arm by default); with
+    ``check_step`` also at a quarter of its step."""
     setups = paper.setups() if setups is None else setups
     scenario = paper.scenario() if scenario is None else scenario
     results = {}
     for name, setup in setups.items():
         if progress is not None:
             progress(name)
-        traj, m = simulate(setup, scenario, setup.dt, horizon)
+        traj, m = simulate(setup, scenario, setup.dt, horizon, plant)
         change = None
         if check_step and not bool(m.diverged):
-            _, m_fine = simulate(setup, scenario, setup.dt / 4, horizon)
+            _, m_fine = simulate(setup, scenario, setup.dt / 4, horizon, plant)
             change = _relative_change(m, m_fine)
         results[name] = Result(
             name, setup.description, setup.dt, _to_numpy(traj), _metrics_dict(m), change
@@ -368,3 +374,60 @@ def gain_file_scenario(doc: dict, path: str, horizon: float, error) -> Any:
             f"to t = {end:g} s"
         )
     return tasks.apply(paper.scenario(), ref, terms)
+
+
+# -- another plant: the paper's designs on a plant of the config (docs/plants.md) -------------
+
+
+def plant_setups(plant, dt: float) -> dict[str, paper.Setup]:
+    """Every controller that has a start on ``plant`` (a config's ``"plant"``: a name or
+    ``{"urdf": path}``), with that start: the paper's per-axis design (docs/plants.md,
+    docs/urdf.md#start-gains) on the plant's nominal model, at the step ``dt``."""
+    from tuning import registry
+
+    out = {}
+    for name in registry.NAMES:
+        if registry.available(name, plant):
+            entry = registry.get(name)
+            out[name] = paper.Setup(
+                registry.controller(name, plant=plant), registry.paper_gains(name, plant),
+                f"{entry.display} with the paper's per-axis design", dt,
+            )  # fmt: skip
+    return out
+
+
+def plant_metrics_table(results: dict[str, Result], labels: list[str]) -> str:
+    """A markdown table of the main metrics on a plant with ``labels`` for its axes."""
+    n = len(labels)
+    cols = [f"RMS error {a}" for a in labels] + [f"RMS u{i + 1}" for i in range(n)]
+    rows = ["| controller | " + " | ".join(cols) + " | diverged |", "|" + "---|" * (len(cols) + 2)]
+    for name, r in results.items():
+        m = r.metrics
+        if m["diverged"]:
+            at = float(r.trajectory.diverged_at)
+            rows.append(
+                f"| {name} | diverged at t = {at:.3f} s |" + " |" * (len(cols) - 1) + " yes |"
+            )
+            continue
+        cells = [f"{v:.4g}" for k in ("rms_error", "rms_control") for v in m[k]]
+        rows.append(f"| {name} | " + " | ".join(cells) + " | no |")
+    return "\n".join(rows)
+
+
+def write_plant_outputs(out_dir, results: dict[str, Result], plant) -> list[str]:
+    """Writes metrics.json of a run on another plant into ``out_dir`` (no claims, which are
+    Section 5's, and no figures, which are the arm's); returns the path."""
+    doc = {
+        "plant": plant,
+        "controllers": {
+            name: {
+                **r.metrics, "description": r.description, "dt": r.dt,
+                "step_change_when_quartered": r.step_change,
+                "diverged_at": float(r.trajectory.diverged_at) if r.metrics["diverged"] else None,
+            }
+            for name, r in results.items()
+        },
+        "scenario": {"horizon_s": float(next(iter(results.values())).trajectory.t[-1])},
+    }  # fmt: skip
+    text = io.dumps_strict(doc, indent=2) + "\n"
+    return [str(io.write_text_atomic(out_dir / "metrics.json", text))]
