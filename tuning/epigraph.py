@@ -45,6 +45,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from tuning import lbfgs
 from tuning.lbfgs import C1, Settings
 
 #: Stop when the model's predicted decrease of ``log max J`` is below this.
@@ -359,25 +360,15 @@ class State(NamedTuple):
     initial: list[float]
 
 
-class Tuner:
-    """The epigraph method as a :class:`tuning.driver.Method`; each start in turn, one
-    :func:`iterate` a step. ``constraint_fn(x) -> (c, A)`` and ``evaluate_fn(x) ->
-    ScenarioEvaluation`` take one point; ``points()`` the starting points."""
+class Tuner(lbfgs.Tuner):
+    """The epigraph method as a :class:`tuning.driver.Method`: :class:`tuning.lbfgs.Tuner`'s
+    construction, compile, end and summary, each start in turn one :func:`iterate` a step.
+    ``constraint_fn(x) -> (c, A)`` and ``evaluate_fn(x) -> ScenarioEvaluation`` take one
+    point; ``points()`` the starting points."""
 
-    name = "lbfgs"
-
-    def __init__(
-        self, settings: Settings, *, constraint_fn, evaluate_fn, points, unravel, batch: int,
-        compile=None,
-    ):  # fmt: skip
-        self.settings, self.batch, self._unravel = settings, batch, unravel
-        self.total = settings.iterations
-        self._constraints, self._evaluate = constraint_fn, evaluate_fn
-        self._points, self._compile = points, compile
-
-    def compile(self) -> None:
-        if self._compile is not None:
-            self._compile()
+    @staticmethod
+    def _best(starts) -> int:
+        return _best(starts)
 
     def init(self) -> State:
         from tuning.driver import InfeasibleStart
@@ -390,11 +381,6 @@ class Tuner:
                 raise InfeasibleStart(f"the cost or its gradient is not finite at start {x}")
             starts.append(new_start(x, ev, c, A, self.settings))
         return State(starts, len(starts) * self.batch, [st.f for st in starts])
-
-    def done(self, state: State) -> str | None:
-        if any(st.reason is None for st in state.starts):
-            return None
-        return state.starts[_best(state.starts)].reason
 
     def step(self, state: State):
         from tuning.driver import Step
@@ -414,25 +400,9 @@ class Tuner:
         return State(starts, rollouts, state.initial), Step(row, done, done, text)
 
     def result(self, state: State):
-        starts = state.starts
-        best = _best(starts)
-        summary = {
-            "method": "lbfgs",
-            "formulation": "epigraph",
-            "iterations": max((st.iteration for st in starts), default=0),
-            "evaluations": sum(st.evaluations for st in starts),
-            "infeasible_trials": sum(st.infeasible for st in starts),
-            "rollouts": state.rollouts,
-            "starts": len(starts),
-            "best_start": best,
-            "reason": starts[best].reason,
-            "reasons": [st.reason for st in starts],
-            "initial_cost": state.initial[0],
-            "initial_costs": state.initial,
-            "final_cost": starts[best].f,
-            "final_costs": [st.f for st in starts],
-        }
-        return self._unravel(starts[best].x), summary
+        best, summary = self._summary(state)
+        summary = {"method": summary["method"], "formulation": "epigraph", **summary}
+        return self._unravel(state.starts[best].x), summary
 
     def save(self, state: State):
         arrays = {}

@@ -652,6 +652,10 @@ class Tuner:
 
     name = "lbfgs"
 
+    @staticmethod
+    def _best(starts) -> int:
+        return _best(starts)
+
     def __init__(
         self, settings: Settings, *, constraint_fn, evaluate_fn, points, unravel, batch: int,
         compile=None,
@@ -678,10 +682,10 @@ class Tuner:
             raise InfeasibleStart(f"the cost or its gradient is not finite at start {bad[0]}")
         return State(starts, n * self.batch, [st.f for st in starts], [None] * n)
 
-    def done(self, state: State) -> str | None:
+    def done(self, state) -> str | None:
         if any(st.reason is None for st in state.starts):
             return None
-        return state.starts[_best(state.starts)].reason
+        return state.starts[self._best(state.starts)].reason
 
     def step(self, state: State):
         from tuning.driver import Step
@@ -696,7 +700,7 @@ class Tuner:
         starts, rows = run_iteration(state.starts, self.settings, self._constraints, evaluate)
         rollouts = state.rollouts + calls[0] * n * self.batch
         last = [r if r is not None else old for r, old in zip(rows, state.last, strict=True)]
-        best = _best(starts)
+        best = self._best(starts)
         done = max(st.iteration for st in starts)
         row = {
             **last[best], "iteration": done, "start": best, "costs": [st.f for st in starts],
@@ -705,10 +709,13 @@ class Tuner:
         text = f"cost {row['cost']:.4g} |grad| {row['grad_norm']:.3g}"
         return State(starts, rollouts, state.initial, last), Step(row, done, done, text)
 
-    def result(self, state: State):
+    def _summary(self, state) -> tuple[int, dict]:
+        """The best start and the run's summary, from starts that hold ``iteration``,
+        ``evaluations``, ``infeasible``, ``reason`` and ``f`` (this method's and
+        :mod:`tuning.epigraph`'s)."""
         starts = state.starts
-        best = _best(starts)
-        summary = {
+        best = self._best(starts)
+        return best, {
             "method": "lbfgs",
             "iterations": max((st.iteration for st in starts), default=0),
             "evaluations": sum(st.evaluations for st in starts),
@@ -723,6 +730,10 @@ class Tuner:
             "final_cost": starts[best].f,
             "final_costs": [st.f for st in starts],
         }
+
+    def result(self, state: State):
+        starts = state.starts
+        best, summary = self._summary(state)
         if starts[best].outside_goals:  # its f is the goals' violation, not the cost
             summary["final_cost"] = None
             summary["final_violation"] = starts[best].f

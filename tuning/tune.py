@@ -375,15 +375,23 @@ def adam_step(cfg: Config, objective, train, z0):
     return step, state
 
 
+def _structural(cfg: Config, objective, unravel):
+    """``x -> c``: the structural constraints (:func:`tuning.parameterisation.constraints`) of
+    the config at a flat point."""
+    param, c = objective.param, cfg.constraints
+
+    def con(x):
+        return pz.constraints(param, unravel(x), max_pole=c.max_pole, min_margin=c.min_margin)
+
+    return con
+
+
 def lbfgs_programs(cfg: Config, objective, train, x0, unravel, starts: int):
     """The two programs of :mod:`tuning.lbfgs` for a stack of ``starts`` points, through the
     program cache: ``constraints(X) -> (C, J)`` and ``evaluate(X) -> (cost, grad, diverged,
     rms_error)``; and a stack ``X`` of zeros of the right shape. ``dobjax bench`` times the
     compile of ``evaluate``, the tuning step of the default method."""
-    param, c = objective.param, cfg.constraints
-
-    def con(x):
-        return pz.constraints(param, unravel(x), max_pole=c.max_pole, min_margin=c.min_margin)
+    con = _structural(cfg, objective, unravel)
 
     def loss(x):
         cost, info = objective.batch_loss(unravel(x), train)
@@ -432,10 +440,7 @@ def epigraph_programs(cfg: Config, objective, train, x0, unravel):
     """The two programs of :mod:`tuning.epigraph` for one point, through the program cache:
     ``constraints(x) -> (c, A)`` and ``evaluate(x) -> (J, G, diverged, rms_error)``, each
     training scenario's cost and gradient from one vmapped ``value_and_grad`` over the batch."""
-    param, c = objective.param, cfg.constraints
-
-    def con(x):
-        return pz.constraints(param, unravel(x), max_pole=c.max_pole, min_margin=c.min_margin)
+    con = _structural(cfg, objective, unravel)
 
     @jax.jit
     def constraints(x):

@@ -302,6 +302,21 @@ def _read(path, joints, gravity) -> tuple[rigid_body.Chain, str, np.ndarray | No
     return chain, root.get("name") or path.stem, tip
 
 
+def _as_jax(chain, params) -> rigid_body.Chain:
+    """The chain as read (numpy) with JAX arrays, and ``params`` as its parameters."""
+    return rigid_body.Chain(
+        axes=jnp.asarray(chain.axes),
+        rotations=jnp.asarray(chain.rotations),
+        translations=jnp.asarray(chain.translations),
+        gravity=jnp.asarray(chain.gravity),
+        lower=jnp.asarray(chain.lower),
+        upper=jnp.asarray(chain.upper),
+        params=rigid_body.RigidBodyParams(*(jnp.asarray(v) for v in params)),
+        joint_types=chain.joint_types,
+        names=chain.names,
+    )
+
+
 def from_urdf(
     path, *, joints: Sequence[str] | None = None, gravity=(0.0, 0.0, -9.81)
 ) -> tuple[Plant, rigid_body.RigidBodyParams]:
@@ -312,17 +327,7 @@ def from_urdf(
     are the movable joints' names; its valid region is the joints' limits.
     """
     chain, name = read_chain(path, joints=joints, gravity=gravity)
-    chain = rigid_body.Chain(
-        axes=jnp.asarray(chain.axes),
-        rotations=jnp.asarray(chain.rotations),
-        translations=jnp.asarray(chain.translations),
-        gravity=jnp.asarray(chain.gravity),
-        lower=jnp.asarray(chain.lower),
-        upper=jnp.asarray(chain.upper),
-        params=rigid_body.RigidBodyParams(*(jnp.asarray(v) for v in chain.params)),
-        joint_types=chain.joint_types,
-        names=chain.names,
-    )
+    chain = _as_jax(chain, chain.params)
     return rigid_body.plant(chain, name=name)
 
 
@@ -375,17 +380,7 @@ class UrdfPlant:
         self.nominal = self.params_type(
             *(float(m) for m in base.mass), *(float(f) for f in base.damping), 0.0
         )
-        geometry = rigid_body.Chain(
-            axes=jnp.asarray(chain.axes),
-            rotations=jnp.asarray(chain.rotations),
-            translations=jnp.asarray(chain.translations),
-            gravity=jnp.asarray(chain.gravity),
-            lower=jnp.asarray(chain.lower),
-            upper=jnp.asarray(chain.upper),
-            params=rigid_body.RigidBodyParams(*(jnp.asarray(v) for v in base)),
-            joint_types=chain.joint_types,
-            names=chain.names,
-        )
+        geometry = _as_jax(chain, base)
         self.geometry = geometry
         rigid_plant, _ = rigid_body.plant(geometry, name=name)
         rigid = self.rigid
