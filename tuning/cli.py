@@ -27,7 +27,7 @@ def cmd_reproduce(args) -> int:
     out = io.check_out_path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {str(out)!r} exists and is not a folder")
-    from dobjax import paper, simulation
+    from dobjax import paper
 
     if args.config is not None:
         from tuning import config, plants
@@ -47,17 +47,7 @@ def cmd_reproduce(args) -> int:
         )
         # the task the file was tuned on, if any: every setup runs on it (docs/tasks.md)
         scenario = reproduce.gain_file_scenario(doc, args.gains, args.horizon, UsageError)
-    for name, setup in setups.items():
-        if not args.horizon / setup.dt <= limits.MAX_STEPS:
-            raise UsageError(
-                f"--horizon {args.horizon:g} is {args.horizon / setup.dt:.3g} steps of dt = "
-                f"{setup.dt:g} for {name}, beyond the limit of {limits.MAX_STEPS:g} steps per "
-                "rollout"
-            )
-        try:
-            simulation.num_steps(args.horizon, setup.dt)
-        except ValueError as e:
-            raise UsageError(f"--horizon {args.horizon}: {e}") from None
+    _check_horizon(setups, args.horizon)
     limits.check_reproduce(setups, args.horizon, not args.no_step_check)
     results = reproduce.reproduce(
         setups,
@@ -104,7 +94,7 @@ def _reproduce_on_plant(args, cfg, out, t0) -> int:
     """``dobjax reproduce --config`` on a plant other than the arm: every controller with a
     start there, with that start (the paper's per-axis design), on the config's scenario (the
     distribution's centre, with its task), and with ``--gains`` a gain file of that plant."""
-    from tuning import io, limits, plants, reproduce, tasks
+    from tuning import io, limits, plants, reproduce
 
     spec = plants.get(cfg.plant)
     setups = reproduce.plant_setups(cfg.plant, cfg.simulation.dt)
@@ -115,16 +105,9 @@ def _reproduce_on_plant(args, cfg, out, t0) -> int:
         setups[f"{name}_tuned"] = setups[name]._replace(
             gains=gains, description=f"{name} with the gains of {args.gains}"
         )
-    scenario = spec.scenario()
-    ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
-    if ref is not None or terms:
-        end = tasks.end_time(ref, terms)
-        if end > args.horizon + 1e-12:
-            raise UsageError(
-                f"--horizon {args.horizon:g} does not cover the config's task, which runs to "
-                f"t = {end:g} s"
-            )
-        scenario = tasks.apply(scenario, ref, terms)
+    scenario = reproduce.task_scenario(
+        spec.scenario(), cfg, args.horizon, UsageError, "the config's task"
+    )
     _check_horizon(setups, args.horizon)
     limits.check_reproduce(setups, args.horizon, not args.no_step_check)
     results = reproduce.reproduce(

@@ -364,16 +364,21 @@ def gain_file_scenario(doc: dict, path: str, horizon: float, error) -> Any:
         cfg = config.load(None, recorded)
     except config.ConfigError as e:
         raise error(f"gain file '{path}': its recorded config: {e}") from None
+    base = paper.scenario()
+    scenario = task_scenario(base, cfg, horizon, error, f"the task of gain file '{path}'")
+    return None if scenario is base else scenario
+
+
+def task_scenario(base, cfg, horizon: float, error, what: str):
+    """``base`` with the task of a validated config (unchanged where it has none); a task the
+    horizon does not cover is a one-line ``error`` naming ``what``."""
     ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
     if ref is None and not terms:
-        return None
+        return base
     end = tasks.end_time(ref, terms)
     if end > horizon + 1e-12:
-        raise error(
-            f"--horizon {horizon:g} does not cover the task of gain file '{path}', which runs "
-            f"to t = {end:g} s"
-        )
-    return tasks.apply(paper.scenario(), ref, terms)
+        raise error(f"--horizon {horizon:g} does not cover {what}, which runs to t = {end:g} s")
+    return tasks.apply(base, ref, terms)
 
 
 # -- another plant: the paper's designs on a plant of the config (docs/plants.md) -------------
