@@ -5,6 +5,7 @@ stand-in, and a real sweep on a tiny job whose tighter bounds must not raise the
 import itertools
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,6 +87,104 @@ def test_an_unknown_config_key_and_a_folder_as_out(tmp_path, capsys):
     assert pareto.main([*args, "--out", str(tmp_path)]) == 2
     assert "is a folder" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.json"]
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith("python -m tuning.pareto: error: "), err
+    return err
+
+
+RESULTS = Path(__file__).resolve().parents[1] / "results"
+
+
+def _write(tmp_path, doc):
+    path = tmp_path / "doc.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _results_file(tmp_path, **changes):
+    doc = json.loads((RESULTS / "pareto_deployable.json").read_text())
+    doc.update(changes)
+    path = tmp_path / "results.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _broken_point(tmp_path, **point):
+    doc = json.loads((RESULTS / "pareto_deployable.json").read_text())
+    doc["points"][1].update(point)
+    path = tmp_path / "broken.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+@pytest.mark.parametrize(
+    "make, words",
+    [
+        (lambda t: _write(t, {}), ["is not a sweep result", "no 'goal'"]),
+        (lambda t: RESULTS / "tuned_pick_and_place.json", ["is not a sweep result"]),
+        (lambda t: _write(t, []), ["must hold a JSON object"]),
+        (lambda t: _results_file(t, points=[]), ["'points' must be a non-empty list"]),
+        (lambda t: _results_file(t, goal={"metric": "x"}), ["'goal.metric'"]),
+        (lambda t: _broken_point(t, heldout=[1.0]), ["'points[1].heldout'", "of 2"]),
+        (lambda t: _broken_point(t, heldout_rms_error="a"), ["'points[1].heldout_rms_error'"]),
+        (lambda t: _broken_point(t, wall_s=None), ["'points[1].wall_s'"]),
+        (lambda t: _broken_point(t, met="yes"), ["'points[1].met'"]),
+        (lambda t: t / "missing.json", ["does not exist"]),
+        (lambda t: Path("/dev/zero"), ["not a regular file"]),
+    ],
+)
+def test_replot_of_a_file_that_is_not_a_sweep_result(tmp_path, capsys, make, words):
+    png = tmp_path / "new" / "p.png"
+    assert pareto.main(["--replot", str(make(tmp_path)), "--figure", str(png)]) == 2
+    err = _one_line(capsys)
+    for w in words:
+        assert w in err, err
+    assert not (tmp_path / "new").exists()
+
+
+def test_replot_onto_its_own_results_file_is_refused(tmp_path, capsys):
+    path = _results_file(tmp_path)
+    before = path.read_bytes()
+    assert pareto.main(["--replot", str(path), "--figure", str(path)]) == 2
+    assert "must not be the --replot file" in _one_line(capsys)
+    assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "figure, words",
+    [
+        ("/proc/dobjax-nowhere/p.png", ["--figure", "cannot write in '/proc'"]),
+        ("/dev/null", ["--figure '/dev/null'", "not a regular file"]),
+        ("SAME", ["--figure and --out must be different files"]),
+        ("FOLDER", ["is a folder, not a file"]),
+        ("UNDER_FILE", ["exists and is not a folder"]),
+    ],
+)
+def test_a_figure_that_cannot_be_written_is_refused_before_any_tune(
+    tmp_path, capsys, monkeypatch, figure, words
+):
+    if figure.startswith("/proc") and not Path("/proc/self").exists():
+        pytest.skip("no /proc here")
+    if figure == "/dev/null" and not Path("/dev/null").exists():
+        pytest.skip("no /dev/null here")
+
+    def no_tune(*a, **k):
+        raise AssertionError("a tune started")
+
+    monkeypatch.setattr(tune, "tune", no_tune)
+    out = tmp_path / "new" / "p.json"
+    (tmp_path / "a_file").write_text("")
+    figure = {"SAME": str(out), "FOLDER": str(tmp_path),
+              "UNDER_FILE": str(tmp_path / "a_file" / "p.png")}.get(figure, figure)  # fmt: skip
+    args = ["--metric", "rms_error", "--fractions", "0.8", "--out", str(out), "--figure", figure]
+    assert pareto.main(args) == 2
+    err = _one_line(capsys)
+    for w in words:
+        assert w in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
 
 
 # ----------------------------------------------------------------------------- orchestration

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from pathlib import Path
 
@@ -85,23 +86,68 @@ def dumps_strict(obj, **kwargs) -> str:
     return json.dumps(finite_or_none(obj), allow_nan=False, **kwargs)
 
 
+#: The largest input file read (a config, a gain file, a results or sample file): larger is
+#: refused before reading, so ``/dev/zero`` or a huge file never exhausts memory.
+MAX_INPUT_BYTES = 64 * 2**20
+
+
+def read_text(path, what: str, error=UsageError, limit: int = MAX_INPUT_BYTES) -> str:
+    """The UTF-8 text of the regular file at ``path``, read whole but never more than ``limit``
+    bytes. The file's kind is checked before it is opened (a folder, a FIFO, a device or a
+    socket is refused: reading one could block or never end), its size after, and at most
+    ``limit + 1`` bytes are read (a file that grows while read is refused too). Binary content
+    (a NUL byte) or text that is not UTF-8 is refused. Every problem raises ``error`` with one
+    line naming ``what`` and the file."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise error(f"{what} '{p}' does not exist") from None
+    except OSError as e:
+        raise error(f"cannot read {what} '{p}': {e.strerror}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise error(f"{what} '{p}' is a folder, not a file")
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{what} '{p}' is not a regular file (a FIFO, device or socket)")
+    if st.st_size > limit:
+        raise error(f"{what} '{p}' is {st.st_size} bytes, larger than the {limit} allowed")
+    try:  # O_NONBLOCK: should the path have become a FIFO since, opening it does not wait
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+    except OSError as e:
+        raise error(f"cannot read {what} '{p}': {e.strerror}") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise error(f"{what} '{p}' is not a regular file (a FIFO, device or socket)")
+        chunks, size = [], 0
+        while size <= limit:
+            chunk = os.read(fd, min(1 << 20, limit + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+    except OSError as e:
+        raise error(f"cannot read {what} '{p}': {e.strerror}") from None
+    finally:
+        os.close(fd)
+    if size > limit:
+        raise error(f"{what} '{p}' is larger than the {limit} bytes allowed")
+    data = b"".join(chunks)
+    if b"\x00" in data:
+        raise error(f"{what} '{p}' is binary, not text (it holds a NUL byte)")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise error(f"{what} '{p}' is not UTF-8 text (byte {e.start})") from None
+
+
 def read_json(path, what: str, error=UsageError) -> dict:
-    """The JSON object of the file at ``path``; any problem (missing, unreadable, not UTF-8, not
-    JSON, nested too deep, not an object) raises ``error`` with one line naming ``what`` and the
-    file."""
+    """The JSON object of the file at ``path``; any problem (missing, unreadable, not a regular
+    file, too large, not UTF-8, not JSON, nested too deep, not an object: :func:`read_text`)
+    raises ``error`` with one line naming ``what`` and the file."""
     import json
 
     p = Path(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise error(f"{what} '{p}' does not exist") from None
-    except IsADirectoryError:
-        raise error(f"{what} '{p}' is a folder, not a file") from None
-    except UnicodeDecodeError:
-        raise error(f"{what} '{p}' is not UTF-8 text") from None
-    except OSError as e:
-        raise error(f"cannot read {what} '{p}': {e.strerror}") from None
+    text = read_text(p, what, error)
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
@@ -140,6 +186,39 @@ def check_out_path(out, flag: str = "--out") -> Path:
                 raise UsageError(f"{flag} {s!r}: {str(parent)!r} exists and is not a folder")
             break
     return path
+
+
+def check_out_file(out, flag: str = "--out") -> Path:
+    """An output file that can be written, checked before any work: :func:`check_out_path`'s
+    checks, not a folder, not a device, FIFO or other non-regular file (the atomic write would
+    replace it), and the nearest existing folder takes a new file (probed with an empty
+    temporary file, removed at once: a read-only or unwritable folder is refused here, not
+    after the work)."""
+    path = check_out_path(out, flag)
+    s = str(out)
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as e:
+        raise UsageError(f"{flag} {s!r}: {e.strerror}") from None
+    if st is not None and stat.S_ISDIR(st.st_mode):
+        raise UsageError(f"{flag} {s!r} is a folder, not a file")
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise UsageError(f"{flag} {s!r} exists and is not a regular file")
+    folder = next(p for p in path.absolute().parents if p.exists())
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".dobjax-probe-")
+    except OSError as e:
+        raise UsageError(f"{flag} {s!r}: cannot write in {str(folder)!r}: {e.strerror}") from None
+    os.close(fd)
+    Path(probe).unlink(missing_ok=True)
+    return path
+
+
+def same_file(a, b) -> bool:
+    """Whether two paths name one file (resolved; either may not exist yet)."""
+    return Path(a).resolve() == Path(b).resolve()
 
 
 def missing_folders(path: Path) -> list[Path]:

@@ -491,10 +491,81 @@ def _check_png(path: str | None) -> Path | None:
 
     if path is None:
         return None
-    out = io.check_out_path(path, "--figure")
-    if out.exists() and out.is_dir():
-        raise UsageError(f"--figure {path!r} is a folder, not a file")
-    return out
+    return io.check_out_file(path, "--figure")
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _numbers_or_none(v, n: int | None) -> bool:
+    """``v`` is None or a list (of ``n`` entries, when given) of finite numbers or nulls."""
+    if v is None:
+        return True
+    return (
+        isinstance(v, list)
+        and bool(v)
+        and (n is None or len(v) == n)
+        and all(x is None or _is_number(x) for x in v)
+    )
+
+
+def check_results(doc: dict, path) -> None:
+    """That ``doc`` (read from ``path``) is a sweep's results file, as :func:`document` writes
+    it, with everything :func:`figure` and :func:`table` read: one line naming the first
+    problem (raises :class:`UsageError`)."""
+    from tuning import goals, plants
+
+    where = f"--replot {str(path)!r} is not a sweep result (a {PROG} results file):"
+    missing = [k for k in ("goal", "mode", "config", "points") if k not in doc]
+    if missing:
+        raise UsageError(f"{where} it has no {missing[0]!r}")
+    g = doc["goal"]
+    if not isinstance(g, dict) or g.get("metric") not in goals.METRICS:
+        raise UsageError(f"{where} 'goal.metric' is not one of {list(goals.METRICS)}")
+    if g.get("stat") not in goals.STATS:
+        raise UsageError(f"{where} 'goal.stat' is not one of {list(goals.STATS)}")
+    if doc["mode"] not in ("fractions", "bounds"):
+        raise UsageError(f"{where} 'mode' must be 'fractions' or 'bounds'")
+    if not isinstance(doc["config"], dict):
+        raise UsageError(f"{where} 'config' must be an object (the effective config)")
+    if doc.get("config_file") is not None and not isinstance(doc["config_file"], str):
+        raise UsageError(f"{where} 'config_file' must be a path or null")
+    try:
+        n_axes = len(plants.get(doc["config"].get("plant", "arm")).axes)
+    except (UserError, ValueError, TypeError, OSError) as e:
+        raise UsageError(f"{where} its config's plant cannot be built: {e}") from None
+    pts = doc["points"]
+    if not isinstance(pts, list) or not pts or not all(isinstance(p, dict) for p in pts):
+        raise UsageError(f"{where} 'points' must be a non-empty list of objects")
+    n_in = None
+    for i, p in enumerate(pts):
+        at = f"points[{i}]"
+        for key in ("label", "bound", "training", "heldout", "met", "heldout_rms_error",
+                    "heldout_diverged", "heldout_n", "reason", "iterations", "wall_s"):  # fmt: skip
+            if key not in p:
+                raise UsageError(f"{where} '{at}' has no {key!r}")
+        if not isinstance(p["label"], str):
+            raise UsageError(f"{where} '{at}.label' must be a string")
+        if p["met"] not in (None, True, False):
+            raise UsageError(f"{where} '{at}.met' must be true, false or null")
+        if p["heldout"] is not None and n_in is None and isinstance(p["heldout"], list):
+            n_in = len(p["heldout"])
+        for key, n in (("bound", n_in), ("training", n_in), ("heldout", n_in),
+                       ("heldout_rms_error", n_axes)):  # fmt: skip
+            if not _numbers_or_none(p[key], n):
+                size = "" if n is None else f" of {n}"
+                raise UsageError(f"{where} '{at}.{key}' must be null or a list{size} of numbers")
+        for key in ("heldout_diverged", "heldout_n"):
+            v = p[key]
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise UsageError(f"{where} '{at}.{key}' must be a count")
+        if p["iterations"] is not None and not _is_number(p["iterations"]):
+            raise UsageError(f"{where} '{at}.iterations' must be a number or null")
+        if not _is_number(p["wall_s"]):
+            raise UsageError(f"{where} '{at}.wall_s' must be a number")
+        if p.get("reason") is not None and not isinstance(p["reason"], str):
+            raise UsageError(f"{where} '{at}.reason' must be a string or null")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -523,7 +594,10 @@ def _main(args, argv: list[str]) -> int:
     if args.replot is not None:
         if png is None:
             raise UsageError("--replot needs --figure")
+        if io.same_file(args.replot, png):
+            raise UsageError("--figure must not be the --replot file: it would be overwritten")
         doc = io.read_json(args.replot, "results file")
+        check_results(doc, args.replot)
         figure(doc, png, xscale=args.xscale, yscale=args.yscale)
         print(table(doc))
         print(f"wrote {png}")
@@ -547,9 +621,9 @@ def _main(args, argv: list[str]) -> int:
     values = parse_list(args.fractions if args.fractions is not None else args.bounds, flag)
     for v in values:  # the goals parser's checks, each point's bound (a fraction as one)
         check_bound(base, args.metric, args.stat, args.alpha, v, f"{flag} {_show(v)}")
-    out = io.check_out_path(args.out)
-    if out.exists() and out.is_dir():
-        raise UsageError(f"--out {args.out!r} is a folder, not a file")
+    out = io.check_out_file(args.out)
+    if png is not None and io.same_file(out, png):
+        raise UsageError("--figure and --out must be different files")
     init_z = None
     if args.init is not None:
         _, init_z, _, _ = gainset.read(
