@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import jax
 import jax.flatten_util
@@ -370,9 +371,13 @@ def test_sample_files_csv_and_json(tmp_path):
 @pytest.mark.parametrize(
     "text, message",
     [
-        ("0,0,0\n0.5,nan,0\n1,0,0\n1.5,0,0\n", "sample 1 has a NaN or infinite value"),
+        ("0,0,0\n0.5,nan,0\n1,0,0\n1.5,0,0\n", "line 2 has a NaN or infinite value"),
+        ("t,a,b\n0,0,0\n0.5,0,inf\n1,0,0\n1.5,0,0\n", "line 3 has a NaN or infinite value"),
+        ("0,0,0\n0.5,0,0\n1,0,-Infinity\n1.5,0,0\n", "line 3 has a NaN or infinite value"),
         ("0,0,0\n1,0,0\n2,0,0\n", "has 3 samples, too few: at least 4"),
-        ("0,0,0\n1,0,0\n0.5,0,0\n2,0,0\n", r"times must increase, but sample 2 \(t = 0.5\)"),
+        ("0,0,0\n1,0,0\n0.5,0,0\n2,0,0\n", r"times must increase, but line 3 \(t = 0.5\)"),
+        ("t,a,b\n\n0,0,0\n1,0,0\n1,0,0\n2,0,0\n", r"but line 5 \(t = 1\) follows t = 1"),
+        ("0,0,0\n1,0\n2,0,0\n3,0,0\n", "line 2 has 2 columns, expected 3"),
         ("0,0,0,0\n1,0,0,0\n2,0,0,0\n3,0,0,0\n", "has 4 columns, expected 3"),
         ("t,a,b\n0,0,0\nx,0,0\n", "line 3 is not numbers"),
     ],
@@ -385,7 +390,210 @@ def test_sample_file_errors_are_one_line(tmp_path, text, message):
 
 def test_a_missing_sample_file_is_one_line(tmp_path):
     msg = _error(_task({"kind": "samples", "file": str(tmp_path / "none.csv")}))
-    assert "cannot be read: No such file" in msg, msg
+    assert "none.csv' does not exist" in msg and "task.reference.file" in msg, msg
+
+
+@pytest.mark.parametrize(
+    "doc, message",
+    [
+        (
+            {"times": [0, 1, 2, 3], "values": [[0, 0], [0, 0], [0], [0, 0]]},
+            r"values\[2\] must have 2",
+        ),
+        (
+            {"times": [0, 1, 2, 3], "values": [[0, 0], [0, "a"], [0, 0], [0, 0]]},
+            r"values\[1\] must be",
+        ),
+        ({"times": [0, 1, True, 3], "values": [[0, 0]] * 4}, r"times\[2\] must be a number"),
+        ({"times": [0, 1, 2, 1], "values": [[0, 0]] * 4}, r"but sample 3 \(times\[3\]\) \(t = 1\)"),
+        ({"times": [0, 1, 2], "values": [[0, 0]] * 4}, "the same length"),
+        ({"times": [0, 1, 2, 3]}, "must be a JSON object"),
+    ],
+)
+def test_json_sample_file_errors_name_the_sample(tmp_path, doc, message):
+    f = _write(tmp_path / "bad.json", json.dumps(doc))
+    msg = _error(_task({"kind": "samples", "file": f}, None))
+    assert re.search(message, msg) and "task.reference.file" in msg, msg
+
+
+def test_json_sample_files_with_nan_and_overflow(tmp_path):
+    nan = '{"times": [0, 1, 2, 3], "values": [[0, 0], [0, 0], [NaN, 0], [0, 0]]}'
+    msg = _error(_task({"kind": "samples", "file": _write(tmp_path / "n.json", nan)}, None))
+    assert "sample 2 (times[2], values[2]) is NaN or infinite" in msg, msg
+    big = '{"times": [0, 1, 2, 3], "values": [[0, 0], [0, 1e999], [0, 0], [0, 0]]}'
+    msg = _error(_task({"kind": "samples", "file": _write(tmp_path / "b.json", big)}, None))
+    assert "sample 1 (times[1], values[1]) is NaN or infinite" in msg, msg
+    huge = '{"times": [0, 1, 2, 3], "values": [[0, 0], [0, 1' + "0" * 5000 + "], [0, 0], [0, 0]]}"
+    msg = _error(_task({"kind": "samples", "file": _write(tmp_path / "h.json", huge)}, None))
+    assert "not usable JSON" in msg, msg
+
+
+def _sample_file_error(path) -> str:
+    msg = _error(_task({"kind": "samples", "file": str(path)}, None))
+    assert "config key 'task.reference.file'" in msg, msg
+    return msg
+
+
+def test_binary_and_non_utf8_sample_files(tmp_path):
+    zeros = tmp_path / "zeros.csv"
+    zeros.write_bytes(b"0,0,0\n" + b"\x00" * 100)
+    assert "is binary, not text" in _sample_file_error(zeros)
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes("t,\xe9,b\n0,0,0\n".encode("latin-1"))
+    assert "is not UTF-8 text" in _sample_file_error(latin)
+    assert "is a folder, not a file" in _sample_file_error(tmp_path)
+
+
+def test_unbounded_sample_files_are_refused_without_reading(tmp_path, monkeypatch):
+    """/dev/zero and a FIFO (no writer: reading it would wait for ever) are refused by their
+    kind, a huge (sparse) file by its size, all before a byte is read."""
+    import os
+
+    from tuning import io
+
+    if Path("/dev/zero").exists():
+        assert "is not a regular file" in _sample_file_error("/dev/zero")
+    if hasattr(os, "mkfifo"):
+        fifo = tmp_path / "samples.csv"
+        os.mkfifo(fifo)
+        assert "is not a regular file" in _sample_file_error(fifo)
+    huge = tmp_path / "huge.csv"
+    with open(huge, "wb") as f:
+        f.truncate(2**40)  # a terabyte, sparse: nothing is written
+    msg = _sample_file_error(huge)
+    assert f"is {2**40} bytes, larger than the {io.MAX_INPUT_BYTES} allowed" in msg, msg
+    monkeypatch.setattr(io, "MAX_INPUT_BYTES", 64)
+    small = _write(tmp_path / "s.csv", "".join(f"{i},0,0\n" for i in range(20)))
+    assert "larger than the 64 allowed" in _sample_file_error(small)
+
+
+def test_too_many_samples(tmp_path, monkeypatch):
+    from tuning import tasks
+
+    monkeypatch.setattr(tasks, "MAX_SAMPLES", 5)
+    f = _write(tmp_path / "many.csv", "".join(f"{i},0,0\n" for i in range(10)))
+    assert "at most 5 samples" in _sample_file_error(f)
+    f = _write(
+        tmp_path / "many.json", json.dumps({"times": list(range(6)), "values": [[0, 0]] * 6})
+    )
+    assert "too many: at most 5" in _sample_file_error(f)
+
+
+@pytest.mark.parametrize(
+    "disturbance, message",
+    [
+        ({"kind": "steps", "times": [0.6, 0.3], "values": [[1, 1], [2, 2]]},
+         r"'task.disturbance.times' must increase, but task.disturbance.times\[1\] = 0.3 "
+         r"follows 0.6"),
+        ([STEPS, {"kind": "steps", "times": [0.5, 0.5], "values": [[1, 1], [2, 2]]}],
+         r"'task.disturbance\[1\].times' must increase, but "
+         r"task.disturbance\[1\].times\[1\] = 0.5"),
+        ({"kind": "ramps", "start": [0.6, 0.2], "end": [0.8, 0.4], "values": [[1, 1], [2, 2]]},
+         r"'task.disturbance.start' must increase, but task.disturbance.start\[1\] = 0.2"),
+    ],
+)  # fmt: skip
+def test_step_and_ramp_times_must_increase(disturbance, message):
+    assert re.search(message, _error(_task(disturbance=disturbance))), _error(
+        _task(disturbance=disturbance)
+    )
+
+
+def test_waypoints_that_overflow_the_reference_are_refused():
+    ref = {**WAYPOINTS, "times": [0.0, 1e-70, 2.0]}
+    msg = _error(_task(ref, None))
+    assert "config key 'task.reference' gives a reference that is not finite" in msg, msg
+    ref = {**WAYPOINTS, "times": [0.0, 1e-3, 2.0], "positions": [[0.0, 0.5], [1e300, 0.8],
+           [0.0, 0.5]]}  # fmt: skip
+    assert "not finite" in _error(_task(ref, None))
+
+
+# ----------------------------------------------------------------------------- the valid region
+
+
+def _region_error(overrides) -> str:
+    from tuning import tasks
+
+    cfg = config.load(None, overrides)
+    with pytest.raises(ConfigError) as e:
+        tasks.check_config(cfg, ConfigError)
+    msg = str(e.value)
+    assert "\n" not in msg, msg
+    return msg
+
+
+ARM_THROUGH_ZERO = {
+    "simulation": {"horizon": 2.0},
+    "task": {"reference": {"kind": "waypoints", "times": [0.0, 1.0, 2.0],
+                           "positions": [[3.0, 1.0], [3.0, -0.5], [3.0, 1.0]]}},
+}  # fmt: skip
+
+
+def test_a_reference_through_the_arms_zero_length_is_refused_naming_axis_and_time():
+    msg = _region_error(ARM_THROUGH_ZERO)
+    assert msg.startswith("config key 'task.reference' leaves the valid region of plant 'arm'"), msg
+    t = float(re.search(r"at t = ([0-9.e-]+) s", msg).group(1))
+    # min-jerk from 1 to -0.5 over [0, 1]: l = 1e-3 (the arm's bound) at s where 1 - 1.5 h(s) = 1e-3
+    from scipy.optimize import brentq
+
+    s = brentq(lambda s: 1 - 1.5 * (10 * s**3 - 15 * s**4 + 6 * s**5) - 1e-3, 0, 1)
+    assert s <= t <= s + 1 / 32 + 1e-12, (s, t)  # the first point of the grid past it
+    assert "axis 'l' (q = " in msg and "axis 'phi'" not in msg, msg
+    # inside the region, and the sinusoid: nothing to refuse
+    from tuning import tasks
+
+    ok = {**ARM_THROUGH_ZERO, "task": {"reference": {**ARM_THROUGH_ZERO["task"]["reference"],
+          "positions": [[3.0, 1.0], [3.0, 0.5], [3.0, 1.0]]}}}  # fmt: skip
+    tasks.check_config(config.load(None, ok), ConfigError)
+    tasks.check_config(config.load(None, {}), ConfigError)
+
+
+def test_the_jitter_of_waypoint_positions_is_inside_the_check():
+    from tuning import tasks
+
+    near = {"simulation": {"horizon": 2.0}, "task": {"reference": {
+        "kind": "waypoints", "times": [0.0, 1.0, 2.0],
+        "positions": [[3.0, 1.0], [3.0, 0.05], [3.0, 1.0]]}}}  # fmt: skip
+    tasks.check_config(config.load(None, near), ConfigError)
+    msg = _region_error({**near, "distribution": {"task": {"waypoint_position": [-0.1, 0.1]}}})
+    assert "with every position moved by -0.1 (the jitter)" in msg and "axis 'l'" in msg, msg
+
+
+def test_a_sampled_reference_beyond_the_two_link_arms_speed_is_refused(tmp_path):
+    t = np.linspace(0.0, 1.0, 11)
+    q2 = np.where(t >= 0.5, 2e3, 0.0)  # a jump of 2000 rad in 0.1 s: |q'| beyond 1e4 rad/s
+    f = _write(tmp_path / "jump.csv", "".join(f"{a!r},0.0,{b!r}\n" for a, b in zip(t.tolist(),
+               q2.tolist(), strict=True)))  # fmt: skip
+    msg = _region_error({**TASK, "simulation": {"horizon": 1.0},
+                         "task": {"reference": {"kind": "samples", "file": f}}})  # fmt: skip
+    assert msg.startswith(f"sample file {f!r} (config key 'task.reference.file') leaves"), msg
+    assert "plant 'two_link'" in msg and "axis 'q2'" in msg and "axis 'q1'" not in msg, msg
+
+
+def test_the_region_is_any_plants_out_of_range():
+    """A plant of the user's: its own out_of_range is the region (here |q1| < 1, q2 free)."""
+    from dobjax.plants import make_plant
+    from tuning import tasks
+
+    plant = make_plant("box", 2, lambda p, x, u, d: x, lambda p, x, v: v, axes=("a", "b"),
+                       out_of_range=lambda x: jnp.abs(x[0]) >= 1.0)  # fmt: skip
+    spec = tasks.Waypoints((0.0, 0.3, 2.0), ((0.0, 5.0), (0.99, -5.0), (0.0, 5.0)), "min_jerk")
+    tasks.check_region(plant, spec, "ok", ConfigError)
+    over = spec._replace(profile="spline")  # the spline overshoots to 1.81 after 0.3 s
+    want = r"^over leaves the valid region of plant 'box' at t = [0-9.]+ s: axis 'a' \(q = 1\."
+    with pytest.raises(ConfigError, match=want):
+        tasks.check_region(plant, over, "over", ConfigError)
+
+
+@pytest.mark.expensive  # reads the URDF robot (seconds)
+def test_a_reference_beyond_a_urdf_joint_limit_is_refused():
+    urdf = {
+        "plant": {"urdf": str(ROOT / "robots" / "planar3.urdf")},
+        "simulation": {"horizon": 2.0},
+    }
+    ref = {"kind": "waypoints", "times": [0.0, 1.0, 2.0],
+           "positions": [[0.0, 0.0, 0.0], [0.0, 2.7, 0.0], [0.0, 0.0, 0.0]]}  # fmt: skip
+    msg = _region_error({**urdf, "task": {"reference": ref}})
+    assert "axis 'elbow' (q = 2.6" in msg and "shoulder" not in msg, msg
 
 
 @pytest.mark.expensive

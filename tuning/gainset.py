@@ -77,6 +77,7 @@ def read(path, *, expect_controller: str | None = None, expect_plant: str | None
         raise GainSetError(f"gain file '{p}' names an unknown plant {plant!r}") from None
     if expect_plant is not None and plant != expect_plant:
         raise GainSetError(f"gain file '{p}' holds gains for plant {plant!r}, not {expect_plant!r}")
+    _check_recorded_task(doc, p, plant)
     try:
         param = pz.for_controller(controller, plant)
     except ValueError:
@@ -114,6 +115,21 @@ def read(path, *, expect_controller: str | None = None, expect_plant: str | None
     if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(gains)):
         raise GainSetError(f"gain file '{p}': its variables give gains that are not finite")
     return controller, z, gains, doc
+
+
+def _check_recorded_task(doc: dict, p: Path, plant) -> None:
+    """The task of the file's recorded config, if it has one, checked as a config's task is
+    (:func:`tuning.tasks.check_recorded`; its sample files are read only where the task is run,
+    by ``dobjax reproduce``)."""
+    recorded = doc.get("config")
+    if not isinstance(recorded, dict) or "task" not in recorded:
+        return
+    from tuning import tasks
+
+    try:
+        tasks.check_recorded(recorded["task"], len(plants.get(plant).axes), GainSetError)
+    except GainSetError as e:
+        raise GainSetError(f"gain file '{p}': its recorded {e}") from None
 
 
 def _numeric(v, depth: int = 0) -> bool:

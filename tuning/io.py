@@ -91,13 +91,14 @@ def dumps_strict(obj, **kwargs) -> str:
 MAX_INPUT_BYTES = 64 * 2**20
 
 
-def read_text(path, what: str, error=UsageError, limit: int = MAX_INPUT_BYTES) -> str:
+def read_text(path, what: str, error=UsageError, limit: int | None = None) -> str:
     """The UTF-8 text of the regular file at ``path``, read whole but never more than ``limit``
-    bytes. The file's kind is checked before it is opened (a folder, a FIFO, a device or a
-    socket is refused: reading one could block or never end), its size after, and at most
-    ``limit + 1`` bytes are read (a file that grows while read is refused too). Binary content
-    (a NUL byte) or text that is not UTF-8 is refused. Every problem raises ``error`` with one
-    line naming ``what`` and the file."""
+    bytes (:data:`MAX_INPUT_BYTES` by default). The file's kind is checked before it is opened
+    (a folder, a FIFO, a device or a socket is refused: reading one could block or never end),
+    its size before it is read, and at most ``limit + 1`` bytes are read (a file that grows
+    while read is refused too). Binary content (a NUL byte) or text that is not UTF-8 is
+    refused. Every problem raises ``error`` with one line naming ``what`` and the file."""
+    limit = MAX_INPUT_BYTES if limit is None else limit
     p = Path(path)
     try:
         st = p.stat()

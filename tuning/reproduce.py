@@ -371,13 +371,18 @@ def gain_file_scenario(doc: dict, path: str, horizon: float, error) -> Any:
 
 def task_scenario(base, cfg, horizon: float, error, what: str):
     """``base`` with the task of a validated config (unchanged where it has none); a task the
-    horizon does not cover is a one-line ``error`` naming ``what``."""
+    horizon does not cover, or whose reference leaves the plant's valid region
+    (:func:`tuning.tasks.check_config`), is a one-line ``error`` naming ``what``."""
     ref, terms = cfg.parsed["task.reference"], cfg.parsed["task.disturbance"]
     if ref is None and not terms:
         return base
     end = tasks.end_time(ref, terms)
     if end > horizon + 1e-12:
         raise error(f"--horizon {horizon:g} does not cover {what}, which runs to t = {end:g} s")
+    try:
+        tasks.check_config(cfg, error)
+    except error as e:
+        raise error(f"{what}: {e}") from None
     return tasks.apply(base, ref, terms)
 
 
