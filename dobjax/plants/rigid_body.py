@@ -13,14 +13,29 @@ viscous damping. The equations of motion are
     M(q) q'' + C(q, q') q' + G(q) + D q' = u - d,        D = diag(damping)
 
 the external disturbance ``d`` entering like the two-link arm's (:mod:`dobjax.plants.two_link`).
-:func:`rnea` is Featherstone's recursive Newton-Euler algorithm (6D spatial vectors
-``[angular; linear]``, gravity as a fictitious base acceleration), :func:`bias` is
-``h(q, q') = RNEA(q, q', 0)``, :func:`mass_matrix` RNEA column by column and
-:func:`forward` ``q'' = M^-1 (u - d - h)`` by a Cholesky solve. Both passes are ``lax.scan``
-over the bodies (the joint type a static 0/1 mask), so the program does not grow with ``n``
-and no Python control flow touches a traced value: every function is jit-, vmap- and
-grad-clean. :func:`plant` wraps a :class:`Chain` as a :class:`dobjax.plants.Plant`.
-Reading a URDF into a :class:`Chain` is :func:`tuning.urdf.from_urdf` (docs/urdf.md).
+
+Everything is computed in the base frame, about its origin (Featherstone's "absolute"
+coordinates, *Rigid Body Dynamics Algorithms*, 2008, Sec. 5.3 and 6.2): the links' poses are the
+prefix products of the joints' transforms (:func:`jax.lax.associative_scan`, log-depth), each
+joint's spatial axis ``s_i`` and each body's spatial inertia ``I_i`` are then expressed there,
+and the recursions become sums along the chain:
+
+- velocities ``v_i = sum_{j <= i} s_j q'_j``, accelerations ``a_i = a_0 + sum_{j <= i}
+  (s_j q''_j + (v_j x s_j) q'_j)`` with gravity as the base accelerating at ``a_0 = -g``;
+- forces ``f_i = I_i a_i + v_i x* I_i v_i`` and torques ``tau_j = s_j . sum_{i >= j} f_i``
+  (:func:`rnea`, the recursive Newton-Euler algorithm);
+- ``M = sum_i m_i J_i^T J_i + W_i^T I_i W_i`` from the bodies' linear (at the centre of mass)
+  and angular Jacobians (:func:`mass_matrix`), whose columns are the joints' axes and their
+  lever arms; the sum over the bodies is a contraction.
+
+The sums along the chain are products with triangular matrices of ones, so every operation acts
+on all bodies at once: the program's size grows with ``log n`` (the poses' scan), not ``n``, and
+no loop over the bodies runs inside a rollout step. :func:`bias` is ``h(q, q') = RNEA(q, q', 0)``,
+:func:`mass_and_bias` both from one pose computation and :func:`forward`
+``q'' = M^-1 (u - d - h)`` by a Cholesky solve. No Python control flow touches a traced value:
+every function is jit-, vmap- and grad-clean. :func:`plant` wraps a :class:`Chain` as a
+:class:`dobjax.plants.Plant`. Reading a URDF into a :class:`Chain` is
+:func:`tuning.urdf.from_urdf` (docs/urdf.md).
 """
 
 from __future__ import annotations
@@ -47,6 +62,7 @@ __all__ = [
     "mass_matrix",
     "plant",
     "rnea",
+    "state_bounds",
 ]
 
 REVOLUTE = "revolute"
@@ -70,7 +86,8 @@ class Chain:
     """A fixed-base serial chain: its geometry, gravity, joint limits and nominal parameters.
 
     A pytree: ``joint_types`` and ``names`` are static, the rest are arrays with a leading
-    axis of length ``n`` (``gravity`` is ``(3,)``).
+    axis of length ``n`` (``gravity`` is ``(3,)``). ``velocity`` is each joint's speed limit
+    (rad/s or m/s; ``+inf`` where none), None for none at all.
     """
 
     axes: Array  # (n, 3) unit joint axes, in the joint (= link) frame
@@ -82,6 +99,7 @@ class Chain:
     params: RigidBodyParams
     joint_types: tuple[str, ...] = ()  # "revolute" or "prismatic" per body (static)
     names: tuple[str, ...] = ()  # the joints' names (static)
+    velocity: Array | None = None  # (n,) joint speed limits (+inf where none)
 
     @property
     def dof(self) -> int:
@@ -90,70 +108,52 @@ class Chain:
 
 jax.tree_util.register_dataclass(
     Chain,
-    data_fields=["axes", "rotations", "translations", "gravity", "lower", "upper", "params"],
+    data_fields=[
+        "axes", "rotations", "translations", "gravity", "lower", "upper", "params", "velocity",
+    ],
     meta_fields=["joint_types", "names"],
-)
+)  # fmt: skip
 
 
-def _axis_rotation(axis: Array, angle: Array) -> Array:
-    """Rodrigues: the rotation by ``angle`` about the unit ``axis``."""
-    x, y, z = axis[0], axis[1], axis[2]
-    zero = jnp.zeros_like(x)
-    k = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
-    s, c = jnp.sin(angle), jnp.cos(angle)
-    return c * jnp.eye(3) + s * k + (1.0 - c) * jnp.outer(axis, axis)
+# The products are einsums (dots), over every body at once. An earlier version ran RNEA as two
+# ``lax.scan``s over the bodies with its 3 x 3 products written as sums, because XLA's CPU
+# backend (jaxlib 0.10) aborted on dots inside that scan (a layout check in its dot emitter);
+# without a scan over the bodies the dots compile, and they ran 3 to 6 times faster than
+# elementwise sums here (docs/urdf.md, "Speed").
 
 
-# Spatial vectors are pairs of 3-vectors: motions (angular, linear) and forces (moment, force).
-# A parent -> link transform is ``(E, r)``: the link's axes ``E = R^T`` and its origin ``r`` in
-# parent coordinates (Featherstone's ``X = [E 0; -E r x  E]``), applied without 6x6 matrices.
-
-
-# The 3 x 3 products are written as elementwise products and sums, not ``@``: inside the rollout's
-# scan over time, vmapped over scenarios, XLA's CPU backend (jaxlib 0.10) aborts on the dots of
-# the bodies' scan (a layout check in its dot emitter); the sums also avoid a dot call per body.
+def _mm(a, b):
+    """``a @ b`` over the last two axes of ``(..., 3, 3)`` arrays."""
+    return jnp.einsum("...ij,...jk->...ik", a, b)
 
 
 def _mv(a, b):
-    """``a @ b`` for a ``(3, 3)`` matrix and a 3-vector."""
-    return jnp.sum(a * b[None, :], axis=1)
+    """``a @ b`` for ``(..., 3, 3)`` matrices and ``(..., 3)`` vectors."""
+    return jnp.einsum("...ij,...j->...i", a, b)
 
 
-def _mtv(a, b):
-    """``a.T @ b`` for a ``(3, 3)`` matrix and a 3-vector."""
-    return jnp.sum(a * b[:, None], axis=0)
+def _cross(a, b):
+    """``a x b`` over the last axis (3-vectors), without ``jnp.cross``'s moveaxis."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
-def _motion(x, m):
-    """``X m``: a motion vector from parent to link coordinates."""
-    e, r = x
-    w, v = m
-    return _mv(e, w), _mv(e, v - jnp.cross(r, w))
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
 
 
-def _force_back(x, f):
-    """``X^T f``: a force from link to parent coordinates."""
-    e, r = x
-    n, lin = _mtv(e, f[0]), _mtv(e, f[1])
-    return n + jnp.cross(r, lin), lin
-
-
-def _cross_motion(a, b):
-    """``a x b`` for motion vectors."""
-    return jnp.cross(a[0], b[0]), jnp.cross(a[1], b[0]) + jnp.cross(a[0], b[1])
-
-
-def _cross_force(a, f):
-    """``a x* f``: a motion vector acting on a force."""
-    return jnp.cross(a[0], f[0]) + jnp.cross(a[1], f[1]), jnp.cross(a[0], f[1])
-
-
-def _inertia_times(body, m):
-    """``I m``: the spatial inertia (mass, com, inertia about the com) at the link origin."""
-    mass, com, inertia = body
-    w, v = m
-    p = mass * (v + jnp.cross(w, com))
-    return _mv(inertia, w) + jnp.cross(com, p), p
+def _axis_rotation(axis: Array, angle: Array) -> Array:
+    """Rodrigues, for every body: the rotations by ``angle`` (n,) about the unit ``axis`` (n, 3)."""
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = jnp.zeros_like(x)
+    k = jnp.stack(
+        [jnp.stack([zero, -z, y], -1), jnp.stack([z, zero, -x], -1), jnp.stack([-y, x, zero], -1)],
+        axis=-2,
+    )
+    s, c = jnp.sin(angle)[..., None, None], jnp.cos(angle)[..., None, None]
+    outer = axis[..., :, None] * axis[..., None, :]
+    return c * jnp.eye(3, dtype=axis.dtype)[None] + s * k + (1.0 - c) * outer
 
 
 def _kinds(chain: Chain) -> tuple[Array, Array]:
@@ -164,53 +164,116 @@ def _kinds(chain: Chain) -> tuple[Array, Array]:
     return revolute, 1.0 - revolute
 
 
-def _transforms(chain: Chain, q: Array) -> tuple[Array, Array]:
-    """``(E, r)`` parent -> link of every body at the positions ``q``: ``(n, 3, 3)``, ``(n, 3)``.
-    A revolute joint turns by ``q_i``, a prismatic one slides by it (the other part is zero)."""
+class _Frames(NamedTuple):
+    """The chain at the positions ``q``, in the base frame: each joint's spatial axis
+    ``(w, v)`` about the base origin, and each link's rotation and origin."""
+
+    s_w: Array  # (n, 3) angular part of s_i (the joint's axis; 0 for a prismatic joint)
+    s_v: Array  # (n, 3) linear part of s_i (o_i x z_i; z_i for a prismatic joint)
+    rot: Array  # (n, 3, 3) link i's axes in the base frame
+    origin: Array  # (n, 3) link i's origin in the base frame [m]
+
+
+def _compose(a, b):
+    """The transform ``a`` then ``b`` (each ``(R, p)``, ``x_outer = p + R x_inner``)."""
+    (ra, pa), (rb, pb) = a, b
+    return _mm(ra, rb), pa + _mv(ra, pb)
+
+
+def _frames(chain: Chain, q: Array) -> _Frames:
+    """The links' poses (the prefix products of the joints' transforms, by an associative scan
+    over the bodies) and the joints' spatial axes at ``q``."""
     revolute, prismatic = _kinds(chain)
-    turn = jax.vmap(_axis_rotation)(chain.axes, q * revolute)
-    rot = jnp.asarray(chain.rotations)
-    e = jnp.swapaxes(jnp.sum(rot[:, :, :, None] * turn[:, None, :, :], axis=2), -1, -2)
-    slide = chain.axes * (q * prismatic)[:, None]
-    r = chain.translations + jnp.sum(rot * slide[:, None, :], axis=2)
-    return e, r
+    axes = jnp.asarray(chain.axes)
+    rot0 = jnp.asarray(chain.rotations)
+    turn = _axis_rotation(axes, q * revolute)
+    local_r = _mm(rot0, turn)
+    local_p = jnp.asarray(chain.translations) + _mv(rot0, axes * (q * prismatic)[:, None])
+    rot, origin = jax.lax.associative_scan(_compose, (local_r, local_p))
+    z = _mv(rot, axes)  # the joint axes in the base frame (a turn leaves its own axis)
+    s_w = z * revolute[:, None]
+    s_v = _cross(origin, z) * revolute[:, None] + z * prismatic[:, None]
+    return _Frames(s_w, s_v, rot, origin)
 
 
-def _rnea(chain, params, xs, qd, qdd, base_acceleration):
-    """The two passes of RNEA, without the damping: ``lax.scan`` over the bodies (so the
-    program's size does not grow with ``n``), out to the tip and back."""
-    revolute, prismatic = _kinds(chain)
-    zero = jnp.zeros(3)
+class _Inertia(NamedTuple):
+    """Spatial inertias about the base origin: mass, first moment ``h = m c`` and the rotational
+    inertia about the origin ``Ibar = I_c + m (|c|^2 1 - c c^T)``; they add."""
 
-    def subspace(axis, rev, pri, rate):
-        return axis * (rate * rev), axis * (rate * pri)
+    mass: Array  # (n,)
+    h: Array  # (n, 3)
+    ibar: Array  # (n, 3, 3)
 
-    def outward(carry, body):
-        v, a = carry
-        e, r, axis, rev, pri, rate, accel, mass, com, inertia = body
-        vj = subspace(axis, rev, pri, rate)
-        moved = _motion((e, r), v)
-        v = (moved[0] + vj[0], moved[1] + vj[1])
-        moved, sa, ca = _motion((e, r), a), subspace(axis, rev, pri, accel), _cross_motion(v, vj)
-        a = (moved[0] + sa[0] + ca[0], moved[1] + sa[1] + ca[1])
-        inertial = _inertia_times((mass, com, inertia), a)
-        gyroscopic = _cross_force(v, _inertia_times((mass, com, inertia), v))
-        force = jnp.stack([inertial[0] + gyroscopic[0], inertial[1] + gyroscopic[1]])
-        return (v, a), force
 
-    bodies = (*xs, chain.axes, revolute, prismatic, qd, qdd)
-    bodies = (*bodies, params.mass, params.com, params.inertia)
-    _, forces = jax.lax.scan(outward, ((zero, zero), (zero, base_acceleration)), bodies)
+def _inertias(frames: _Frames, params: RigidBodyParams) -> _Inertia:
+    mass = jnp.asarray(params.mass)
+    c = frames.origin + _mv(frames.rot, jnp.asarray(params.com))
+    i_c = _mm(_mm(frames.rot, jnp.asarray(params.inertia)), jnp.swapaxes(frames.rot, -1, -2))
+    eye = jnp.eye(3, dtype=c.dtype)[None]
+    shift = _dot(c, c)[:, None, None] * eye - c[:, :, None] * c[:, None, :]
+    return _Inertia(mass, mass[:, None] * c, i_c + mass[:, None, None] * shift)
 
-    def inward(child, body):
-        e, r, axis, rev, pri, force = body
-        total = (force[0] + child[0], force[1] + child[1])
-        tau = rev * jnp.sum(axis * total[0]) + pri * jnp.sum(axis * total[1])
-        return _force_back((e, r), total), tau
 
-    back = (*xs, chain.axes, revolute, prismatic, forces)
-    _, tau = jax.lax.scan(inward, (zero, zero), back, reverse=True)
-    return tau
+def _apply(inertia: _Inertia, w, v):
+    """``I m`` for motions ``m = (w, v)`` about the base origin: the force ``(n, f)``."""
+    n = _mv(inertia.ibar, w) + _cross(inertia.h, v)
+    f = inertia.mass[..., None] * v - _cross(inertia.h, w)
+    return n, f
+
+
+def _cumsum(x):
+    """The sums out to each body, ``sum_{j <= i} x_j`` (a product with a triangular matrix)."""
+    n = x.shape[0]
+    return jnp.einsum("ij,jk->ik", jnp.tril(jnp.ones((n, n), x.dtype)), x)
+
+
+def _reverse_cumsum(x):
+    """The sums back from the tip, ``sum_{j >= i} x_j``."""
+    n = x.shape[0]
+    return jnp.einsum("ij,jk->ik", jnp.triu(jnp.ones((n, n), x.dtype)), x)
+
+
+def _rnea(frames: _Frames, inertia: _Inertia, qd, qdd, base_acceleration) -> Array:
+    """RNEA without the damping, in the base frame: velocities and accelerations as cumulative
+    sums out to the tip, forces summed back from it (module docstring)."""
+    sw, sv = frames.s_w, frames.s_v
+    vw = _cumsum(sw * qd[:, None])
+    vv = _cumsum(sv * qd[:, None])
+    # s'_j = v_j x s_j (the spatial cross product of motions)
+    dw = _cross(vw, sw)
+    dv = _cross(vv, sw) + _cross(vw, sv)
+    aw = _cumsum(sw * qdd[:, None] + dw * qd[:, None])
+    av = _cumsum(sv * qdd[:, None] + dv * qd[:, None]) + base_acceleration[None]
+    n_a, f_a = _apply(inertia, aw, av)
+    n_v, f_v = _apply(inertia, vw, vv)
+    # v x* (I v) = (w x n + v x f, w x f)
+    n = n_a + _cross(vw, n_v) + _cross(vv, f_v)
+    f = f_a + _cross(vw, f_v)
+    n, f = _reverse_cumsum(n), _reverse_cumsum(f)
+    return _dot(sw, n) + _dot(sv, f)
+
+
+def _mass(frames: _Frames, params: RigidBodyParams) -> Array:
+    """``M = sum_i m_i J_i^T J_i + W_i^T I_i W_i`` over the bodies, with ``J_i`` and ``W_i`` the
+    linear (at the centre of mass) and angular Jacobians of body ``i`` in the base frame. Every
+    lever arm is a distance between a joint and a centre of mass, so ``M`` keeps the precision
+    of the links' own lengths; the composite-rigid-body sums about the base origin lost up to
+    10x in the distal joints' small entries (tests/test_urdf.py's Lagrangian reference)."""
+    n = frames.s_w.shape[0]
+    below = jnp.tril(jnp.ones((n, n), frames.s_w.dtype))  # below[i, j] = 1 where j <= i
+    c = frames.origin + _mv(frames.rot, jnp.asarray(params.com))  # (n, 3) centres of mass
+    z = frames.s_w  # (n, 3) the revolute joints' axes (0 for a prismatic joint)
+    slide = frames.s_v - _cross(frames.origin, z)  # the prismatic joints' axes (0 otherwise)
+    arm = c[:, None, :] - frames.origin[None, :, :]  # (i, j, 3): c_i - o_j
+    jv = (_cross(z[None, :, :], arm) + slide[None, :, :]) * below[:, :, None]  # (i, j, 3)
+    jw = z[None, :, :] * below[:, :, None]
+    i_c = _mm(_mm(frames.rot, jnp.asarray(params.inertia)), jnp.swapaxes(frames.rot, -1, -2))
+    sm = jnp.sqrt(jnp.asarray(params.mass))[:, None, None]
+    a = jnp.swapaxes(jv * sm, 1, 2).reshape(3 * n, n)
+    w = jnp.swapaxes(jw, 1, 2)  # (i, 3, j)
+    iw = jnp.einsum("iab,ibk->iak", i_c, w).reshape(3 * n, n)
+    m = jnp.einsum("aj,ak->jk", a, a) + jnp.einsum("aj,ak->jk", w.reshape(3 * n, n), iw)
+    return 0.5 * (m + m.T)
 
 
 def rnea(
@@ -218,8 +281,11 @@ def rnea(
 ) -> Array:
     """Featherstone's recursive Newton-Euler: ``M q'' + C q' + G + D q'`` (``G`` only with
     ``gravity``), shape ``(n,)``. Gravity enters as the base accelerating at ``-g``."""
-    base = -chain.gravity if gravity else jnp.zeros(3)
-    tau = _rnea(chain, params, _transforms(chain, q), qd, qdd, base)
+    frames = _frames(chain, jnp.asarray(q))
+    g = jnp.asarray(chain.gravity)
+    base = -g if gravity else jnp.zeros_like(g)
+    qd = jnp.asarray(qd)
+    tau = _rnea(frames, _inertias(frames, params), qd, jnp.asarray(qdd), base)
     return tau + params.damping * qd
 
 
@@ -230,36 +296,24 @@ def inverse_dynamics(chain: Chain, params: RigidBodyParams, q, qd, qdd) -> Array
 
 def bias(chain: Chain, params: RigidBodyParams, q: Array, qd: Array) -> Array:
     """``h(q, q') = C q' + G + D q'`` = RNEA at ``q'' = 0``."""
-    return rnea(chain, params, q, qd, jnp.zeros_like(qd))
+    return rnea(chain, params, q, qd, jnp.zeros_like(jnp.asarray(qd)))
 
 
 def mass_matrix(chain: Chain, params: RigidBodyParams, q: Array) -> Array:
-    """``M(q)``, ``(n, n)``, column by column from RNEA (``q' = 0``, ``q'' = e_j``, no gravity),
-    the columns batched by ``vmap``; symmetrised (the halves agree to rounding)."""
-    xs = _transforms(chain, q)
-    zero = jnp.zeros(chain.dof)
-
-    def column(unit):
-        return _rnea(chain, params, xs, zero, unit, jnp.zeros(3))
-
-    m = jax.vmap(column, out_axes=1)(jnp.eye(chain.dof))
-    return 0.5 * (m + m.T)
+    """``M(q)``, ``(n, n)``, from the bodies' Jacobians (symmetrised: the halves agree to
+    rounding)."""
+    frames = _frames(chain, jnp.asarray(q))
+    return _mass(frames, params)
 
 
 def mass_and_bias(chain: Chain, params: RigidBodyParams, q: Array, qd: Array):
-    """``(M(q), h(q, q'))`` from one RNEA batched over ``n + 1`` right-hand sides: the ``n``
-    columns of :func:`mass_matrix` and :func:`bias`'s ``(q', 0, gravity)``, sharing the
-    joints' transforms (one traced RNEA instead of two)."""
-    n = chain.dof
-    xs = _transforms(chain, q)
+    """``(M(q), h(q, q'))`` sharing the links' poses: :func:`mass_matrix` and :func:`bias` at
+    once."""
+    frames = _frames(chain, jnp.asarray(q))
+    inertia = _inertias(frames, params)
     qd = jnp.asarray(qd)
-    rates = jnp.concatenate([jnp.zeros((n, n), qd.dtype), qd[None]])
-    accels = jnp.concatenate([jnp.eye(n, dtype=qd.dtype), jnp.zeros((1, n), qd.dtype)])
-    g = jnp.asarray(chain.gravity)
-    bases = jnp.concatenate([jnp.zeros((n, 3), g.dtype), -g[None]])
-    out = jax.vmap(lambda r, a, b: _rnea(chain, params, xs, r, a, b))(rates, accels, bases)
-    m = out[:n].T
-    return 0.5 * (m + m.T), out[n] + params.damping * qd
+    h = _rnea(frames, inertia, qd, jnp.zeros_like(qd), -jnp.asarray(chain.gravity))
+    return _mass(frames, params), h + params.damping * qd
 
 
 def forward(chain: Chain, params: RigidBodyParams, q, qd, u, d) -> Array:
@@ -275,12 +329,30 @@ def _split(x, n: int) -> tuple[Array, Array]:
     return q, qd
 
 
+def state_bounds(chain: Chain) -> tuple[tuple[float, float], ...]:
+    """The box of valid states ``[q1, q1', ..., qn, qn']``: each joint's position limits and
+    speed limit (``+-inf`` where none), the region :func:`plant`'s ``out_of_range`` tests
+    (besides :data:`RUNAWAY`). Plain floats, from the chain's (concrete) limits."""
+    n = chain.dof
+    lower = [float(v) for v in jnp.asarray(chain.lower)]
+    upper = [float(v) for v in jnp.asarray(chain.upper)]
+    speed = [float("inf")] * n if chain.velocity is None else [
+        float(v) for v in jnp.asarray(chain.velocity)
+    ]  # fmt: skip
+    out = []
+    for i in range(n):
+        out += [(lower[i], upper[i]), (-speed[i], speed[i])]
+    return tuple(out)
+
+
 def plant(chain: Chain, name: str = "rigid_body") -> tuple[Plant, RigidBodyParams]:
     """The :class:`Plant` of ``chain`` (state ``[q1, q1', ..., qn, qn']``, axes named after the
     joints) and its nominal parameters. ``inverse(params, x, v)`` is RNEA at ``q'' = v``;
-    ``out_of_range`` flags a joint beyond its limits or a state component beyond 1e4."""
+    ``out_of_range`` flags a state outside :func:`state_bounds` (a joint beyond its position
+    limits or its speed limit) or a state component beyond :data:`RUNAWAY`."""
     n = chain.dof
     geometry = chain  # the closures hold the geometry; params arrive as the argument
+    bounds = jnp.asarray(state_bounds(chain))  # (2n, 2)
 
     def dynamics(params, x, u, d):
         q, qd = _split(x, n)
@@ -293,8 +365,7 @@ def plant(chain: Chain, name: str = "rigid_body") -> tuple[Plant, RigidBodyParam
 
     def out_of_range(x):
         xs = jnp.stack(list(x)) if isinstance(x, tuple) else jnp.asarray(x)
-        q = xs[0::2]
-        beyond = jnp.any(q < geometry.lower) | jnp.any(q > geometry.upper)
+        beyond = jnp.any(xs < bounds[:, 0]) | jnp.any(xs > bounds[:, 1])
         return beyond | (jnp.max(jnp.abs(xs)) > RUNAWAY)
 
     axes = chain.names if len(chain.names) == n else ()
