@@ -162,3 +162,36 @@ def test_config_and_gain_files_that_are_not_text_files(work, capsys):
     for what, path in _kinds(work).items():
         refused(capsys, work, ["tune", "--config", path], "config file '", re.escape(WHY[what]))
         refused(capsys, work, ["evaluate", "--gains", path], "gain file '", re.escape(WHY[what]))
+
+
+# ----------------------------------------------------------------------------- output paths
+
+
+def test_reproduce_refuses_an_unwritable_out_before_simulating(work, capsys, monkeypatch):
+    from tuning import reproduce
+
+    def no_run(*a, **k):
+        raise AssertionError("a simulation started")
+
+    monkeypatch.setattr(reproduce, "reproduce", no_run)
+    if Path("/proc/self").exists():
+        refused(capsys, work, ["reproduce", "--out", "/proc/dobjax-out"], r"^dobjax reproduce: "
+                r"error: --out '/proc/dobjax-out': cannot write in '/proc'")  # fmt: skip
+    (work / "file").write_text("")
+    refused(capsys, work, ["reproduce", "--out", "file/sub"], "exists and is not a folder")
+    refused(capsys, work, ["reproduce", "--out", "file"], "'file' exists and is not a folder")
+
+
+def test_the_atomic_writer_never_replaces_a_device_or_fifo(work):
+    from tuning import io
+    from tuning.errors import UserError
+
+    if hasattr(os, "mkfifo"):
+        os.mkfifo(work / "fifo")
+        with pytest.raises(UserError, match="'fifo' exists and is not a regular file"):
+            io.write_text_atomic(Path("fifo"), "x")
+        assert (work / "fifo").is_fifo()
+    (work / "folder").mkdir()
+    with pytest.raises(UserError, match="exists and is a folder"):
+        io.write_text_atomic(Path("folder"), "x")
+    assert {p.name for p in work.iterdir()} <= {"fifo", "folder"}  # no temporary file left

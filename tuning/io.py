@@ -14,6 +14,13 @@ from tuning.errors import UsageError
 def write_bytes_atomic(path: Path, data: bytes) -> Path:
     """Writes ``data`` to ``path`` through a temporary file in the same folder and a rename."""
     path = Path(path)
+    try:  # a device, FIFO or socket is not replaced by a file (a root user's /dev/null, say)
+        kind = path.stat().st_mode
+    except OSError:
+        kind = None
+    if kind is not None and not stat.S_ISREG(kind):
+        what = "a folder" if stat.S_ISDIR(kind) else "not a regular file"
+        raise UsageError(f"{str(path)!r} exists and is {what}: not replaced")
     path.parent.mkdir(parents=True, exist_ok=True)  # a folder checked, made at the first write
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -207,14 +214,29 @@ def check_out_file(out, flag: str = "--out") -> Path:
         raise UsageError(f"{flag} {s!r} is a folder, not a file")
     if st is not None and not stat.S_ISREG(st.st_mode):
         raise UsageError(f"{flag} {s!r} exists and is not a regular file")
-    folder = next(p for p in path.absolute().parents if p.exists())
+    _probe(next(p for p in path.absolute().parents if p.exists()), flag, s)
+    return path
+
+
+def check_out_folder(out, flag: str = "--out") -> Path:
+    """An output folder that can be made and written, checked before any work: not a file, and
+    the folder itself (if it exists) or its nearest existing ancestor takes a new file (probed
+    with an empty temporary file, removed at once). Nothing is created."""
+    path = check_out_path(out, flag)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"{flag} {str(path)!r} exists and is not a folder")
+    folder = path if path.is_dir() else next(p for p in path.absolute().parents if p.exists())
+    _probe(folder, flag, str(out))
+    return path
+
+
+def _probe(folder: Path, flag: str, s: str) -> None:
     try:
         fd, probe = tempfile.mkstemp(dir=folder, prefix=".dobjax-probe-")
     except OSError as e:
         raise UsageError(f"{flag} {s!r}: cannot write in {str(folder)!r}: {e.strerror}") from None
     os.close(fd)
     Path(probe).unlink(missing_ok=True)
-    return path
 
 
 def same_file(a, b) -> bool:
