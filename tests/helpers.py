@@ -101,10 +101,10 @@ def small_objective() -> CompiledObjective:
     so that the test files on one worker share their compiled programs."""
     from tuning import config
     from tuning import parameterisation as pz
-    from tuning.objective import make_objective
+    from tuning.problem import Problem
 
     cfg = config.load(overrides=SMALL)
-    obj = make_objective(cfg, config.distribution(cfg))
+    obj = Problem.of(cfg)
     return CompiledObjective(
         cfg,
         obj,

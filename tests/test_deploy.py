@@ -21,7 +21,8 @@ from dobjax.metrics import compute_metrics, from_summary
 from dobjax.scenario import Disturbance, MeasurementNoise
 from tuning import config
 from tuning.config import ConfigError
-from tuning.objective import NoisyBatch, make_objective
+from tuning.objective import NoisyBatch
+from tuning.problem import Problem
 
 pytestmark = pytest.mark.expensive
 
@@ -205,7 +206,7 @@ def test_noise_draws_are_a_function_of_the_seed():
         "training": {"batch": 2, "measurement_noise": noise},
     }
     cfg = config.load(overrides=over)
-    obj = make_objective(cfg, config.distribution(cfg))
+    obj = Problem.of(cfg)
     a = obj.sample(jax.random.PRNGKey(0))
     b = obj.sample(jax.random.PRNGKey(0))
     c = obj.sample(jax.random.PRNGKey(1))

@@ -240,7 +240,7 @@ def rosenbrock(x):
 
 def lbfgs_tuner(settings, X0):
     """The real L-BFGS method on Rosenbrock's function under ``a < 1.1`` (numpy, no rollout)."""
-    from tuning import lbfgs
+    from tuning.methods import lbfgs
 
     def constraint_fn(X):
         X = np.asarray(X)
@@ -262,7 +262,7 @@ def lbfgs_tuner(settings, X0):
 def test_the_lbfgs_method_is_the_algorithm_and_resumes_bit_for_bit(tmp_path):
     """Two starts: the driver's run ends where a plain loop of ``lbfgs.run_iteration`` ends,
     and a run stopped at iteration 5 and resumed repeats it exactly."""
-    from tuning import lbfgs
+    from tuning.methods import lbfgs
 
     settings = lbfgs.Settings(iterations=40, stall_tol=1e-12, grad_tol=1e-9)
     X0 = np.array([[-1.2, 1.0], [0.5, -0.5]])

@@ -1,12 +1,12 @@
-"""tuning.epigraph: the minimax QP against scipy, the method on minimax problems whose answer is
-known (in numpy, no rollout), its checkpoint round trip, and the tuner end to end on a tiny
-config (``objective.aggregate: "max"`` under L-BFGS)."""
+"""tuning.methods.epigraph: the minimax QP against scipy, the method on minimax problems whose
+answer is known (in numpy, no rollout), its checkpoint round trip, and the tuner end to end on a
+tiny config (``optimizer.method: "epigraph"``, ``objective.aggregate: "max"``)."""
 
 import numpy as np
 import pytest
 
-from tuning import epigraph
-from tuning.lbfgs import Settings
+from tuning.methods import epigraph
+from tuning.methods.lbfgs import Settings
 
 scipy_optimize = pytest.importorskip("scipy.optimize")
 
@@ -147,8 +147,9 @@ def test_checkpoint_round_trip():
 
 @pytest.mark.expensive
 def test_tune_max_is_the_epigraph(tmp_path):
-    """``dobjax tune`` with ``objective.aggregate: "max"`` runs the epigraph and lowers the
-    worst training cost; with goals it is refused in one line."""
+    """``dobjax tune`` with the method ``"epigraph"`` lowers the worst training cost; the
+    aggregate ``"max"`` under L-BFGS, the epigraph on another aggregate and the epigraph with
+    goals are refused in one line, naming the method to use."""
     from tests.helpers import TINY
     from tuning import config
     from tuning import tune as tunelib
@@ -157,17 +158,24 @@ def test_tune_max_is_the_epigraph(tmp_path):
     cfg = config.load(None, {**TINY, "simulation": {"horizon": 0.05},
                              "training": {"batch": 3, "heldout_batch": 2},
                              "lbfgs": {"iterations": 3},
-                             "objective": {"aggregate": "max"}})  # fmt: skip
+                             "objective": {"aggregate": "max"},
+                             "optimizer": {"method": "epigraph"}})  # fmt: skip
     doc = tunelib.tune(cfg, out=tmp_path / "g.json")
     h = doc["history"]
-    assert h["formulation"] == "epigraph"
+    assert h["method"] == "epigraph"
     assert h["final_cost"] < h["initial_cost"]
     rows = h["per_step"]
     assert all("active_scenarios" in r for r in rows)
     goal = {"metric": "rms_error", "stat": "mean", "bound": 1.0}
-    bad = config.load(None, {**cfg.to_dict(), "goals": [goal]})
-    with pytest.raises(UserError, match="aggregate"):
-        tunelib.tune(bad, out=tmp_path / "h.json")
+    refused = [
+        ({"goals": [goal]}, "goals need optimizer.method"),
+        ({"optimizer": {"method": "lbfgs"}}, 'minimised by optimizer.method "epigraph"'),
+        ({"objective": {"aggregate": "mean"}}, 'needs objective.aggregate "max"'),
+    ]
+    for over, match in refused:
+        with pytest.raises(UserError, match=match) as e:
+            config.load(None, {**cfg.to_dict(), **over})
+        assert "\n" not in str(e.value)
     assert not (tmp_path / "h.json").exists()
 
 

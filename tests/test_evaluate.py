@@ -27,7 +27,7 @@ from dobjax.metrics import from_summary
 from dobjax.sampling import sample_noise_at, sample_scenarios_at
 from dobjax.simulation import rollout_summary
 from tuning import cli, config, evaluate, gainset
-from tuning.objective import controller_for
+from tuning.registry import controller as controller_for
 
 pytestmark = pytest.mark.expensive
 

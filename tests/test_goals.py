@@ -11,7 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tuning import config, gainset, goals, lbfgs, tune
+from tuning import config, gainset, goals, tune
+from tuning.methods import lbfgs
+from tuning.problem import Problem, keys
 
 PEAK = {"metric": "max_abs_control", "stat": "max", "bound": [1250, 1000]}
 VARIATION = {"metric": "control_variation_per_s", "stat": "mean", "bound": [6800, 3300]}
@@ -191,16 +193,13 @@ def test_the_goals_jacobian_matches_finite_differences():
     row) against central differences of the goals' constraints, float64."""
     from jax.flatten_util import ravel_pytree
 
-    from tuning import parameterisation as pz
-    from tuning.objective import make_objective
-
     cfg = _job([{"metric": "control_variation_per_s", "stat": "mean", "bound": [4000, 3000]},
                 {"metric": "rms_error", "stat": "cvar", "alpha": 0.5, "bound": 0.2}])  # fmt: skip
-    obj = make_objective(cfg, config.distribution(cfg))
-    train = obj.sample(jax.random.PRNGKey(0))
-    z0 = obj.param.from_gains(pz.paper_gains(cfg.controller, cfg.plant))
+    obj = Problem.of(cfg)
+    train = obj.training
+    z0 = obj.start()
     x0, unravel = ravel_pytree(z0)
-    _, evaluate, _ = tune.lbfgs_programs(cfg, obj, train, x0, unravel, 1)
+    _, evaluate, _ = lbfgs.programs(obj, x0, unravel, 1)
     cost, grad, _, _, c, J = (np.asarray(a) for a in evaluate(x0[None]))
     goal = jax.jit(lambda x: obj.goal_loss(unravel(x), train)[2])
     np.testing.assert_allclose(np.asarray(goal(x0)), c[0], rtol=1e-12)
@@ -217,13 +216,10 @@ def test_the_goals_jacobian_matches_finite_differences():
 def _start_value(cfg, metric: str, stat: str):
     """The paper's gains' statistic of ``metric`` on ``cfg``'s training batch (a goal below it
     binds at the start)."""
-    from tuning import parameterisation as pz
-    from tuning.objective import make_objective
-
     probe = _job([{"metric": metric, "stat": stat, "bound": 1e9}])
-    obj = make_objective(probe, config.distribution(probe))
-    z0 = obj.param.from_gains(pz.paper_gains(cfg.controller, cfg.plant))
-    _, _, c = jax.jit(obj.goal_loss)(z0, obj.sample(tune._keys(cfg.seed)[0]))
+    obj = Problem.of(probe)
+    z0 = obj.start()
+    _, _, c = jax.jit(obj.goal_loss)(z0, obj.sample(keys(cfg.seed)[0]))
     return (1 - np.asarray(c)) * 1e9
 
 

@@ -1,4 +1,4 @@
-"""tuning.lbfgs on small problems in numpy: convergence, feasibility inside the line search,
+"""tuning.methods.lbfgs on small problems in numpy: convergence, feasibility inside the line search,
 clean ends (stall, failed search, non-finite values) and batched starts.
 
 The driver takes plain functions of a stack of points, so these tests need no rollout; the
@@ -8,7 +8,7 @@ tuner's programs are exercised end to end in test_tune_cli.py.
 import numpy as np
 import pytest
 
-from tuning import lbfgs
+from tuning.methods import lbfgs
 
 SETTINGS = lbfgs.Settings(iterations=200, first_step=0.1, stall_tol=1e-12, grad_tol=1e-9)
 

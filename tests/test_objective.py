@@ -14,7 +14,8 @@ from jax.flatten_util import ravel_pytree
 from dobjax.simulation import Summary
 from tuning import config
 from tuning import parameterisation as pz
-from tuning.objective import aggregate, make_objective, scenario_cost
+from tuning.objective import aggregate, scenario_cost
+from tuning.problem import Problem
 
 pytestmark = pytest.mark.expensive
 
@@ -176,7 +177,7 @@ def test_blocks_give_a_diverged_batch_the_gradient_of_steps(setup):
         else:
             simulation = {**OVERRIDES["simulation"], "checkpoint": policy}
             cfg = config.load(overrides={**OVERRIDES, "simulation": simulation})
-            obj = make_objective(cfg, config.distribution(cfg))
+            obj = Problem.of(cfg)
             z0 = obj.param.from_gains(pz.paper_gains("dob"))
             value_and_grad = jax.jit(jax.value_and_grad(obj.batch_loss, has_aux=True))
         mixed = diverging(sample(obj, 0), 1)
@@ -230,8 +231,10 @@ def test_auto_checkpoint_policy_follows_the_memory_of_the_batch():
 def _gradient_temp_bytes(policy: str) -> int:
     """XLA's estimate of the temporaries of the tuner's value_and_grad under ``policy``: 8
     scenarios of 2000 steps, where the carries dominate (compiled once per policy)."""
-    cfg = config.load(overrides={"simulation": {"horizon": 2.0, "checkpoint": policy}})
-    obj = make_objective(cfg, config.distribution(cfg), batch=8)
+    cfg = config.load(
+        overrides={"simulation": {"horizon": 2.0, "checkpoint": policy}, "training": {"batch": 8}}
+    )
+    obj = Problem.of(cfg)
     z0 = obj.param.from_gains(pz.paper_gains("dob"))
     vg = jax.jit(jax.value_and_grad(lambda z, s: obj.batch_loss(z, s)[0]))
     return vg.lower(z0, sample(obj, 0)).compile().memory_analysis().temp_size_in_bytes

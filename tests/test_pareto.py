@@ -61,7 +61,7 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path, capsys, flag
     png = tmp_path / "new" / "pareto.png"
     assert pareto.main([*flags, "--out", str(out), "--figure", str(png)]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and err.startswith("python -m tuning.pareto: error: "), err
+    assert "\n" not in err and err.startswith(f"{pareto.PROG}: error: "), err
     for w in words:
         assert w in err, err
     assert not (tmp_path / "new").exists()
@@ -91,7 +91,7 @@ def test_an_unknown_config_key_and_a_folder_as_out(tmp_path, capsys):
 
 def _one_line(capsys) -> str:
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and err.startswith("python -m tuning.pareto: error: "), err
+    assert "\n" not in err and err.startswith(f"{pareto.PROG}: error: "), err
     return err
 
 
@@ -191,10 +191,10 @@ def test_a_figure_that_cannot_be_written_is_refused_before_any_tune(
 
 
 def fake_tune(calls):
-    """A stand-in for tune.tune: the metric falls with the start's 'scale', the goal is met
+    """A stand-in for tune.run: the metric falls with the start's 'scale', the goal is met
     at 0.99 of its bound, the variables remember the call."""
 
-    def run(cfg, *, init_z=None, out, progress=None, keep=None, **kw):
+    def run(cfg, *, init_z=None, out, progress=None, **kw):
         n = len(calls)
         calls.append({"cfg": cfg, "init_z": init_z, "out": out})
         z = {"k": np.asarray([float(n)])}
@@ -203,8 +203,6 @@ def fake_tune(calls):
             {**g, "training": [0.99 * b for b in g["bound"]], "heldout": [1.02 * b for b in
              g["bound"]], "met": True} for g in goal
         ]  # fmt: skip
-        if keep is not None:
-            keep.update(train="train", heldout="heldout", z=z)
         doc = {
             "gains": {"k1": 1.0 + n},
             "variables": {"k": [float(n)]},
@@ -215,15 +213,15 @@ def fake_tune(calls):
         }  # fmt: skip
         if entries:
             doc["goals"] = entries
-        return doc
+        return tune.Job(doc, None, z)
 
     return run
 
 
 def test_the_sweep_runs_loosest_first_from_the_previous_point(tmp_path, tiny_config, monkeypatch):
     calls = []
-    monkeypatch.setattr(tune, "tune", fake_tune(calls))
-    monkeypatch.setattr(pareto, "measure", lambda cfg, keep: ([8000.0, 4000.0], [9000.0, math.nan]))
+    monkeypatch.setattr(tune, "run", fake_tune(calls))
+    monkeypatch.setattr(pareto, "measure", lambda cfg, job: ([8000.0, 4000.0], [9000.0, math.nan]))
     out, png = tmp_path / "r" / "p.json", tmp_path / "r" / "p.png"
     args = ["--config", str(tiny_config), "--metric", "control_variation_per_s", "--fractions",
             "0.5,0.9,0.7:0.6", "--steps", "3", "--out", str(out), "--figure", str(png)]  # fmt: skip
@@ -259,8 +257,8 @@ def test_bounds_replace_a_config_goal_on_the_same_metric(tmp_path, monkeypatch):
         {"metric": "control_variation_per_s", "stat": "mean", "bound": 1e9},
         {"metric": "max_abs_control", "stat": "max", "bound": 1e9}]}))  # fmt: skip
     calls = []
-    monkeypatch.setattr(tune, "tune", fake_tune(calls))
-    monkeypatch.setattr(pareto, "measure", lambda cfg, keep: ([1.0, 1.0], [1.0, 1.0]))
+    monkeypatch.setattr(tune, "run", fake_tune(calls))
+    monkeypatch.setattr(pareto, "measure", lambda cfg, job: ([1.0, 1.0], [1.0, 1.0]))
     out = tmp_path / "p.json"
     args = ["--config", str(cfg), "--metric", "control_variation_per_s", "--bounds", "5000:3000",
             "--no-warm-start", "--out", str(out)]  # fmt: skip
@@ -275,12 +273,12 @@ def test_bounds_replace_a_config_goal_on_the_same_metric(tmp_path, monkeypatch):
 def test_cold_points_keep_or_drop_the_continuation(tmp_path, monkeypatch):
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({**TINY, "training": {**TINY["training"], "continuation": True}}))
-    monkeypatch.setattr(pareto, "measure", lambda cfg, keep: ([1.0, 1.0], [1.0, 1.0]))
+    monkeypatch.setattr(pareto, "measure", lambda cfg, job: ([1.0, 1.0], [1.0, 1.0]))
     args = ["--config", str(cfg), "--metric", "rms_error", "--fractions", "0.5", "--out",
             str(tmp_path / "p.json"), "--no-warm-start"]  # fmt: skip
     for extra, constrained in (([], True), (["--no-continuation"], False)):
         calls = []
-        monkeypatch.setattr(tune, "tune", fake_tune(calls))
+        monkeypatch.setattr(tune, "run", fake_tune(calls))
         assert pareto.main([*args, *extra]) == 0
         assert [c["cfg"].training.continuation for c in calls] == [True, constrained]
         assert [c["init_z"] for c in calls] == [None, None]

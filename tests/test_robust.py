@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from tuning import cli, config, robust
+from tuning import cli, config, stages
 from tuning.config import ConfigError
 
 TINY = {
@@ -32,8 +32,8 @@ def test_bad_rounds_are_refused_in_one_line(training, match):
 
 
 def test_round_paths_sit_beside_the_output(tmp_path):
-    assert robust.round_path(tmp_path / "t.json", 0, 2) == tmp_path / "t.round0.json"
-    assert robust.round_path(tmp_path / "t.json", 2, 2) == tmp_path / "t.json"
+    assert stages.round_path(tmp_path / "t.json", 0, 2) == tmp_path / "t.round0.json"
+    assert stages.round_path(tmp_path / "t.json", 2, 2) == tmp_path / "t.json"
 
 
 @pytest.mark.slow  # a whole tune of two rounds (a minute): in .ci/run's -m slow step

@@ -1,4 +1,4 @@
-"""The tuning step on two CPU devices (``tuning.objective.spread_batch``), in a subprocess
+"""The tuning step on two CPU devices (``tuning.sharding.spread_batch``), in a subprocess
 that forces them: its cost and gradient are those of one device, the rollouts do run on both,
 and the exported step (``tuning.programs``) loads, runs and feeds its state back without a
 second compile."""
@@ -19,12 +19,15 @@ SCRIPT = textwrap.dedent(
     import json, logging, sys
     import jax, numpy as np
     jax.config.update("jax_enable_x64", True)
-    from tuning import config, objective, optimise, programs
+    from tuning import config, programs
+    from tuning.methods import adam as optimise
+    from tuning import problem as problems
+    from tuning.problem import Problem
     from tuning import parameterisation as pz
 
     cfg = config.load(None, {"simulation": {"horizon": 0.05, "dt": 0.001},
                              "training": {"batch": 4}})
-    obj = objective.make_objective(cfg, config.distribution(cfg))
+    obj = Problem.of(cfg)
     z0 = obj.param.from_gains(pz.paper_gains("dob"))
     train = obj.sample(jax.random.PRNGKey(0))
     out = {"devices": jax.device_count()}
@@ -35,10 +38,10 @@ SCRIPT = textwrap.dedent(
 
     v2, g2, info = value_and_grad()
     out["per_scenario_devices"] = len(info.per_scenario.sharding.device_set)
-    real = objective.spread_batch
-    objective.spread_batch = lambda tree: tree  # the same program on one device
+    real = problems.spread_batch
+    problems.spread_batch = lambda tree: tree  # the same program on one device
     v1, g1, _ = value_and_grad()
-    objective.spread_batch = real
+    problems.spread_batch = real
     out["value"] = [v2, v1]
     out["grad_rel"] = float(np.max(np.abs(g2 - g1)) / np.max(np.abs(g1)))
 
@@ -67,7 +70,7 @@ SCRIPT = textwrap.dedent(
     a, b = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(s.z)]) for s in states)
     out["loaded_equals_exported"] = bool(np.array_equal(a, b))
     out["step_devices"] = len(jax.tree.leaves(states[0].z)[0].sharding.device_set)
-    mixed = jax.jit(objective.spread_batch)({"a": np.ones((4, 3)), "s": np.ones(())})
+    mixed = jax.jit(problems.spread_batch)({"a": np.ones((4, 3)), "s": np.ones(())})
     out["mixed_devices"] = [len(mixed[k].sharding.device_set) for k in ("a", "s")]
     print("RESULT " + json.dumps(out))
     """

@@ -19,8 +19,9 @@ import pytest
 from helpers import run_cli
 
 from dobjax import paper
-from tuning import cli, config, gainset, lbfgs, tune
+from tuning import cli, config, gainset, tune
 from tuning import parameterisation as pz
+from tuning.methods import lbfgs
 
 pytestmark = pytest.mark.expensive
 

@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 from helpers import TINY
 
-from tuning import cli, config, gainset, io, limits, registry, tune
+from tuning import cli, config, gainset, io, limits, registry
 from tuning import parameterisation as pz
+from tuning.problem import keys
 
 pytestmark = pytest.mark.expensive
 
@@ -225,7 +226,7 @@ def test_whole_float_flags_are_integers():
 
 def test_seed_limit_leaves_room_for_derived_seeds():
     cfg = config.load(overrides={"seed": limits.SEED_LIMIT - 1})
-    tune._keys(cfg.seed)  # seed + 1 must not overflow
+    keys(cfg.seed)  # seed + 1 must not overflow
     assert cfg.seed + 1 < 2**31
     with pytest.raises(limits.SizeError, match="seed"):
         config.load(overrides={"seed": limits.SEED_LIMIT})

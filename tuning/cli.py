@@ -24,7 +24,9 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     if not (math.isfinite(args.horizon) and args.horizon > 0):
         raise UsageError(f"--horizon must be positive and finite, got {args.horizon}")
-    out = io.check_out_folder(args.out)  # a folder that can be written: before any simulation
+    out = io.check_out_path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {str(out)!r} exists and is not a folder")
     from dobjax import paper
 
     if args.config is not None:
@@ -127,7 +129,7 @@ def _reproduce_on_plant(args, cfg, out, t0) -> int:
 
 
 def cmd_tune(args) -> int:
-    from tuning import config, gainset, io, limits, tune
+    from tuning import config, gainset, io, limits, stages, tune
     from tuning.progress import Progress
 
     if args.seed is not None:
@@ -161,7 +163,7 @@ def cmd_tune(args) -> int:
             args.init, expect_controller=cfg.controller, expect_plant=cfg.plant
         )
     method = cfg.optimizer.method
-    total = tune.progress_steps(cfg) * tune.stages(cfg)  # the ideal stage or the robust rounds
+    total = stages.total_steps(cfg, stages.plan(cfg))  # every stage of the job
     # nothing exists yet: the folder is made at the first checkpoint, and on an error of the
     # user's (an infeasible start, found after the compile) what this run made is removed
     made = io.missing_folders(out.parent)
@@ -427,11 +429,28 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="small sizes (well under a minute)")
     b.add_argument("--out", default="out/bench.json", help="JSON file (default out/bench.json)")
     b.set_defaults(func=cmd_bench)
+
+    for name, (_, text) in DELEGATED.items():  # listed here; main() hands them their arguments
+        sub.add_parser(name, help=text, add_help=False)
     return p
+
+
+#: Commands with a command line of their own module (``python -m tuning.NAME`` runs it too):
+#: ``dobjax NAME ...`` hands the rest of the arguments to that module's ``main``.
+DELEGATED = {
+    "pareto": ("tuning.pareto", "sweep one goal's bound: the trade-off curve (docs/tradeoff.md)"),
+    "compare": ("tuning.compare", "run every tuning method per controller and seed, one table"),
+    "deploy": ("tuning.deploy", "the tuned gains under sample rate, limits and noise"),
+}
 
 
 def main(argv: list[str] | None = None) -> int:
     cpu_devices()  # before the parser, whose controller choices import JAX
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in DELEGATED:
+        import importlib
+
+        return importlib.import_module(DELEGATED[argv[0]][0]).main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_jax()

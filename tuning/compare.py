@@ -24,10 +24,22 @@ from pathlib import Path
 
 import numpy as np
 
-from tuning import io
+from tuning import io, methods, registry
 
-CONTROLLERS = ("dob", "computed_torque", "sliding_mode", "adaptive")
-METHODS = ("lbfgs", "adam", "cmaes")
+#: The controllers, in the registry's order.
+CONTROLLERS = registry.NAMES
+
+
+def methods_for(cfg=None) -> tuple[str, ...]:
+    """The methods (:mod:`tuning.methods`) that take a config (the default one by default): the
+    epigraph only the worst-case aggregate."""
+    from tuning import config
+
+    cfg = config.load() if cfg is None else cfg
+    return tuple(n for n, spec in methods.SPECS.items() if spec.check(cfg) is None)
+
+
+METHODS = methods_for()
 
 
 def run_one(work: Path, controller: str, method: str, seed: int, extra: list[str], label: str):
@@ -139,7 +151,7 @@ def figure(runs: list[dict], path: Path, controller: str = "dob") -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    colours = {"lbfgs": "C0", "adam": "C1", "cmaes": "C2"}
+    colours = {m: f"C{i}" for i, m in enumerate(methods.NAMES)}
     for method in METHODS:
         rs = [r for r in runs if r["controller"] == controller and r["method"] == method
               and not r["args"]]  # fmt: skip
@@ -169,7 +181,7 @@ def cmd_report(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tuning.compare", description=__doc__)
+    p = argparse.ArgumentParser(prog="dobjax compare", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run dobjax tune per controller, method and seed")
     r.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)

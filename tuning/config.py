@@ -20,14 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution, WaypointTask
-from tuning import io, limits, plants, registry, schema, tasks
+from tuning import io, limits, methods, plants, registry, schema, tasks
 from tuning.parameterisation import MAX_POLE_PERIOD, MAX_POLE_STEP
 from tuning.schema import (  # noqa: F401  (re-exported: the names other modules read here)
     AGGREGATES,
     CHECKPOINTS,
     MAX_INT,
     MAX_ITERATIONS,
-    MAX_LBFGS,
     METHODS,
     PHYSICAL_MAX,
     PHYSICAL_MIN,
@@ -247,6 +246,14 @@ def _robust_rounds(cfg: Config) -> None:
         )
 
 
+def _method(cfg: Config) -> None:
+    """What the config's method cannot honour (its spec's check: goals it cannot keep, an
+    aggregate it does not minimise)."""
+    problem = methods.get(cfg.optimizer.method).check(cfg)
+    if problem is not None:
+        raise ConfigError(f"config key 'optimizer.method' = \"{cfg.optimizer.method}\": {problem}")
+
+
 CROSS_CHECKS: tuple[Callable[[Config], None], ...] = (
     _seeds,
     _controller_on_plant,
@@ -257,6 +264,7 @@ CROSS_CHECKS: tuple[Callable[[Config], None], ...] = (
     check_simulable,
     _goals,
     _robust_rounds,
+    _method,
 )
 
 
@@ -300,8 +308,8 @@ def training_noise_distribution(cfg: Config) -> NoiseDistribution | None:
 
 
 def budget_key(method: str) -> tuple[str, str]:
-    """Where a method's budget lives in the config (what ``--steps`` sets)."""
-    return ("lbfgs", "iterations") if method == "lbfgs" else ("optimizer", "steps")
+    """Where a method's budget lives in the config (what ``--steps`` sets): its spec's."""
+    return methods.get(method).budget
 
 
 def budget(cfg: Config) -> int:

@@ -135,17 +135,12 @@ def steady_peaks(n: int = 64) -> str:
     deployable config is sized from)."""
     import jax
 
-    from dobjax import simulation
-    from dobjax.sampling import sample_scenarios
-    from tuning.registry import controller
+    from tuning.problem import Problem
 
-    cfg = cfglib.load()
-    scenarios = sample_scenarios(cfglib.distribution(cfg), tune._keys(cfg.seed)[1], n)
+    problem = Problem.of(cfglib.load(None, {"training": {"heldout_batch": n}}))
     gains = gainset.read(IDEAL_GAINS)[2]
-    ctl = controller("dob", plant="arm")
-    loop = simulation.ClosedLoop(ctl)
-    run = jax.jit(jax.vmap(lambda sc: simulation.simulate(loop, gains, sc, horizon=5.0).u))
-    u = np.abs(np.asarray(run(scenarios)))
+    run = jax.jit(jax.vmap(lambda sc: problem.rollout(gains, sc).u))
+    u = np.abs(np.asarray(run(problem.heldout)))
     lines = []
     for a, b in ((0.0, 0.2), (0.2, 1.0), (1.0, 5.0)):
         peak = u[:, round(a / 1e-3) : round(b / 1e-3) + 1].max(axis=1)
@@ -271,7 +266,7 @@ def figure(doc: dict[str, Any], path: Path) -> Path:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tuning.deploy", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="dobjax deploy", description=__doc__.split("\n")[0])
     p.add_argument("--scenarios", type=int, default=1000)
     p.add_argument(
         "--periods", type=float, nargs="*", default=[1, 2, 5, 10],

@@ -1,7 +1,9 @@
 """One driver for every tuner: a method is an init/step pair over a state, the driver runs it.
 
-A tuning method (L-BFGS :class:`tuning.lbfgs.Tuner`, Adam :class:`tuning.optimise.Tuner`,
-CMA-ES :class:`tuning.cmaes.Tuner`) implements :class:`Method`, in the manner of optimistix's
+A tuning method (L-BFGS :class:`tuning.methods.lbfgs.Tuner`, Adam
+:class:`tuning.methods.adam.Tuner`, CMA-ES :class:`tuning.methods.cmaes.Tuner`, the epigraph
+:class:`tuning.methods.epigraph.Tuner`: the specs of :mod:`tuning.methods`) implements
+:class:`Method`, in the manner of optimistix's
 ``init`` / ``step`` / ``terminate``:
 
 - ``compile()`` builds its programs (the driver times it: the summary's ``compile_s``);

@@ -12,9 +12,9 @@ Each axis of each goal is one constraint of the tuner,
 
 differentiable through the rollout like the cost (:func:`values` of the per-scenario metrics,
 the diverged scenarios left out of the statistic). L-BFGS keeps them with its structural
-constraints (:mod:`tuning.lbfgs`), Adam joins them to its barrier and rejects a step that
-leaves them (:mod:`tuning.optimise`), CMA-ES ranks a candidate that violates one after every
-feasible one (:mod:`tuning.cmaes`). A start outside is first brought inside by minimising
+constraints (:mod:`tuning.methods.lbfgs`), Adam joins them to its barrier and rejects a step that
+leaves them (:mod:`tuning.methods.adam`), CMA-ES ranks a candidate that violates one after every
+feasible one (:mod:`tuning.methods.cmaes`). A start outside is first brought inside by minimising
 :func:`violation`. :func:`report` gives the gain file's ``goals`` list and :func:`unmet` the
 reason a run that could not meet them ends with.
 """

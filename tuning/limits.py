@@ -22,6 +22,7 @@ import math
 import os
 from typing import TYPE_CHECKING
 
+from tuning import methods
 from tuning.errors import UserError
 
 if TYPE_CHECKING:
@@ -148,11 +149,11 @@ def tune_bytes(cfg: Config) -> float:
     sim, t = cfg.simulation, cfg.training
     n = steps(sim.horizon, sim.dt)
     batch, heldout = t.batch, t.heldout_batch
-    method = cfg.optimizer.method
+    spec = methods.get(cfg.optimizer.method)
+    points, _ = spec.parallel(cfg)
     base = (batch + heldout) * SCENARIO_BYTES
-    if method == "cmaes":
-        return base + cfg.cmaes.popsize * batch * SCENARIO_BYTES
-    points = cfg.lbfgs.starts if method == "lbfgs" else 1
+    if spec.forward_only:
+        return base + points * batch * SCENARIO_BYTES
     policy = checkpoint_policy(sim.checkpoint, batch, sim.horizon, sim.dt)
     per = gradient_bytes_per_scenario(policy, n) + SCENARIO_BYTES
     return base + points * batch * per
@@ -196,8 +197,7 @@ def check_tune(cfg: Config) -> None:
     )  # fmt: skip
     t = cfg.training
     method = cfg.optimizer.method
-    par = {"lbfgs": f", {cfg.lbfgs.starts} starts", "adam": "",
-           "cmaes": f", population {cfg.cmaes.popsize}"}[method]  # fmt: skip
+    _, par = methods.get(method).parallel(cfg)
     check_memory(
         f"tune ({method}, batch {t.batch}, held-out {t.heldout_batch}{par}, {n} steps)",
         tune_bytes(cfg),

@@ -21,8 +21,8 @@ per axis and kind (positive = satisfied), and :func:`slack` is the smallest entr
   two roots meet, where ``1 - |pole| / max_pole`` has a kink of infinite slope (a step the
   line search linearises would cross it unseen).
 
-The tuners keep them: L-BFGS (:mod:`tuning.lbfgs`) inside its line search, Adam
-(:mod:`tuning.optimise`) by backtracking along each update, CMA-ES by ranking infeasible
+The tuners keep them: L-BFGS (:mod:`tuning.methods.lbfgs`) inside its line search, Adam
+(:mod:`tuning.methods.adam`) by backtracking along each update, CMA-ES by ranking infeasible
 candidates last.
 """
 
@@ -383,7 +383,7 @@ def slack(param: Parameterisation, z, *, max_pole: float, min_margin: float) -> 
 def barrier(param: Parameterisation, z, *, max_pole: float, min_margin: float) -> Array:
     """``-log`` of each constraint's slack (pole speed, and the K_o margin where there is one).
 
-    Adam (:mod:`tuning.optimise`) adds it, weighted, to the cost so that its gradient slides
+    Adam (:mod:`tuning.methods.adam`) adds it, weighted, to the cost so that its gradient slides
     along a constraint instead of pushing into it; its backtracking keeps the constraints.
     """
     tiny = jnp.finfo(jnp.result_type(float)).tiny

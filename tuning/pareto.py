@@ -49,7 +49,7 @@ from typing import Any
 
 from tuning.errors import UsageError, UserError
 
-PROG = "python -m tuning.pareto"
+PROG = "dobjax pareto"
 UNCONSTRAINED = "unconstrained"
 
 
@@ -123,16 +123,14 @@ def _loosest_first(values: list) -> list:
     return sorted(values, key=lambda v: -min(v) if isinstance(v, list) else -v)
 
 
-def measure(cfg, keep: dict) -> tuple[list[float], list[float]]:
+def measure(cfg, job) -> tuple[list[float], list[float]]:
     """The training and held-out statistic of the last goal of ``cfg`` (the swept one) for the
-    variables and batches a tune left in ``keep``: :func:`tuning.tune.goal_report`, forward
+    variables of a finished tune (:class:`tuning.tune.Job`), on the job's batches: forward
     rollouts only."""
-    from tuning import config as cfglib
-    from tuning import tune
-    from tuning.objective import make_objective
+    from tuning.problem import Problem
 
-    objective = make_objective(cfg, cfglib.distribution(cfg))
-    entries, _ = tune.goal_report(cfg, objective, keep["z"], keep["train"], keep["heldout"])
+    problem = Problem(cfg, extra=job.problem.extra)
+    entries, _ = problem.goal_report(job.z)
     return entries[-1]["training"], entries[-1]["heldout"]
 
 
@@ -185,7 +183,7 @@ def sweep(
     called after each point; ``progress(text)`` before each; ``tune_progress(label, total)``
     returns the ``progress`` callback of that point's tune. Without ``warm``, ``continuation``
     (when given) sets ``training.continuation`` of the constrained points."""
-    from tuning import plants, tune
+    from tuning import plants, stages, tune
 
     if (fractions is None) == (bounds is None):
         raise UsageError("give either fractions or bounds")
@@ -198,21 +196,18 @@ def sweep(
     points: list[dict] = []
 
     def run(cfg, label, init):
-        keep: dict = {}
         cb = None
         if tune_progress is not None:
-            cb = tune_progress(label, tune.progress_steps(cfg) * tune.stages(cfg))
+            cb = tune_progress(label, stages.total_steps(cfg, stages.plan(cfg)))
         t0 = time.perf_counter()
-        doc = tune.tune(
-            cfg, init_z=init, out=work / f"point{len(points)}.json", progress=cb, keep=keep
-        )
-        return doc, keep, time.perf_counter() - t0
+        job = tune.run(cfg, init_z=init, out=work / f"point{len(points)}.json", progress=cb)
+        return job.doc, job, time.perf_counter() - t0
 
     say(f"point 1/{total}: {UNCONSTRAINED}")
-    doc, keep, wall = run(cfg0, UNCONSTRAINED, init_z)
+    doc, job, wall = run(cfg0, UNCONSTRAINED, init_z)
     placeholder = goal_json(metric, stat, alpha, [1.0] * n)
     final_cfg = config_with(base, placeholder, continuation=False)
-    training, heldout = measure(final_cfg, keep)
+    training, heldout = measure(final_cfg, job)
     start0 = "the config's start" if init_z is None else "the given start"
     points.append(
         _point(
@@ -236,7 +231,7 @@ def sweep(
         )
     if on_point is not None:
         on_point(points)
-    z_prev = keep["z"]
+    z_prev = job.z
     for i, s in enumerate(steps):
         if fractions is not None:
             f = [s] * n if not isinstance(s, list) else s
@@ -251,7 +246,7 @@ def sweep(
         cfg = config_with(base, goal, continuation=False if warm else continuation)
         say(f"point {i + 2}/{total}: bound {', '.join(f'{b:.5g}' for b in bound)}")
         init = z_prev if warm else init_z
-        doc, keep, wall = run(cfg, label, init)
+        doc, job, wall = run(cfg, label, init)
         entry = doc["goals"][-1]
         start = f"point {i + 1}'s gains" if warm else start0
         points.append(
@@ -270,7 +265,7 @@ def sweep(
         )
         if on_point is not None:
             on_point(points)
-        z_prev = keep["z"]
+        z_prev = job.z
     return points
 
 

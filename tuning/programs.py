@@ -208,3 +208,18 @@ def _ahead(jitted: Callable) -> Callable:
 
     run.compile = ahead
     return run
+
+
+def batch_digest(batch) -> str:
+    """SHA-256 of a batch's arrays: the tuner's programs close over their training batch, so
+    the program cache keys on it beside the config (a robust round tunes one config on a larger
+    batch)."""
+    import jax
+    import numpy as np
+
+    h = hashlib.sha256()
+    for leaf in jax.tree.leaves(batch):
+        a = np.asarray(leaf)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()

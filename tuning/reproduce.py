@@ -71,18 +71,21 @@ def _relative_change(a: dobjax.Metrics, b: dobjax.Metrics) -> float:
     return worst
 
 
-def simulate(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HORIZON, plant=None):
+def run_setup(setup: paper.Setup, scenario, dt: float, horizon: float = paper.HORIZON, plant=None):
     """One jitted rollout and its metrics (on ``plant``, the arm by default)."""
+
+    from tuning.problem import Rollout
 
     loop = (
         dobjax.ClosedLoop(setup.controller)
         if plant is None
         else dobjax.ClosedLoop(setup.controller, plant)
     )
+    rollout = Rollout(loop, horizon, dt)
 
     @functools.partial(jax.jit, compiler_options=programs.quick_compile_options())
     def run(gains, scenario):
-        traj = dobjax.simulate(loop, gains, scenario, horizon=horizon, dt=dt)
+        traj = rollout(gains, scenario)
         return traj, dobjax.compute_metrics(traj, inputs=True)
 
     return run(setup.gains, scenario)
@@ -105,10 +108,10 @@ def reproduce(
     for name, setup in setups.items():
         if progress is not None:
             progress(name)
-        traj, m = simulate(setup, scenario, setup.dt, horizon, plant)
+        traj, m = run_setup(setup, scenario, setup.dt, horizon, plant)
         change = None
         if check_step and not bool(m.diverged):
-            _, m_fine = simulate(setup, scenario, setup.dt / 4, horizon, plant)
+            _, m_fine = run_setup(setup, scenario, setup.dt / 4, horizon, plant)
             change = _relative_change(m, m_fine)
         results[name] = Result(
             name, setup.description, setup.dt, _to_numpy(traj), _metrics_dict(m), change

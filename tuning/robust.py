@@ -13,14 +13,14 @@ last round's gains); ``history.robust_rounds`` records, per round, the costs of 
 of the worst cases found and the held-out mean and worst case (mean RMS error, largest RMS error
 and largest ``J``).
 
-The rounds' own checkpoints sit beside ``out`` (``<out>.round<r>.json.ckpt.npz``): a
-``--resume`` repeats finished rounds from them without a step, and :func:`tuning.tune.tune`
-removes them when the job ends.
+The rounds are stages of the job's plan (:mod:`tuning.stages`): a tune, then a
+:class:`~tuning.stages.RobustRound` that adds the worst cases, then the next tune; each tune keeps
+its checkpoint beside ``out`` (``<out>.round<r>.json.ckpt.npz``), and a resumed job skips the
+finished stages.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -28,45 +28,28 @@ import jax.numpy as jnp
 import numpy as np
 
 from dobjax import sampling
-from tuning import config as cfglib
 from tuning import worstcase
-from tuning.objective import NoisyBatch, make_objective
-from tuning.schema import Config
-
-
-def round_path(out: Path, r: int, rounds: int) -> Path:
-    """Where round ``r`` of ``rounds`` keeps its checkpoint: ``out`` for the last round."""
-    out = Path(out)
-    if r == rounds:
-        return out
-    return out.with_name(f"{out.stem}.round{r}{out.suffix or '.json'}")
-
-
-def _concat(a, b):
-    if b is None:
-        return a
-    return jax.tree.map(lambda x, y: jnp.concatenate([jnp.asarray(x), jnp.asarray(y)]), a, b)
+from tuning.objective import NoisyBatch
+from tuning.problem import Problem, size
 
 
 def _row(batch, i: int):
     return jax.tree.map(lambda a: a[i], batch)
 
 
-def worst_cases(cfg: Config, z, train, k: int) -> tuple[Any, dict[str, Any]]:
-    """The ``k`` worst cases found from the costliest scenarios of ``train`` under the variables
-    ``z`` (a batch like ``train``: scenarios, or a :class:`~tuning.objective.NoisyBatch`), and
-    what the round records of the search."""
-    dist = cfglib.distribution(cfg)
-    objective = make_objective(cfg, dist)
-    _, info = jax.jit(objective.batch_loss)(z, train)
-    J = np.asarray(info.per_scenario, float)
+def worst_cases(problem: Problem, z, k: int) -> tuple[Any, dict[str, Any]]:
+    """The ``k`` worst cases found from the costliest scenarios of the problem's training batch
+    under the variables ``z`` (a batch like it: scenarios, or a
+    :class:`~tuning.objective.NoisyBatch`), and what the round records of the search."""
+    train, dist = problem.training, problem.dist
+    J = problem.per_scenario(z, train)
     order = [int(i) for i in np.lexsort((np.arange(J.size), -J))[:k]]
     scenarios, noise = (train.scenarios, train.noise) if isinstance(train, NoisyBatch) else (
         train, None)  # fmt: skip
-    gains = jax.tree.map(np.asarray, objective.param.to_gains(z))
+    gains = jax.tree.map(np.asarray, problem.param.to_gains(z))
     starts = [sampling.unit_of(dist, _row(scenarios, i)) for i in order]
     noises = None if noise is None else [_row(noise, i) for i in order]
-    ascents = worstcase.ascend(worstcase.problem_of(cfg), [gains] * k, starts, noises)
+    ascents = worstcase.ascend(problem, [gains] * k, starts, noises)
     found = jax.vmap(lambda u: sampling.scenario_at(dist, u))(
         jax.tree.map(lambda *a: jnp.stack(a), *[a.u for a in ascents])
     )
@@ -81,48 +64,25 @@ def worst_cases(cfg: Config, z, train, k: int) -> tuple[Any, dict[str, Any]]:
     return found, record
 
 
-def heldout_worst(cfg: Config, z, heldout) -> dict[str, Any]:
+def heldout_worst(problem: Problem, z) -> dict[str, Any]:
     """The largest per-scenario cost ``J`` of the held-out batch under ``z`` (the penalty for a
     diverged scenario), and where it is."""
-    dist = cfglib.distribution(cfg)
-    objective = make_objective(cfg, dist)
-    _, info = jax.jit(objective.batch_loss)(z, heldout)
-    J = np.asarray(info.per_scenario, float)
+    J = problem.per_scenario(z, problem.heldout)
     i = int(np.argmax(J))
     return {"worst_cost": float(J[i]), "worst_index": i, "mean_cost": float(np.mean(J))}
 
 
-def tune_rounds(cfg: Config, *, tune_once, init_z, start_z, out: Path, resume: bool,
-                progress, stop_after) -> dict[str, Any]:  # fmt: skip
-    """The rounds of the module docstring; ``tune_once(cfg, init_z=, start_z=, out=, resume=,
-    progress=, stop_after=, extra=)`` is one plain tune with ``extra`` training scenarios
-    (:func:`tuning.tune._tune`) returning its document and its batches. Returns the last
-    round's document with ``history.robust_rounds``, or ``{}`` if ``stop_after`` interrupted a
-    round."""
-    rounds, k = cfg.training.worst_case_rounds, cfg.training.worst_cases
-    extra, z, rows, doc = None, init_z, [], {}
-    for r in range(rounds + 1):
-        doc, batches = tune_once(
-            cfg, init_z=z, start_z=start_z, out=round_path(out, r, rounds), resume=resume,
-            progress=progress, stop_after=stop_after, extra=extra,
-        )  # fmt: skip
-        if not doc:
-            return {}
-        train, heldout, z = batches
-        tuned = doc["heldout"]["tuned"]
-        row = {
-            "round": r,
-            "training_batch": int(jax.tree.leaves(train)[0].shape[0]),
-            "final_cost": doc["history"].get("final_cost"),
-            "heldout_rms_error": tuned["rms_error"],
-            "heldout_max_rms_error": tuned["max_rms_error"],
-            "heldout_diverged": tuned["diverged"],
-            **heldout_worst(cfg, z, heldout),
-        }
-        if r < rounds:
-            found, record = worst_cases(cfg, z, train, k)
-            row.update(record)
-            extra = _concat(extra, found) if extra is not None else found
-        rows.append(row)
-    doc["history"]["robust_rounds"] = rows
-    return doc
+def round_row(problem: Problem, z, r: int, record: dict) -> dict[str, Any]:
+    """Round ``r``'s entry of ``history.robust_rounds``: the size of its training batch, the
+    final cost of its tune (``record``, :func:`tuning.stages.record`) and the held-out mean and
+    worst case of its gains."""
+    tuned = problem.report(problem.param.to_gains(z), problem.heldout)
+    return {
+        "round": r,
+        "training_batch": size(problem.training),
+        "final_cost": record["summary"].get("final_cost"),
+        "heldout_rms_error": tuned["rms_error"],
+        "heldout_max_rms_error": tuned["max_rms_error"],
+        "heldout_diverged": tuned["diverged"],
+        **heldout_worst(problem, z),
+    }

@@ -24,39 +24,59 @@ the plant's parameters) a read-only :class:`FrozenDict`.
 # ruff: noqa: RUF009  (the fields' defaults are field() declarations, made by key() and section())
 from __future__ import annotations
 
-import copy
 import functools
+import inspect
 import json
-import math
 import sys
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, field, fields, is_dataclass
-from typing import Any, TypeVar
+from dataclasses import dataclass, fields
+from typing import Any
 
 from dobjax import simulation
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution, TaskJitter
-from tuning import plants, registry, tasks
-from tuning.errors import UserError
+from tuning import methods, plants, registry, tasks
+from tuning.keys import (  # noqa: F401  (re-exported: the names other modules read here)
+    _DOC,
+    _KEY,
+    _SECTION,
+    MAX_INT,
+    MAX_ITERATIONS,
+    SPREAD,
+    SPREAD_MAX,
+    Among,
+    Check,
+    Choice,
+    ConfigError,
+    Context,
+    Flag,
+    FlagOrChoice,
+    FrozenDict,
+    Key,
+    Nullable,
+    Number,
+    Section,
+    _bounds,
+    freeze,
+    key,
+    number,
+    section,
+    show,
+    to_json,
+    within,
+)
 from tuning.parameterisation import MAX_POLE_PERIOD, MAX_POLE_STEP
-
-
-class ConfigError(UserError, ValueError):
-    """An invalid configuration; the message names the key."""
-
 
 #: A range as the JSON writes it: a number (fixed), ``(low, high)`` (uniform) or
 #: ``{"low": .., "high": .., "log": ..}`` (log-uniform where ``log`` is true).
 RangeSpec = float | tuple[float, float] | Mapping[str, Any]
 
 AGGREGATES = ("mean", "cvar", "max")
-METHODS = ("lbfgs", "adam", "cmaes")
+#: The tuning methods' names (:mod:`tuning.methods`, the one place that lists them).
+METHODS = methods.NAMES
 SCHEDULES = ("constant", "cosine")
 # reverse-mode policies besides true / false: those of dobjax.simulation.rollout_summary, and
 # "auto", which lets tuning.objective pick by the memory of the batch
 CHECKPOINTS = ("auto", *(c for c in simulation.CHECKPOINTS if isinstance(c, str)))
-
-#: The largest integer a config takes (a JSON integer beyond it does not fit a float64 exactly).
-MAX_INT = 2**53
 
 # -- ranges that can be simulated (docs/validation.md)
 
@@ -69,214 +89,9 @@ PHYSICAL_MIN = 1e-6
 #: The largest weight or penalty of the cost: a batch's sum of weighted squared errors and its
 #: gradient stay far from float64's 1.8e308.
 WEIGHT_MAX = 1e9
-#: The largest CMA-ES sigma0 and L-BFGS start_spread: a standard deviation in the unconstrained
-#: (logarithmic) variables; e^100 is beyond any gain.
-SPREAD_MAX = 100.0
-#: Optimiser budgets (steps, iterations): the history keeps one row per step.
-MAX_ITERATIONS = 10**6
-#: The most L-BFGS memory pairs and line-search trials.
-MAX_LBFGS = 1000
 
 _SIMULABLE = "beyond it a float64 rollout overflows or loses all precision"
 _OVERFLOW = "the cost of a batch and its gradient would overflow float64"
-_SPREAD = "a standard deviation of the logarithmic gains; e^100 is beyond any gain"
-
-
-# ----------------------------------------------------------------------------- frozen JSON
-
-
-class FrozenDict(Mapping[str, Any]):
-    """A read-only, hashable mapping in its keys' order (a JSON object inside a :class:`Config`);
-    equal to a dict of the same items."""
-
-    __slots__ = ("_items",)
-
-    def __init__(self, items: Mapping[str, Any] | None = None) -> None:
-        self._items = dict(items or {})
-
-    def __getitem__(self, key: str) -> Any:
-        return self._items[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._items)
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-    def __hash__(self) -> int:
-        return hash(frozenset(self._items.items()))
-
-    def __repr__(self) -> str:
-        return f"FrozenDict({self._items!r})"
-
-
-def freeze(value: Any) -> Any:
-    """A JSON value with its lists as tuples and its objects as :class:`FrozenDict`."""
-    if isinstance(value, Mapping):
-        return FrozenDict({k: freeze(v) for k, v in value.items()})
-    if isinstance(value, list | tuple):
-        return tuple(freeze(v) for v in value)
-    return value
-
-
-def to_json(value: Any) -> Any:
-    """The JSON form of a section or a frozen value: dicts and lists, new ones every call."""
-    if is_dataclass(value):
-        return {f.name: to_json(getattr(value, f.name)) for f in fields(value)}
-    if isinstance(value, Mapping):
-        return {k: to_json(v) for k, v in value.items()}
-    if isinstance(value, tuple):
-        return [to_json(v) for v in value]
-    return value
-
-
-def show(v, limit: int = 60) -> str:
-    """A value in an error message: its JSON, cut to ``limit`` characters."""
-    try:
-        text = json.dumps(v)
-    except (ValueError, TypeError, RecursionError):
-        text = repr(v)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-# ----------------------------------------------------------------------------- checks
-
-
-class Context:
-    """What the walk knows so far: the parsed value of every key walked, by dotted key (the
-    plant's :class:`~tuning.plants.PlantSpec` under ``"plant"``, the controller's
-    :class:`~tuning.registry.Entry` under ``"controller"``)."""
-
-    def __init__(self) -> None:
-        self.values: dict[str, Any] = {}
-
-    @property
-    def plant(self) -> plants.PlantSpec:
-        return self.values["plant"]
-
-
-class Check:
-    """How one key's JSON value is checked: :meth:`parse` returns ``(json, value)``, the JSON
-    form to record (whole numbers as ints) and the domain value; :meth:`describe` is its type
-    and range for the table of keys."""
-
-    def parse(self, v, key: str, ctx: Context) -> tuple[Any, Any]:
-        raise NotImplementedError
-
-    def describe(self) -> str:
-        raise NotImplementedError
-
-
-def number(v, key: str, *, positive=False, nonneg=False, integer=False) -> float:
-    """A JSON number (not a boolean), finite, whole where ``integer``; errors name the key."""
-    if isinstance(v, bool) or not isinstance(v, int | float):
-        raise ConfigError(f"config key '{key}' must be a number, got {show(v)}")
-    if isinstance(v, int) and abs(v) > MAX_INT:
-        raise ConfigError(f"config key '{key}' is too large, got {show(v)}")
-    if not math.isfinite(v):
-        raise ConfigError(f"config key '{key}' must be finite, got {v}")
-    if integer and int(v) != v:
-        raise ConfigError(f"config key '{key}' must be a whole number, got {v}")
-    if positive and not v > 0:
-        raise ConfigError(f"config key '{key}' must be positive, got {v}")
-    if nonneg and v < 0:
-        raise ConfigError(f"config key '{key}' must not be negative, got {v}")
-    return int(v) if integer else float(v)
-
-
-def within(v: float, key: str, bounds: tuple[float, float, str] | None) -> None:
-    """``low <= v <= high`` of ``bounds = (low, high, why)``, if any."""
-    if bounds is not None and not bounds[0] <= v <= bounds[1]:
-        low, high, why = bounds
-        raise ConfigError(f"config key '{key}' = {v:g} is outside [{low:g}, {high:g}]: {why}")
-
-
-def _bounds(positive: bool, nonneg: bool, bounds: tuple | None) -> str:
-    """The range of a number in words, for the table of keys."""
-    low, high = (None, None) if bounds is None else bounds[:2]
-    if positive and (low is None or low <= 0):
-        return " > 0" + ("" if high is None else f", at most {high:g}")
-    if nonneg and (low is None or low < 0):
-        return " >= 0" if high is None else f" in [0, {high:g}]"
-    return "" if low is None else f" in [{low:g}, {high:g}]"
-
-
-@dataclass(frozen=True)
-class Number(Check):
-    """A number; ``whole``: a whole number, recorded as an int (JSON's ``16.0`` is ``16``).
-    ``at_least``, ``below``: bounds of their own message; ``within``: ``(low, high, why)``, the
-    range a rollout can simulate; ``limit``: ``(high, why)``, a size's limit."""
-
-    positive: bool = False
-    nonneg: bool = False
-    whole: bool = False
-    at_least: int | None = None
-    below: float | None = None
-    within: tuple[float, float, str] | None = None
-    limit: tuple[float, str] | None = None
-
-    def parse(self, v, key, ctx):
-        x = number(v, key, positive=self.positive, nonneg=self.nonneg, integer=self.whole)
-        if self.at_least is not None and x < self.at_least:
-            raise ConfigError(f"config key '{key}' must be at least {self.at_least}, got {x}")
-        if self.below is not None and not x < self.below:
-            raise ConfigError(
-                f"config key '{key}' must be in [{0 if self.nonneg else '-inf'}, {self.below:g})"
-                f", got {x}"
-            )
-        if self.limit is not None and x > self.limit[0]:
-            raise ConfigError(
-                f"config key '{key}' = {x:g} is beyond the limit of {self.limit[0]:g} "
-                f"({self.limit[1]})"
-            )
-        within(v, key, self.within)
-        return (x if self.whole else v), x
-
-    def describe(self):
-        text = "whole number" if self.whole else "number"
-        text += _bounds(self.positive, self.nonneg, self.within)
-        if self.at_least is not None:
-            text += f", at least {self.at_least}"
-        if self.below is not None:
-            text += f", below {self.below:g}"
-        if self.limit is not None:
-            text += f", at most {self.limit[0]:g}"
-        return text
-
-
-@dataclass(frozen=True)
-class Nullable(Check):
-    """``null``, or what ``inner`` takes."""
-
-    inner: Check
-
-    def parse(self, v, key, ctx):
-        return (None, None) if v is None else self.inner.parse(v, key, ctx)
-
-    def describe(self):
-        return f"null or {self.inner.describe()}"
-
-
-@dataclass(frozen=True)
-class Choice(Check):
-    """One of ``options`` (or of ``names()``, for the plants and controllers known at the time);
-    ``lookup`` gives the domain value of a name."""
-
-    options: tuple = ()
-    names: Callable[[], tuple] | None = None
-    lookup: Callable[[str], Any] | None = None
-
-    def choices(self) -> tuple:
-        return self.names() if self.names is not None else self.options
-
-    def parse(self, v, key, ctx):
-        options = self.choices()
-        if not isinstance(v, str | bool | int | float | type(None)) or v not in options:
-            raise ConfigError(f"config key '{key}' must be one of {list(options)}, got {show(v)}")
-        return v, (v if self.lookup is None else self.lookup(v))
-
-    def describe(self):
-        return "one of " + ", ".join(f"`{json.dumps(o)}`" for o in self.choices())
 
 
 @dataclass(frozen=True)
@@ -291,59 +106,6 @@ class PlantChoice(Choice):
 
     def describe(self):
         return super().describe() + ', or `{"urdf": "path/to/robot.urdf"}` (docs/urdf.md)'
-
-
-@dataclass(frozen=True)
-class Flag(Check):
-    """``true`` or ``false`` (``got``: the message shows the value)."""
-
-    got: bool = True
-
-    def parse(self, v, key, ctx):
-        if not isinstance(v, bool):
-            tail = f", got {show(v)}" if self.got else ""
-            raise ConfigError(f"config key '{key}' must be true or false{tail}")
-        return v, v
-
-    def describe(self):
-        return "true or false"
-
-
-@dataclass(frozen=True)
-class FlagOrChoice(Check):
-    """``true``, ``false`` or one of ``options`` (the reverse-mode policy)."""
-
-    options: tuple
-
-    def parse(self, v, key, ctx):
-        if not (isinstance(v, bool) or (isinstance(v, str) and v in self.options)):
-            raise ConfigError(
-                f"config key '{key}' must be true, false, "
-                + ", ".join(json.dumps(c) for c in self.options) + f", got {show(v)}"
-            )  # fmt: skip
-        return v, v
-
-    def describe(self):
-        return "true, false or one of " + ", ".join(f"`{json.dumps(o)}`" for o in self.options)
-
-
-@dataclass(frozen=True)
-class Among(Check):
-    """One of a few whole numbers, in ``unit``."""
-
-    values: tuple[int, ...]
-    unit: str
-
-    def parse(self, v, key, ctx):
-        if isinstance(v, bool) or v not in self.values:
-            raise ConfigError(
-                f"config key '{key}' must be {' or '.join(map(str, self.values))} ({self.unit}), "
-                f"got {json.dumps(v)}"
-            )
-        return v, int(v)
-
-    def describe(self):
-        return " or ".join(map(str, self.values)) + f" ({self.unit})"
 
 
 @dataclass(frozen=True)
@@ -532,74 +294,6 @@ class TaskDisturbance(Check):
         )
 
 
-# ----------------------------------------------------------------------------- declarations
-
-
-@dataclass(frozen=True)
-class Key:
-    """One config key: its ``default`` (a JSON value, or a function of the
-    :class:`~tuning.plants.PlantSpec` for the keys that depend on the plant), its ``check``,
-    its one-line description, and ``fill``, the value a ``null`` stands for (a function of the
-    walk's :class:`Context`)."""
-
-    default: Any
-    check: Check
-    doc: str
-    fill: Callable[[Context], Any] | None = None
-
-    def default_for(self, spec: plants.PlantSpec) -> Any:
-        d = self.default(spec) if callable(self.default) else self.default
-        return copy.deepcopy(d)
-
-
-_KEY, _SECTION, _DOC = "key", "section", "doc"
-
-
-def key(default, check: Check, doc: str, *, fill=None):
-    """A field declared as a config key (:class:`Key`)."""
-    return field(metadata={_KEY: Key(default, check, doc, fill)})
-
-
-def section(cls: type[Section], doc: str):
-    """A field holding a section of the config."""
-    return field(metadata={_SECTION: cls, _DOC: doc})
-
-
-S = TypeVar("S", bound="Section")
-
-
-@dataclass(frozen=True)
-class Section:
-    """A section of the config; its fields are the section's JSON keys, in their order, each
-    declared by :func:`key` or :func:`section`."""
-
-    @classmethod
-    def from_dict(cls: type[S], d: Mapping[str, Any]) -> S:
-        """The section of a validated dict (no checks beyond its keys)."""
-        names = [f.name for f in fields(cls)]
-        if set(d) != set(names):
-            extra, missing = sorted(set(d) - set(names)), sorted(set(names) - set(d))
-            raise ValueError(
-                f"not a validated config section {cls.__name__}: unknown keys {extra}, "
-                f"missing keys {missing}"
-            )
-        return cls(**{f.name: _build(f, d[f.name]) for f in fields(cls)})
-
-    def to_dict(self) -> dict[str, Any]:
-        """The section's JSON form."""
-        return to_json(self)
-
-    @classmethod
-    def domain(cls, values: Mapping[str, Any], prefix: str, ctx: Context) -> Any:
-        """The section's domain value from its fields' (None: the section has none)."""
-        return None
-
-
-def _build(f, value):
-    sub = f.metadata.get(_SECTION)
-    return sub.from_dict(value) if sub is not None else freeze(value)
-
-
 def _noise_doc(what: str) -> str:
     return f"standard deviation of the noise on each measured state component, {what}"
 
@@ -709,7 +403,10 @@ class TrainingConfig(Section):
 class OptimizerConfig(Section):
     """The method, the budget of Adam and CMA-ES (``steps``), and Adam's settings."""
 
-    method: str = key("lbfgs", Choice(METHODS), "the tuner: L-BFGS, Adam or CMA-ES")
+    method: str = key(
+        methods.DEFAULT, Choice(METHODS),
+        "the tuner: " + "; ".join(f"{n}: {s.doc}" for n, s in methods.SPECS.items()),
+    )  # fmt: skip
     steps: int = key(
         150,
         Number(nonneg=True, whole=True, limit=(MAX_ITERATIONS, "the history keeps a row per step")),
@@ -721,55 +418,6 @@ class OptimizerConfig(Section):
     clip_norm: float = key(1.0, Number(positive=True), "Adam's gradient-norm clip")
     checkpoint_every: int = key(
         10, Number(positive=True, whole=True), "steps between checkpoints of the tuner's state"
-    )
-
-
-@dataclass(frozen=True)
-class LbfgsConfig(Section):
-    iterations: int = key(
-        150,
-        Number(nonneg=True, whole=True, limit=(MAX_ITERATIONS, "the history keeps a row per step")),
-        "L-BFGS's budget of iterations",
-    )
-    memory: int = key(
-        10,
-        Number(
-            positive=True, whole=True,
-            limit=(MAX_LBFGS, "the pairs of vectors L-BFGS keeps, allocated up front"),
-        ),
-        "curvature pairs kept",
-    )  # fmt: skip
-    linesearch_steps: int = key(
-        20,
-        Number(positive=True, whole=True, limit=(MAX_LBFGS, "the trials of one line search")),
-        "most trials of one line search",
-    )
-    first_step: float = key(0.1, Number(positive=True), "length of the first iteration's step")
-    grad_tol: float = key(1e-10, Number(nonneg=True), "stop when the gradient's norm is below")
-    stall_tol: float = key(
-        1e-4, Number(nonneg=True), "relative decrease of the cost that counts as progress"
-    )
-    stall_iterations: int = key(
-        5, Number(positive=True, whole=True), "stop after this many iterations without progress"
-    )
-    starts: int = key(
-        1, Number(positive=True, whole=True),
-        "starting points run in one batch (the start and seeded perturbations), the best kept",
-    )  # fmt: skip
-    start_spread: float = key(
-        0.3,
-        Number(nonneg=True, within=(0.0, SPREAD_MAX, _SPREAD)),
-        "standard deviation of the starts' perturbations of the free variables",
-    )
-
-
-@dataclass(frozen=True)
-class CmaesConfig(Section):
-    popsize: int = key(8, Number(positive=True, whole=True, at_least=2), "CMA-ES's population")
-    sigma0: float = key(
-        0.3,
-        Number(positive=True, within=(0.0, SPREAD_MAX, _SPREAD)),
-        "CMA-ES's initial standard deviation of the free variables",
     )
 
 
@@ -898,7 +546,24 @@ class EvaluationConfig(Section):
     )
 
 
+def _method_sections(cls):
+    """``cls`` with the methods' own sections (:attr:`tuning.methods.spec.Spec.settings`) after
+    ``optimizer``, in the registry's order: each method declares its section, the schema
+    collects them."""
+    annotations = {}
+    for name, kind in inspect.get_annotations(cls).items():
+        annotations[name] = kind
+        if name == "optimizer":
+            for spec in methods.SPECS.values():
+                if spec.settings is not None:
+                    annotations[spec.section] = spec.settings.__name__
+                    setattr(cls, spec.section, section(spec.settings, spec.section_doc))
+    cls.__annotations__ = annotations
+    return cls
+
+
 @dataclass(frozen=True)
+@_method_sections
 class Config(Section):
     """A validated job configuration (:func:`tuning.config.load`)."""
 
@@ -920,8 +585,6 @@ class Config(Section):
     objective: ObjectiveConfig = section(ObjectiveConfig, "the tuning cost")
     training: TrainingConfig = section(TrainingConfig, "the batches of dobjax tune")
     optimizer: OptimizerConfig = section(OptimizerConfig, "the method, and Adam's settings")
-    lbfgs: LbfgsConfig = section(LbfgsConfig, "L-BFGS, the default method")
-    cmaes: CmaesConfig = section(CmaesConfig, "CMA-ES")
     constraints: ConstraintsConfig = section(ConstraintsConfig, "the tuner's constraints")
     distribution: DistributionConfig = section(DistributionConfig, "the scenario distribution")
     task: TaskConfig = section(TaskConfig, "the task: reference and disturbance terms")

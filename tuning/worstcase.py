@@ -11,8 +11,8 @@ scales, phases, initial offsets, each in [0, 1]; :func:`dobjax.sampling.scenario
 gradient is reverse mode through :func:`dobjax.simulate` (float64), all ``K`` starts of all
 gain sets in one ``jax.vmap``.
 
-The step (:data:`STEPS` of them, :data:`STEP_SIZE` in unit coordinates) is Adam's on the gradient
-normalised by its largest component (so the step does not depend on the cost's scale, which
+The step (:data:`STEPS` of them, :data:`STEP_SIZE` in unit coordinates) is optax's Adam on the
+gradient normalised by its largest component (so the step does not depend on the cost's scale, which
 is 1e-7 m^2 for tuned gains and 1e-1 for the paper's), followed by clipping to [0, 1]; a fixed
 range has no freedom (its gradient is masked). The best point seen is kept. A step at which the
 loop diverges ends that ascent: the diverged scenario is the worst found (it costs the penalty
@@ -38,26 +38,15 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.flatten_util import ravel_pytree
-
+import optax
 from dobjax import sampling
-from dobjax.loop import ClosedLoop
-from dobjax.scenario import (
-    Disturbance,
-    DisturbanceSum,
-    MeasurementNoise,
-    Piecewise,
-    Ramps,
-    Reference,
-    Scenario,
-    Steps,
-    Trace,
-)
-from dobjax.simulation import Checkpoint, SaveSummary, simulate
+from dobjax.scenario import Disturbance, MeasurementNoise, Reference, Scenario
+from dobjax.simulation import Checkpoint, SaveSummary
+from jax.flatten_util import ravel_pytree
 from tuning import io, plants, plots
-from tuning import loop as tloop
 from tuning.checkpointing import checkpoint_policy
 from tuning.objective import scenario_cost
+from tuning.problem import Problem
 
 FORMAT = "dobjax-worst-case/1"
 #: Steps of the ascent from each start (each one gradient of one rollout per start).
@@ -70,36 +59,8 @@ BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
 OUTPUT_NAMES = ("worst_case.json", "fig_worst_case.png")
 
 
-class Problem(NamedTuple):
-    """What one ascent simulates: the loop, the box, the rollout and the objective's cost."""
-
-    loop: ClosedLoop
-    dist: sampling.ScenarioDistribution
-    horizon: float
-    dt: float
-    weights: tuple  # (error_weights, control_weight, smoothness_weight)
-    penalty: float  # the objective's divergence_penalty
-    checkpoint: str = "auto"
-
-
-def problem_of(cfg, engine=None) -> Problem:
-    """The :class:`Problem` of a validated config (the loop and box of ``engine`` if given)."""
-    from tuning import config as cfglib
-
-    obj, sim = cfg.objective, cfg.simulation
-    loop = tloop.closed_loop(cfg) if engine is None else engine.loop
-    dist = cfglib.distribution(cfg) if engine is None else engine.dist
-    weights = (tuple(float(w) for w in obj.error_weights), float(obj.control_weight),
-               float(obj.smoothness_weight))  # fmt: skip
-    return Problem(loop, dist, float(sim.horizon), float(sim.dt), weights,
-                   float(obj.divergence_penalty), sim.checkpoint)  # fmt: skip
-
-
 def _summary(problem: Problem, gains, scenario, noise, adjoint=None):
-    return simulate(
-        tloop.with_noise(problem.loop, noise), gains, scenario, horizon=problem.horizon,
-        dt=problem.dt, record=SaveSummary(), adjoint=adjoint,
-    )  # fmt: skip
+    return problem.rollout(gains, scenario, noise, record=SaveSummary(), adjoint=adjoint)
 
 
 def _forward(problem: Problem):
@@ -130,8 +91,9 @@ def cost_of(problem: Problem, gains, scenario: Scenario, noise=None) -> tuple[fl
 
 def _value_and_grad(problem: Problem, batch: int):
     """``(gains, u, noise) -> ((J, (diverged, diverged_at)), dJ/du)``, batched and jitted."""
-    adjoint = Checkpoint.of(checkpoint_policy(problem.checkpoint, batch, problem.horizon,
-                                              problem.dt))  # fmt: skip
+    r = problem.rollout
+    adjoint = Checkpoint.of(checkpoint_policy(problem.cfg.simulation.checkpoint, batch,
+                                              r.horizon, r.dt))  # fmt: skip
 
     def J(gains, u, noise):
         s = _summary(problem, gains, sampling.scenario_at(problem.dist, u), noise, adjoint)
@@ -150,6 +112,13 @@ class Ascent(NamedTuple):
     diverged_at: float  # +inf if it did not diverge
     steps: int  # steps taken (fewer than STEPS if it diverged or its gradient was not finite)
     stopped: str  # why it ended: "budget", "diverged", "non-finite gradient"
+
+
+def _where_active(active: np.ndarray, new, old):
+    """Per start (the leading axis), ``new`` where ``active``, else ``old``."""
+    on = jnp.asarray(active)
+    return jax.tree.map(lambda a, b: jnp.where(on.reshape((-1,) + (1,) * (a.ndim - 1)), a, b),
+                        new, old)  # fmt: skip
 
 
 def _stack(trees):
@@ -199,17 +168,18 @@ def ascend(
     active = ~div
     bad = active & ~np.all(np.isfinite(grad), axis=1)
     stopped[bad], active = "non-finite gradient", active & ~bad
-    m, v, x = np.zeros_like(flat), np.zeros_like(flat), flat.copy()
+    adam = optax.adam(step_size, b1=BETA1, b2=BETA2, eps=EPS)
+    opt_state, x = jax.vmap(adam.init)(jnp.asarray(flat)), flat.copy()
     for t in range(1, steps + 1):
         if not active.any():
             break
         scale = np.max(np.abs(grad), axis=1, keepdims=True)
         gn = np.where(scale > 0, grad / np.where(scale > 0, scale, 1.0), 0.0)
-        m = np.where(active[:, None], BETA1 * m + (1 - BETA1) * gn, m)
-        v = np.where(active[:, None], BETA2 * v + (1 - BETA2) * gn**2, v)
-        mh, vh = m / (1 - BETA1**t), v / (1 - BETA2**t)
-        step = step_size * mh / (np.sqrt(vh) + EPS)
-        x = np.where(active[:, None], np.clip(x + step, 0.0, 1.0), x)
+        # ascent: optax descends, so it is handed the negated gradient; a start that has ended
+        # keeps its state
+        updates, new_state = jax.vmap(adam.update)(jnp.asarray(-gn), opt_state)
+        opt_state = _where_active(active, new_state, opt_state)
+        x = np.where(active[:, None], np.clip(x + np.asarray(updates), 0.0, 1.0), x)
         J, div, at, grad = evaluate(x)
         for b in np.flatnonzero(active):
             taken[b] = t
@@ -235,51 +205,22 @@ def ascend(
 # ------------------------------------------------------------------ scenarios as plain JSON
 
 
-def _floats(a):
-    """An array as plain floats and lists (a 0-d array as one float), full precision."""
-    return np.asarray(a, dtype=np.float64).tolist()
-
-
-#: The disturbance terms of a :class:`~dobjax.scenario.DisturbanceSum` by the kind an entry
-#: names, and their fields.
-_TERMS = {"steps": Steps, "ramps": Ramps, "trace": Trace}
-
-
-def _reference_entry(r) -> dict[str, Any]:
-    if isinstance(r, Piecewise):  # waypoints or samples: its knots and coefficients exactly
-        return {"kind": "piecewise", "times": _floats(r.times), "coeffs": _floats(r.coeffs)}
-    if isinstance(r, Reference):
-        return {f: _floats(getattr(r, f)) for f in Reference._fields}
-    raise ValueError(f"the worst-case search has no entry for a reference {type(r).__name__}")
-
-
-def _disturbance_entry(d) -> dict[str, Any]:
-    out = {f: _floats(getattr(d, f)) for f in Disturbance._fields}  # a sum's are its base's
-    if isinstance(d, DisturbanceSum):
-        kinds = {cls: kind for kind, cls in _TERMS.items()}
-        out["terms"] = [
-            {"kind": kinds[type(t)], **{f: _floats(getattr(t, f)) for f in type(t)._fields}}
-            for t in d.terms
-        ]
-    elif not isinstance(d, Disturbance):
-        raise ValueError(f"the worst-case search has no entry for a disturbance {type(d).__name__}")
-    return out
-
-
 def scenario_entry(scenario: Scenario, noise: MeasurementNoise | None = None) -> dict[str, Any]:
     """Every parameter of one scenario (and its measurement noise, or None) as plain floats and
     lists at full precision (Python's shortest round-tripping repr): enough to rebuild it
-    exactly (:func:`scenario_from_entry`). A sinusoid reference is its four fields; a
-    piecewise one (waypoints, samples) is ``{"kind": "piecewise", "times", "coeffs"}``; the
-    disturbance is its (base's) four fields, with ``"terms"`` (each with its ``"kind"``:
-    steps, ramps, trace) where the task adds any."""
+    exactly (:func:`scenario_from_entry`)."""
+
+    def floats(a):
+        return np.asarray(a, dtype=np.float64).tolist()
+
+    d, r = scenario.disturbance, scenario.reference
     return {
-        "params": {f: _floats(getattr(scenario.params, f)) for f in type(scenario.params)._fields},
-        "reference": _reference_entry(scenario.reference),
-        "disturbance": _disturbance_entry(scenario.disturbance),
-        "initial_offset": _floats(scenario.initial_offset),
+        "params": {f: float(getattr(scenario.params, f)) for f in type(scenario.params)._fields},
+        "reference": {f: floats(getattr(r, f)) for f in Reference._fields},
+        "disturbance": {f: floats(getattr(d, f)) for f in Disturbance._fields},
+        "initial_offset": floats(scenario.initial_offset),
         "noise": None if noise is None else {
-            "std": _floats(noise.std), "key": np.asarray(noise.key).astype(np.uint32).tolist()
+            "std": floats(noise.std), "key": np.asarray(noise.key).astype(np.uint32).tolist()
         },
     }  # fmt: skip
 
@@ -288,29 +229,16 @@ def scenario_from_entry(
     entry: dict, plant: str = "arm"
 ) -> tuple[Scenario, MeasurementNoise | None]:
     """The scenario (and its measurement noise, or None) of a :func:`scenario_entry`, e.g. a
-    ``scenario`` of ``worst_case.json``, on the plant of that name (or a config's
-    ``{"urdf": path}``)."""
+    ``scenario`` of ``worst_case.json``, on the plant of that name."""
     ptype = type(plants.get(plant).nominal)
 
     def arr(v):
         return jnp.asarray(np.asarray(v, dtype=np.float64))
 
-    r, d = entry["reference"], entry["disturbance"]
-    if r.get("kind") == "piecewise":
-        reference = Piecewise(arr(r["times"]), arr(r["coeffs"]))
-    else:
-        reference = Reference(**{f: arr(r[f]) for f in Reference._fields})
-    disturbance = Disturbance(**{f: arr(d[f]) for f in Disturbance._fields})
-    if "terms" in d:
-        terms = tuple(
-            _TERMS[t["kind"]](**{f: arr(t[f]) for f in _TERMS[t["kind"]]._fields})
-            for t in d["terms"]
-        )
-        disturbance = DisturbanceSum(disturbance, terms)
     sc = Scenario(
         ptype(**{f: arr(entry["params"][f]) for f in ptype._fields}),
-        reference,
-        disturbance,
+        Reference(**{f: arr(entry["reference"][f]) for f in Reference._fields}),
+        Disturbance(**{f: arr(entry["disturbance"][f]) for f in Disturbance._fields}),
         arr(entry["initial_offset"]),
     )
     nz = entry.get("noise")
@@ -363,7 +291,7 @@ def search(
     if res.cost is None:
         raise ValueError("the evaluation has no per-scenario cost")
     t0 = time.perf_counter()
-    problem = problem_of(cfg, engine)
+    problem = engine.problem
     jobs = []  # (gain set, start index, scenario, noise)
     for g in range(len(sets)):
         for i in starts_of(res.cost[g], res.diverged[g], res.diverged_at[g], problem.penalty, k):
@@ -425,8 +353,8 @@ def search(
         "format": FORMAT,
         "controller": cfg.controller,
         "plant": cfg.plant,
-        "horizon": problem.horizon,
-        "dt": problem.dt,
+        "horizon": problem.rollout.horizon,
+        "dt": problem.rollout.dt,
         "scenarios": n,
         "seed": int(cfg.evaluation.seed),
         "worst_case": k,
@@ -438,7 +366,8 @@ def search(
             "divergence_penalty": problem.penalty,
         },
         "method": {"steps": steps, "step_size": step_size, "beta1": BETA1, "beta2": BETA2,
-                   "eps": EPS, "step": "adam on the max-normalised gradient, clipped to [0, 1]"},
+                   "eps": EPS,
+                   "step": "optax's adam on the max-normalised gradient, clipped to [0, 1]"},
         "axes": plants.get(cfg.plant).axis_labels,
         "gain_sets": doc_sets,
         "wall_s": time.perf_counter() - t0,
@@ -447,10 +376,7 @@ def search(
 
 
 def _trajectories(problem: Problem, rows):
-    f = jax.jit(
-        lambda g, sc, nz: simulate(tloop.with_noise(problem.loop, nz), g, sc,
-                                   horizon=problem.horizon, dt=problem.dt)
-    )  # fmt: skip
+    f = problem.trajectory
     return [
         (label, jax.tree.map(np.asarray, f(g, *a)), jax.tree.map(np.asarray, f(g, *b)), s, fo)
         for label, g, a, b, s, fo in rows

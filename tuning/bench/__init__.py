@@ -22,7 +22,7 @@ this machine:
    own estimate of temp + argument + output bytes; a case whose estimate exceeds the limit
    is not run);
 4. cold and warm compile time of the forward rollout and of the tuning step
-   (``tuning.optimise.make_step``), each in a fresh process with the command line's persistent
+   (``tuning.methods.adam.make_step``), each in a fresh process with the command line's persistent
    compilation cache: empty folder, then the folder the cold run filled;
 5. float32 throughput and its deviation from float64;
 6. per plant, from its config (the arm's defaults and ``configs/urdf_planar3.json``, a URDF

@@ -9,7 +9,8 @@ import numpy as np
 from dobjax import paper
 from dobjax.plant import ArmParams
 from dobjax.simulation import ClosedLoop, SaveFinal, SaveSummary, num_steps, simulate
-from tuning import config, objective, registry
+from tuning import config, registry
+from tuning.problem import Problem
 from tuning.sharding import batch_sharding
 
 DT = 1e-3
@@ -110,5 +111,5 @@ def dob_objective(horizon: float, *, dt: float = DT, checkpoint="auto"):
     cfg = config.load(
         None, {"simulation": {"horizon": horizon, "dt": dt, "checkpoint": checkpoint}}
     )
-    obj = objective.make_objective(cfg, config.distribution(cfg))
+    obj = Problem.of(cfg)
     return obj, obj.param.from_gains(registry.paper_gains("dob"))

@@ -22,13 +22,13 @@ from typing import Any
 import jax
 from jax.flatten_util import ravel_pytree
 
-from tuning import config, objective, tune
-from tuning import parameterisation as pz
+from tuning import config, objective
 from tuning.bench import machine
 from tuning.bench.cases import dob_objective, dob_setup, forward_fn, grad_problem, make_batch
 from tuning.bench.timing import best_time, first_and_steady
 from tuning.bench.timing import block as _block
-from tuning.objective import make_objective
+from tuning.methods import lbfgs
+from tuning.problem import Problem
 
 RESULT = "BENCH_RESULT "
 
@@ -87,7 +87,7 @@ def _worker_compile_rollout(p: dict) -> dict:
 
 def _worker_compile_tune_step(p: dict) -> dict:
     """The compile of the default tuner's step (one L-BFGS evaluation: cost and gradient of
-    the training batch), built as ``dobjax tune`` builds it (``tuning.tune.lbfgs_programs``)."""
+    the training batch), built as ``dobjax tune`` builds it (``tuning.methods.lbfgs.programs``)."""
     cfg = config.load(
         None,
         {
@@ -95,14 +95,13 @@ def _worker_compile_tune_step(p: dict) -> dict:
             "training": {"batch": p["batch"]},
         },
     )
-    objective = make_objective(cfg, config.distribution(cfg))
-    z0 = objective.param.from_gains(pz.paper_gains(cfg.controller))
-    train = objective.sample(jax.random.PRNGKey(cfg.seed))
+    problem = Problem.of(cfg)
+    z0 = problem.start()
     x0, unravel = ravel_pytree(z0)
-    _block(train)
+    _block(problem.training)
     t0 = time.perf_counter()
     # as dobjax tune does: traced and exported once, loaded by a warm start (tuning.programs)
-    _, evaluate, X = tune.lbfgs_programs(cfg, objective, train, x0, unravel, 1)
+    _, evaluate, X = lbfgs.programs(problem, x0, unravel, 1)
     load_s = time.perf_counter() - t0
     X = X + x0
     times = []
@@ -184,7 +183,7 @@ def _plant_row(path, B: int, H: float, reps: dict) -> dict:
     forward = jax.jit(jax.vmap(lambda s: simulate(loop, gains, s, horizon=H, dt=dt, record=rec)))
     first = first_and_steady(lambda: forward(sc))
     t_forward = best_time(lambda: forward(sc), **reps)
-    obj = make_objective(cfg, config.distribution(cfg))
+    obj = Problem.of(cfg)
     z0 = obj.param.from_gains(gains)
     cost = jax.jit(lambda z, s: obj.batch_loss(z, s)[0])
     vg = jax.jit(jax.value_and_grad(lambda z, s: obj.batch_loss(z, s)[0]))

@@ -73,6 +73,7 @@ from tuning.evaluate.statistics import (
     summarise,
     worst_index,
 )
+from tuning.problem import Problem
 from tuning.schema import Config
 
 __all__ = [
@@ -143,8 +144,8 @@ def _strong(tree):
 
 
 def make_engine(cfg: Config, *, devices=None) -> Engine:
-    """The :class:`Engine` of a validated config."""
-    return Engine(cfg, devices=devices)
+    """The :class:`Engine` of a validated config (of its :class:`~tuning.problem.Problem`)."""
+    return Engine(Problem.of(cfg), devices=devices)
 
 
 def evaluate(
@@ -195,9 +196,7 @@ def evaluate(
         out = Path(out)
         written = figures(out, engine, sets, res, doc) if plots else []
         if wc is not None:
-            written += worstcase.write(
-                out, wc, wc_rows, worstcase.problem_of(cfg, engine), plot=plots
-            )
+            written += worstcase.write(out, wc, wc_rows, engine.problem, plot=plots)
         summary = io.dumps_strict(doc, indent=2) + "\n"
         written.append(io.write_text_atomic(out / "summary.json", summary))
         written.insert(0, table.commit())  # the table last: no partial output if interrupted

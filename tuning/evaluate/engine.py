@@ -19,17 +19,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dobjax.metrics import from_summary
 from dobjax.sampling import (
     sample_noise_at,
     sample_scenarios_at,
 )
 from dobjax.scenario import MeasurementNoise
-from dobjax.simulation import SaveInputs, SaveSummary, simulate
 from tuning import config as cfglib
-from tuning import loop as tloop
-from tuning import plants, sharding
-from tuning.objective import scenario_cost
+from tuning import sharding
+from tuning.problem import Problem
 from tuning.schema import Config
 
 AXES = ("phi", "l")
@@ -84,24 +81,22 @@ class Engine:
     (once per chunk size: never per chunk or per gain set).
     """
 
-    def __init__(self, cfg: Config, *, devices=None):
-        spec = plants.get(cfg.plant)
+    def __init__(self, problem: Problem | Config, *, devices=None):
+        problem = Problem.of(problem) if isinstance(problem, Config) else problem
+        cfg = problem.cfg
+        self.problem = problem
         self.controller_name = cfg.controller
         # the controller, the plant, the sampled-data controller and the actuator
-        self.loop = tloop.closed_loop(cfg)
-        self.plant_name, self.plant = cfg.plant, spec.plant
-        self.axes, self.components = spec.axes, spec.components
-        self.controls = tuple(f"u{i + 1}" for i in range(spec.plant.dof))
-        self.dist, self.noise = cfglib.distribution(cfg), cfglib.noise_distribution(cfg)
-        self.horizon, self.dt = cfg.simulation.horizon, cfg.simulation.dt
-        self.goals = cfg.parsed["goals"]  # the config's goals (tuning.goals): violations counted
-        self.error_weights = tuple(float(w) for w in cfg.objective.error_weights)
+        self.loop = problem.loop
+        self.plant_name, self.plant = cfg.plant, problem.spec.plant
+        self.axes, self.components = problem.spec.axes, problem.spec.components
+        self.controls = tuple(f"u{i + 1}" for i in range(problem.spec.plant.dof))
+        self.dist, self.noise = problem.dist, problem.evaluation_noise
+        self.horizon, self.dt = problem.rollout.horizon, problem.rollout.dt
+        self.goals = problem.goals  # the config's goals (tuning.goals): violations counted
+        self.error_weights = problem.weights[0]
         # the objective's per-scenario cost J (tuning.objective.scenario_cost) and its weights
-        self.cost_weights = (
-            self.error_weights,
-            float(cfg.objective.control_weight),
-            float(cfg.objective.smoothness_weight),
-        )
+        self.cost_weights = problem.weights
         self.key = jax.random.fold_in(jax.random.PRNGKey(cfg.evaluation.seed), EVAL_STREAM)
         self.devices = list(jax.devices() if devices is None else devices)
         self.mesh = sharding.mesh(self.devices)
@@ -110,12 +105,12 @@ class Engine:
         self.traces = 0
         self.chunk = None
         self._sample = self._run = self._memory = None
-        self._rollout = None
 
     # -- the programs
-    def _loop(self, noise):
-        """The loop, with the scenario's noisy sensor if it has one."""
-        return tloop.with_noise(self.loop, None if noise is None else MeasurementNoise(*noise))
+    @staticmethod
+    def _noise(noise) -> MeasurementNoise | None:
+        """The scenario's measurement noise as the loop's sensor takes it (None: none)."""
+        return None if noise is None else MeasurementNoise(*noise)
 
     def _sample_fn(self, key, indices):
         scenarios = sample_scenarios_at(self.dist, key, indices)
@@ -124,21 +119,11 @@ class Engine:
 
     def _run_fn(self, gains, scenarios, noise):
         self.traces += 1
-        w = jnp.asarray(self.error_weights)
+        keys = (*PER_AXIS, "weighted_rms_error", "cost", "diverged", "diverged_at")
 
         def one(scenario, nz):
-            out = simulate(
-                self._loop(nz), gains, scenario, horizon=self.horizon, dt=self.dt,
-                record={"summary": SaveSummary(), "inputs": SaveInputs()},
-            )  # fmt: skip
-            s = out["summary"]
-            m = from_summary(s, out["inputs"])
-            out = {k: getattr(m, k) for k in PER_AXIS}
-            out["weighted_rms_error"] = jnp.sqrt(jnp.sum(w * s.sq_error) / s.horizon)
-            out["cost"] = scenario_cost(s, *self.cost_weights)
-            out["diverged"] = s.diverged
-            out["diverged_at"] = s.diverged_at
-            return out
+            out = self.problem.outcome(gains, scenario, self._noise(nz))
+            return {k: out[k] for k in keys}
 
         return jax.vmap(one)(scenarios, noise)
 
@@ -199,14 +184,8 @@ class Engine:
         return one, noise
 
     def trajectory(self, gains, index: int):
-        if self._rollout is None:
-
-            def f(g, sc, nz):
-                return simulate(self._loop(nz), g, sc, horizon=self.horizon, dt=self.dt)
-
-            self._rollout = jax.jit(f)
         sc, nz = self.scenario(index)
-        return self._rollout(gains, sc, nz)
+        return self.problem.trajectory(gains, sc, self._noise(nz))
 
 
 def chunk_for(engine: Engine, n: int, gains, *, requested: int | None, budget_mib: float):

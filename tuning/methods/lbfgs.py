@@ -52,12 +52,56 @@ whole, and resuming repeats the uninterrupted run bit for bit. :class:`Tuner` is
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple
+from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from tuning.schema import LbfgsConfig
+from tuning.keys import _KEY, MAX_ITERATIONS, SPREAD, SPREAD_MAX, Number, Section, key
+from tuning.methods.spec import Spec
+
+#: The most L-BFGS memory pairs and line-search trials.
+MAX_LBFGS = 1000
+
+
+@dataclass(frozen=True)
+class LbfgsConfig(Section):
+    iterations: int = key(
+        150,
+        Number(nonneg=True, whole=True, limit=(MAX_ITERATIONS, "the history keeps a row per step")),
+        "L-BFGS's budget of iterations",
+    )
+    memory: int = key(
+        10,
+        Number(
+            positive=True, whole=True,
+            limit=(MAX_LBFGS, "the pairs of vectors L-BFGS keeps, allocated up front"),
+        ),
+        "curvature pairs kept",
+    )  # fmt: skip
+    linesearch_steps: int = key(
+        20,
+        Number(positive=True, whole=True, limit=(MAX_LBFGS, "the trials of one line search")),
+        "most trials of one line search",
+    )
+    first_step: float = key(0.1, Number(positive=True), "length of the first iteration's step")
+    grad_tol: float = key(1e-10, Number(nonneg=True), "stop when the gradient's norm is below")
+    stall_tol: float = key(
+        1e-4, Number(nonneg=True), "relative decrease of the cost that counts as progress"
+    )
+    stall_iterations: int = key(
+        5, Number(positive=True, whole=True), "stop after this many iterations without progress"
+    )
+    starts: int = key(
+        1, Number(positive=True, whole=True),
+        "starting points run in one batch (the start and seeded perturbations), the best kept",
+    )  # fmt: skip
+    start_spread: float = key(
+        0.3,
+        Number(nonneg=True, within=(0.0, SPREAD_MAX, SPREAD)),
+        "standard deviation of the starts' perturbations of the free variables",
+    )
+
 
 #: Why a start stopped; ``None`` while it runs.
 REASONS = (
@@ -133,14 +177,12 @@ GRAD_GROWTH = 1e6
 GOAL_MARGIN = 0.01
 
 
-def _config_defaults() -> LbfgsConfig:
-    """The config's ``lbfgs`` section at its defaults: the one set of defaults."""
-    from tuning import config
-
-    return config.load().lbfgs
+def _declared_defaults() -> LbfgsConfig:
+    """The ``lbfgs`` section at its declared defaults: the one set of defaults."""
+    return LbfgsConfig(**{f.name: f.metadata[_KEY].default for f in fields(LbfgsConfig)})
 
 
-_DEFAULT = _config_defaults()
+_DEFAULT = _declared_defaults()
 
 
 class Settings(NamedTuple):
@@ -716,7 +758,7 @@ class Tuner:
         starts = state.starts
         best = self._best(starts)
         return best, {
-            "method": "lbfgs",
+            "method": self.name,
             "iterations": max((st.iteration for st in starts), default=0),
             "evaluations": sum(st.evaluations for st in starts),
             "infeasible_trials": sum(st.infeasible for st in starts),
@@ -770,3 +812,141 @@ def _best(starts: list[Start]) -> int:
     """The start with the lowest cost (the first of equals); with goals, one that meets them
     before any that does not (whose ``f`` is its violation)."""
     return min(range(len(starts)), key=lambda i: (starts[i].outside_goals, starts[i].f))
+
+
+# ----------------------------------------------------------------------------- the method spec
+
+
+def programs(problem, x0, unravel, starts: int):
+    """The two programs of this method for a stack of ``starts`` points of the problem's
+    training batch, through the program cache (:mod:`tuning.programs`):
+    ``constraints(X) -> (C, J)`` and ``evaluate(X) -> (cost, grad, diverged, rms_error)`` (with
+    goals also the goals' constraints and their Jacobian); and a stack ``X`` of zeros of the
+    right shape. ``dobjax bench`` times the compile of ``evaluate``, the tuning step of the
+    default method."""
+    import jax
+    import jax.numpy as jnp
+
+    from tuning import programs as progs
+
+    train = problem.training
+
+    def con(x):
+        return problem.constraints(unravel(x))
+
+    def loss(x):
+        return problem.batch_loss(unravel(x), train)
+
+    @jax.jit
+    def constraints(X):
+        return jax.vmap(lambda x: (con(x), jax.jacfwd(con)(x)))(X)
+
+    @jax.jit
+    def evaluate(X):
+        (cost, info), g = jax.vmap(jax.value_and_grad(loss, has_aux=True))(X)
+        return cost, g, info.diverged, info.rms_error
+
+    if problem.goal_loss is not None:
+
+        def both(x):
+            cost, info, c = problem.goal_loss(unravel(x), train)
+            return jnp.concatenate([cost[None], c]), info
+
+        @jax.jit
+        def evaluate(X):  # with goals: the goals' constraints and their Jacobian
+            """One forward rollout per point and a reverse pass per row of ``[cost, c]``."""
+
+            def one(x):
+                out, vjp, info = jax.vjp(both, x, has_aux=True)
+                rows = jax.vmap(lambda e: vjp(e)[0])(jnp.eye(out.size, dtype=out.dtype))
+                return out, rows, info
+
+            out, rows, info = jax.vmap(one)(X)
+            return out[:, 0], rows[:, 0], info.diverged, info.rms_error, out[:, 1:], rows[:, 1:]
+
+    X = jnp.zeros((starts, x0.size), x0.dtype)
+    key = {"config": problem.cfg.to_dict(), "starts": starts,
+           "batch": progs.batch_digest(train)}  # fmt: skip
+    constraints = progs.cached_jit(constraints, (X,), key={"program": "lbfgs_constraints", **key})
+    evaluate = progs.cached_jit(
+        evaluate, (X,), key={"program": "lbfgs_evaluate", **key},
+        compiler_options=progs.quick_compile_options(),
+    )  # fmt: skip
+    return constraints, evaluate, X
+
+
+def start_points(x0, cfg, constraints_fn) -> np.ndarray:
+    """``lbfgs.starts`` feasible starting points: ``x0``, then seeded perturbations of it by
+    ``start_spread`` standard deviations in the unconstrained variables (halved until
+    feasible)."""
+    import jax.numpy as jnp
+
+    q = cfg.lbfgs
+    n = q.starts
+    X = np.tile(np.asarray(x0), (n, 1))
+    rng = np.random.default_rng([cfg.seed, 0x5EED])
+    for i in range(1, n):
+        spread = q.start_spread
+        for _ in range(30):
+            trial = np.asarray(x0) + spread * rng.standard_normal(x0.size)
+            X[i] = trial
+            C, _ = constraints_fn(jnp.asarray(X))
+            if np.all(np.asarray(C)[i] > 0):
+                break
+            spread *= 0.5
+        else:
+            X[i] = np.asarray(x0)
+    return X
+
+
+def _evaluations(raw) -> list:
+    cost, g, diverged, rms, *goal = (np.asarray(a) for a in raw)
+    if goal:  # the goals' constraints and their Jacobian
+        gc, gJ = goal
+        return [
+            Evaluation(float(cost[i]), g[i], int(diverged[i]), rms[i], gc[i], gJ[i])
+            for i in range(cost.shape[0])
+        ]
+    return [
+        Evaluation(float(cost[i]), g[i], int(diverged[i]), rms[i]) for i in range(cost.shape[0])
+    ]
+
+
+def make(problem, z0) -> Tuner:
+    """L-BFGS on the problem's training batch from the variables ``z0``."""
+    import jax
+    import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
+
+    cfg = problem.cfg
+    x0, unravel = ravel_pytree(z0)
+    constraints, evaluate, X = programs(problem, x0, unravel, cfg.lbfgs.starts)
+
+    def compile_programs():
+        constraints.compile(X)
+        evaluate.compile(X)
+
+    return Tuner(
+        Settings.from_config(cfg.lbfgs), constraint_fn=lambda Xs: constraints(jnp.asarray(Xs)),
+        evaluate_fn=lambda Xs: _evaluations(evaluate(jnp.asarray(Xs))),
+        points=lambda: start_points(x0, cfg, constraints),
+        unravel=lambda x: jax.tree.map(np.asarray, unravel(jnp.asarray(x))),
+        batch=cfg.training.batch, compile=compile_programs,
+    )  # fmt: skip
+
+
+def _check(cfg) -> str | None:
+    if cfg.objective.aggregate == "max":
+        return (
+            'objective.aggregate "max" is minimised by optimizer.method "epigraph" (L-BFGS on '
+            "the worst case is not differentiable where two scenarios share it)"
+        )
+    return None
+
+
+SPEC = Spec(
+    "lbfgs", "L-BFGS on the gradient through the rollout (the default)", make,
+    budget=("lbfgs", "iterations"), section="lbfgs", settings=LbfgsConfig,
+    section_doc="L-BFGS, the default method",
+    parallel=lambda cfg: (cfg.lbfgs.starts, f", {cfg.lbfgs.starts} starts"), check=_check,
+)  # fmt: skip

@@ -45,8 +45,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from tuning import lbfgs
-from tuning.lbfgs import C1, Settings
+from tuning.methods import lbfgs
+from tuning.methods.lbfgs import C1, Settings
+from tuning.methods.spec import Spec
 
 #: Stop when the model's predicted decrease of ``log max J`` is below this.
 DECREASE_TOL = 1e-9
@@ -366,6 +367,8 @@ class Tuner(lbfgs.Tuner):
     ``constraint_fn(x) -> (c, A)`` and ``evaluate_fn(x) -> ScenarioEvaluation`` take one
     point; ``points()`` the starting points."""
 
+    name = "epigraph"
+
     @staticmethod
     def _best(starts) -> int:
         return _best(starts)
@@ -401,7 +404,6 @@ class Tuner(lbfgs.Tuner):
 
     def result(self, state: State):
         best, summary = self._summary(state)
-        summary = {"method": summary["method"], "formulation": "epigraph", **summary}
         return self._unravel(state.starts[best].x), summary
 
     def save(self, state: State):
@@ -435,3 +437,105 @@ class Tuner(lbfgs.Tuner):
 def _best(starts: list[Start]) -> int:
     """The start with the fewest diverged scenarios, then the lowest worst cost."""
     return min(range(len(starts)), key=lambda i: (starts[i].diverged, starts[i].ev.worst_survivor))
+
+
+# ----------------------------------------------------------------------------- the method spec
+
+
+def programs(problem, x0, unravel):
+    """The two programs of this method for one point, through the program cache:
+    ``constraints(x) -> (c, A)`` and ``evaluate(x) -> (J, G, diverged, rms_error)``, each
+    training scenario's cost and gradient from one vmapped ``value_and_grad`` over the batch."""
+    import jax
+    import jax.numpy as jnp
+
+    from tuning import programs as progs
+
+    train = problem.training
+
+    def con(x):
+        return problem.constraints(unravel(x))
+
+    @jax.jit
+    def constraints(x):
+        return con(x), jax.jacfwd(con)(x)
+
+    def one(x, scenario):  # the cost of one scenario: a batch of one
+        cost, info = problem.batch_loss(unravel(x), jax.tree.map(lambda a: a[None], scenario))
+        return cost, info
+
+    @jax.jit
+    def evaluate(x):
+        (J, info), G = jax.vmap(
+            jax.value_and_grad(one, has_aux=True), in_axes=(None, 0)
+        )(x, train)  # fmt: skip
+        diverged = info.diverged > 0
+        ok = (~diverged).astype(J.dtype)[:, None]
+        rms = jnp.sum(ok * info.rms_error, axis=0) / jnp.maximum(jnp.sum(ok), 1.0)
+        return J, G, diverged, rms
+
+    key = {"config": problem.cfg.to_dict(), "batch": progs.batch_digest(train)}
+    constraints = progs.cached_jit(
+        constraints, (x0,), key={"program": "epigraph_constraints", **key}
+    )
+    evaluate = progs.cached_jit(
+        evaluate, (x0,), key={"program": "epigraph_evaluate", **key},
+        compiler_options=progs.quick_compile_options(),
+    )  # fmt: skip
+    return constraints, evaluate
+
+
+def make(problem, z0) -> Tuner:
+    """The epigraph on the problem's training batch from the variables ``z0``."""
+    import jax
+    import jax.numpy as jnp
+    from jax.flatten_util import ravel_pytree
+
+    cfg = problem.cfg
+    x0, unravel = ravel_pytree(z0)
+    constraints, evaluate = programs(problem, x0, unravel)
+    x0 = jnp.asarray(x0)
+
+    def compile_programs():
+        constraints.compile(x0)
+        evaluate.compile(x0)
+
+    def constraint_fn(x):
+        return tuple(np.asarray(a, float) for a in constraints(jnp.asarray(x)))
+
+    def evaluate_fn(x):
+        J, G, diverged, rms = (np.asarray(a) for a in evaluate(jnp.asarray(x)))
+        return ScenarioEvaluation(J.astype(float), G.astype(float), diverged, rms)
+
+    def points():
+        return lbfgs.start_points(
+            x0, cfg, lambda X: (np.stack([np.asarray(constraints(x)[0]) for x in X]), None)
+        )
+
+    return Tuner(
+        Settings.from_config(cfg.lbfgs), constraint_fn=constraint_fn,
+        evaluate_fn=evaluate_fn, points=points,
+        unravel=lambda x: jax.tree.map(np.asarray, unravel(jnp.asarray(x))),
+        batch=cfg.training.batch, compile=compile_programs,
+    )  # fmt: skip
+
+
+def _check(cfg) -> str | None:
+    if cfg.objective.aggregate != "max":
+        return (
+            'optimizer.method "epigraph" minimises the worst training scenario: it needs '
+            f'objective.aggregate "max", not "{cfg.objective.aggregate}"'
+        )
+    if cfg.goals:
+        return (
+            'goals need optimizer.method lbfgs, adam or cmaes: "epigraph" tunes the worst case '
+            "without goals"
+        )
+    return None
+
+
+SPEC = Spec(
+    "epigraph", "the worst training scenario as an epigraph, by L-BFGS's settings "
+    '(objective.aggregate "max")', make, budget=("lbfgs", "iterations"),
+    parallel=lambda cfg: (cfg.lbfgs.starts, f", {cfg.lbfgs.starts} starts"), check=_check,
+)  # fmt: skip

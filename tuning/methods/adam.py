@@ -32,8 +32,7 @@ from jax import Array
 
 from tuning import driver, goals
 from tuning import parameterisation as pz
-from tuning.objective import Objective
-from tuning.schema import ConstraintsConfig, OptimizerConfig
+from tuning.methods.spec import Spec
 
 BACKTRACK = 10
 
@@ -64,7 +63,7 @@ class StepInfo(NamedTuple):
     goal_slack: Any = ()  # () the least goal constraint at z; () without goals
 
 
-def make_optimizer(opt: OptimizerConfig) -> optax.GradientTransformation:
+def make_optimizer(opt) -> optax.GradientTransformation:
     """Gradient clipping then Adam, with a constant or warmup-cosine learning rate."""
     lr = opt.learning_rate
     if opt.schedule == "cosine":
@@ -148,7 +147,7 @@ def _advance(optimizer, slack, state: TuneState, g, valid, better, cost, info, *
     return new_state, step_info
 
 
-def make_step(objective: Objective, optimizer, scenarios, *, constraints: ConstraintsConfig):
+def make_step(objective, optimizer, scenarios, *, constraints):
     """The jitted update ``step(state) -> (state, StepInfo)`` on a fixed training batch (with
     the config's goals, :func:`make_goal_step`)."""
     if objective.goal_loss is not None:
@@ -180,7 +179,7 @@ def make_step(objective: Objective, optimizer, scenarios, *, constraints: Constr
 GOAL_MARGIN = 0.01
 
 
-def make_goal_step(objective: Objective, optimizer, scenarios, *, constraints: ConstraintsConfig):
+def make_goal_step(objective, optimizer, scenarios, *, constraints):
     """:func:`make_step` with goals (:mod:`tuning.goals`), from one rollout of the batch that
     gives the cost and the goals' constraints ``c``:
 
@@ -328,3 +327,30 @@ def _rejection(row: dict, good_diverged: int) -> str:
     if not np.isfinite(row["grad_norm"]):
         return "the gradient is not finite"
     return "the cost is not finite"
+
+
+# ----------------------------------------------------------------------------- the method spec
+
+
+def make(problem, z0) -> Tuner:
+    """Adam on the problem's training batch from the variables ``z0``: its jitted step
+    (:func:`make_step`, on the problem's ``batch_loss`` or ``goal_loss``) through the program
+    cache."""
+    from tuning import programs
+
+    cfg, train = problem.cfg, problem.training
+    optimizer = make_optimizer(cfg.optimizer)
+    state = init_state(z0, optimizer, goals=problem.goal_loss is not None)
+    step = make_step(problem, optimizer, train, constraints=cfg.constraints)
+    step = programs.cached_jit(
+        step, (state,), key={"program": "tune_step", "config": cfg.to_dict(),
+                             "batch": programs.batch_digest(train)},
+        compiler_options=programs.quick_compile_options(),
+    )  # fmt: skip
+    return Tuner(step, state, z0, steps=cfg.optimizer.steps, batch=cfg.training.batch)
+
+
+SPEC = Spec(
+    "adam", "Adam (optax) on the gradient, with a log-barrier on the constraints; its "
+    "settings are the optimizer section's", make, budget=("optimizer", "steps"),
+)  # fmt: skip

@@ -13,6 +13,7 @@ is the whole of the run's randomness: a resumed run repeats the uninterrupted on
 from __future__ import annotations
 
 import pickle
+from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import jax
@@ -23,8 +24,8 @@ from jax.flatten_util import ravel_pytree
 from tuning import driver
 from tuning import parameterisation as pz
 from tuning.errors import UserError
-from tuning.objective import Objective
-from tuning.schema import ConstraintsConfig
+from tuning.keys import SPREAD, SPREAD_MAX, Number, Section, key
+from tuning.methods.spec import Spec
 
 #: Generations without a feasible candidate after which a run gives up (reason
 #: ``"no_feasible"``) rather than loop forever.
@@ -36,6 +37,16 @@ GOAL_RANK = 5e5
 
 class MissingDependencyError(UserError, ValueError):
     pass
+
+
+@dataclass(frozen=True)
+class CmaesConfig(Section):
+    popsize: int = key(8, Number(positive=True, whole=True, at_least=2), "CMA-ES's population")
+    sigma0: float = key(
+        0.3,
+        Number(positive=True, within=(0.0, SPREAD_MAX, SPREAD)),
+        "CMA-ES's initial standard deviation of the free variables",
+    )
 
 
 class State(NamedTuple):
@@ -63,8 +74,8 @@ class Tuner:
     name = "cmaes"
 
     def __init__(
-        self, objective: Objective, z0, scenarios, *, budget: int, popsize: int, sigma0: float,
-        seed: int, constraints: ConstraintsConfig,
+        self, objective, z0, scenarios, *, budget: int, popsize: int, sigma0: float, seed: int,
+        constraints,
     ):  # fmt: skip
         try:
             import cma
@@ -193,3 +204,26 @@ class Tuner:
         best_x = np.array(driver.array(arrays, "best_x", self.x0))
         return State(es, int(meta["generations"]), int(meta["rollouts"]),
                      float(meta["best_cost"]), best_x, bool(meta["feasible"]))  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the method spec
+
+
+def make(problem, z0) -> Tuner:
+    """CMA-ES on the problem's training batch from the variables ``z0``, within the rollouts of
+    ``optimizer.steps`` Adam steps."""
+    cfg = problem.cfg
+    return Tuner(
+        problem, z0, problem.training, budget=cfg.optimizer.steps * cfg.training.batch,
+        popsize=cfg.cmaes.popsize, sigma0=cfg.cmaes.sigma0, seed=cfg.seed,
+        constraints=cfg.constraints,
+    )  # fmt: skip
+
+
+SPEC = Spec(
+    "cmaes", "CMA-ES (the cma package), gradient-free, within the rollouts of "
+    "optimizer.steps Adam steps", make, budget=("optimizer", "steps"), section="cmaes",
+    settings=CmaesConfig, section_doc="CMA-ES",
+    parallel=lambda cfg: (cfg.cmaes.popsize, f", population {cfg.cmaes.popsize}"),
+    forward_only=True, counts_rollouts=True,
+)  # fmt: skip

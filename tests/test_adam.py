@@ -1,4 +1,4 @@
-"""Tests of tuning.optimise: the jitted tuning step improves the cost, rejects invalid
+"""Tests of tuning.methods.adam: the jitted tuning step improves the cost, rejects invalid
 evaluations without letting NaN into the variables, and keeps every accepted point feasible.
 
 One compiled step serves every test: the learning rate is a hyperparameter in the optimiser
@@ -8,6 +8,7 @@ with the real step on the same state, which is what a NaN on a chosen call does.
 """
 
 import logging
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -16,9 +17,9 @@ import optax
 import pytest
 from helpers import small_objective
 
-from tuning import optimise
 from tuning import parameterisation as pz
-from tuning.objective import LossInfo, Objective
+from tuning.methods import adam as optimise
+from tuning.objective import LossInfo
 
 pytestmark = pytest.mark.expensive
 
@@ -67,7 +68,7 @@ def fake_objective(param, cost_fn, diverged=0):
         info = LossInfo(jnp.full((b,), cost), jnp.asarray(diverged), jnp.zeros(2))
         return cost, info
 
-    return Objective(None, batch_loss, None, param)
+    return SimpleNamespace(batch_loss=batch_loss, param=param, goal_loss=None)
 
 
 def finite(tree):

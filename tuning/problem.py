@@ -1,0 +1,432 @@
+"""The tuning problem of a config, built once: what every job of :mod:`tuning` simulates.
+
+A :class:`Problem` is what a config says about the loop and what to ask of it
+(docs/architecture.md):
+
+- the closed loop: the controller designed on the plant's nominal model, the plant, the
+  sampled-data controller and the actuator (:mod:`tuning.loop`), simulated by its
+  :class:`Rollout` over the horizon at the step, which is the one call of
+  :func:`dobjax.simulate` in :mod:`tuning`;
+- the scenario distribution and the batches drawn from it, each from a seed of its own
+  (:func:`keys`): the training batch of the cost, the held-out batch of the report, and the
+  scenarios a robust round adds;
+- the parameterisation of the gains (free variables onto valid gains) and its structural
+  constraints (the correction gain's margin of Eq. (5), the pole bound);
+- the objective: the per-scenario cost ``J`` of :func:`tuning.objective.scenario_cost`, a
+  diverged scenario at the divergence penalty, and the aggregate over a batch (mean, CVaR or
+  worst case);
+- the goals (:mod:`tuning.goals`): their constraints from the same rollout as the cost.
+
+Jobs take a Problem (or build one with :meth:`Problem.of`) and never rebuild the loop, the
+distribution or the penalty from the config themselves. A Problem is immutable: a robust round's
+larger training batch is :meth:`Problem.with_extra`, the ideal loop of a continuation
+:meth:`Problem.ideal`.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dobjax import design
+from dobjax.loop import ClosedLoop
+from dobjax.metrics import Metrics, from_summary
+from dobjax.sampling import sample_scenarios
+from dobjax.scenario import MeasurementNoise, Scenario
+from dobjax.simulation import Checkpoint, SaveInputs, SaveSummary, simulate
+from tuning import config as cfglib
+from tuning import gainset, plants
+from tuning import goals as goallib
+from tuning import loop as tloop
+from tuning import parameterisation as pz
+from tuning.checkpointing import checkpoint_policy
+from tuning.driver import InfeasibleStart
+from tuning.objective import LossInfo, NoisyBatch, aggregate, sample_noise, scenario_cost
+from tuning.schema import Config
+from tuning.sharding import spread_batch
+
+
+def keys(seed: int):
+    """The keys of the training and held-out batches: ``PRNGKey(seed)`` and
+    ``fold_in(PRNGKey(seed + 1), 1)`` (different seeds, so the two never share a scenario)."""
+    return jax.random.PRNGKey(seed), jax.random.fold_in(jax.random.PRNGKey(seed + 1), 1)
+
+
+class Rollout(NamedTuple):
+    """A closed loop simulated over ``horizon`` at the step ``dt``: the one place :mod:`tuning`
+    calls :func:`dobjax.simulate` (the paper's setups of ``dobjax reproduce`` build theirs from
+    their own loop and step)."""
+
+    loop: ClosedLoop
+    horizon: float
+    dt: float
+
+    def __call__(self, gains, scenario: Scenario, noise: MeasurementNoise | None = None, *,
+                 record=None, dt: float | None = None, adjoint=None):  # fmt: skip
+        """What ``record`` keeps of one scenario (the trajectory by default), with the noisy
+        sensor of ``noise`` if given, at the step ``dt`` (the rollout's by default)."""
+        return simulate(
+            tloop.with_noise(self.loop, noise), gains, scenario, horizon=self.horizon,
+            dt=self.dt if dt is None else dt, record=record, adjoint=adjoint,
+        )  # fmt: skip
+
+
+#: What :meth:`Problem.outcome` records of a rollout: the summary and the inputs' statistics.
+OUTCOME_RECORD = {"summary": SaveSummary(), "inputs": SaveInputs()}
+
+
+def _batch(batch) -> tuple[Scenario, MeasurementNoise | None]:
+    """``(scenarios, noise or None)`` of a batch (scenarios, or a :class:`NoisyBatch`)."""
+    if isinstance(batch, NoisyBatch):
+        return batch.scenarios, batch.noise
+    return batch, None
+
+
+def concat(a, b):
+    """Two batches (scenarios, or :class:`NoisyBatch` both) one after the other."""
+    return jax.tree.map(lambda x, y: jnp.concatenate([jnp.asarray(x), jnp.asarray(y)]), a, b)
+
+
+def size(batch) -> int:
+    """The number of scenarios of a batch."""
+    return int(jax.tree.leaves(batch)[0].shape[0])
+
+
+class Problem:
+    """The tuning problem of a validated config (module docstring); build it with :meth:`of`.
+
+    ``extra`` scenarios (a batch like the training batch) join the training batch: the robust
+    rounds' worst cases (:meth:`with_extra`).
+    """
+
+    def __init__(self, cfg: Config, *, extra=None):
+        sim, obj = cfg.simulation, cfg.objective
+        self.cfg = cfg
+        self.spec = plants.get(cfg.plant)
+        self.loop = tloop.closed_loop(cfg)
+        self.rollout = Rollout(self.loop, float(sim.horizon), float(sim.dt))
+        self.param = pz.for_controller(cfg.controller, cfg.plant)
+        self.dist = cfglib.distribution(cfg)
+        #: the measurement noise of the training and held-out batches (None: none)
+        self.noise = cfglib.training_noise_distribution(cfg)
+        #: the measurement noise of ``dobjax evaluate`` (None: none)
+        self.evaluation_noise = cfglib.noise_distribution(cfg)
+        #: the per-scenario cost's weights: (error_weights, control_weight, smoothness_weight)
+        self.weights = (tuple(float(w) for w in obj.error_weights), float(obj.control_weight),
+                        float(obj.smoothness_weight))  # fmt: skip
+        self.penalty = float(obj.divergence_penalty)
+        self.goals: tuple[goallib.Goal, ...] = tuple(cfg.parsed["goals"])
+        self.extra = extra
+        self._record = OUTCOME_RECORD if self.goals else SaveSummary()
+        #: ``goal_loss(z, batch) -> (cost, LossInfo, c)``, the goals' constraints ``c`` from the
+        #: rollout of the cost (:mod:`tuning.goals`); None without goals
+        self.goal_loss = self._goal_loss if self.goals else None
+
+    @classmethod
+    def of(cls, cfg: Config) -> Problem:
+        """The problem of a validated config."""
+        return cls(cfg)
+
+    # -- derived problems
+
+    def with_extra(self, extra) -> Problem:
+        """This problem with ``extra`` scenarios after its training batch (None: none)."""
+        return Problem(self.cfg, extra=extra)
+
+    def ideal(self) -> Problem:
+        """The problem of the ideal loop (:func:`tuning.config.ideal_loop`: no control period,
+        limit or training noise), the first stage of a continuation."""
+        return Problem(cfglib.ideal_loop(self.cfg))
+
+    # -- the batches
+
+    def sample(self, key, n: int | None = None):
+        """``n`` scenarios drawn from ``key`` (the training batch's size by default), with
+        their measurement noise (a :class:`NoisyBatch`) when the config has any."""
+        n = self.cfg.training.batch if n is None else n
+        scenarios = sample_scenarios(self.dist, key, n)
+        if self.noise is None:
+            return scenarios
+        return NoisyBatch(scenarios, sample_noise(self.noise, key, n))
+
+    @functools.cached_property
+    def training(self):
+        """The training batch: ``training.batch`` scenarios of the seed, then the extra ones."""
+        train = self.sample(keys(self.cfg.seed)[0])
+        return train if self.extra is None else concat(train, self.extra)
+
+    @functools.cached_property
+    def heldout(self):
+        """The held-out batch: ``training.heldout_batch`` scenarios of seed + 1."""
+        return self.sample(keys(self.cfg.seed)[1], self.cfg.training.heldout_batch)
+
+    # -- the start and the structural constraints
+
+    def start(self):
+        """The tuner's default start: the variables of the paper's gains (on the arm; the
+        paper's per-axis design on another plant)."""
+        return self.param.from_gains(pz.paper_gains(self.cfg.controller, self.cfg.plant))
+
+    def constraints(self, z):
+        """The structural constraints at ``z`` (positive where kept,
+        :func:`tuning.parameterisation.constraints`)."""
+        c = self.cfg.constraints
+        return pz.constraints(self.param, z, max_pole=c.max_pole, min_margin=c.min_margin)
+
+    def check_start(self, z) -> None:
+        """Raises :class:`InfeasibleStart` naming the violated constraint."""
+        c, param = self.cfg.constraints, self.param
+        if not all(bool(jnp.all(jnp.isfinite(v))) for v in jax.tree.leaves(z)):
+            raise InfeasibleStart("starting gains are not finite")
+        pole = float(param.fastest_pole(z))
+        if not pole < c.max_pole:
+            raise InfeasibleStart(
+                f"starting gains have a pole at {pole:.4g} 1/s, beyond constraints.max_pole = "
+                f"{c.max_pole:g} 1/s"
+            )
+        margin = float(param.margin(z))
+        if not margin > c.min_margin:
+            raise InfeasibleStart(
+                "starting gains have no usable correction gain K_o: Eq. (5) margin "
+                f"{margin:.3g} <= constraints.min_margin = {c.min_margin}"
+            )
+        try:
+            param.to_gains(z)
+        except design.DesignError as e:
+            raise InfeasibleStart(f"starting gains are infeasible: {e}") from None
+
+    # -- the objective
+
+    def _rollouts(self, z, batch, record):
+        """The batch's cost, its :class:`~tuning.objective.LossInfo` and the rollouts' records
+        (differentiable in ``z``)."""
+        sim, obj = self.cfg.simulation, self.cfg.objective
+        scenarios, noise = _batch(spread_batch(batch))
+        gains = self.param.to_gains(z)
+        # One copy of the gains per scenario: in reverse mode each scenario then carries its
+        # own gain cotangent through the scan, and the batch is summed once at the end instead
+        # of at every step (value_and_grad 1.63 s -> 1.17 s at batch 1024, 1 s; README).
+        n = jax.tree.leaves(scenarios)[0].shape[0]
+        gains = jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), gains)
+        adjoint = Checkpoint.of(checkpoint_policy(sim.checkpoint, n, sim.horizon, sim.dt))
+
+        def one(g, sc, nz):
+            return self.rollout(g, sc, nz, record=record, adjoint=adjoint)
+
+        if noise is None:
+            out = jax.vmap(lambda g, sc: one(g, sc, None))(gains, scenarios)
+        else:
+            out = jax.vmap(one)(gains, scenarios, noise)
+        s = out["summary"] if isinstance(out, dict) else out
+        J = jax.vmap(lambda si: scenario_cost(si, *self.weights))(s)
+        # A diverged scenario costs the constant penalty and gives no gradient: its cost as
+        # simulated (state frozen at the divergence) can be astronomically large and would
+        # swamp the direction of every other scenario.
+        J = jnp.where(s.diverged, jnp.asarray(self.penalty, J.dtype), J)
+        cost = aggregate(J, obj.aggregate, obj.cvar_alpha)
+        ok = (~s.diverged).astype(J.dtype)[:, None]
+        rms = jnp.sum(ok * jnp.sqrt(s.sq_error / s.horizon[:, None]), axis=0) / jnp.maximum(
+            jnp.sum(ok), 1.0
+        )
+        return cost, LossInfo(J, jnp.sum(s.diverged), rms), out
+
+    def batch_loss(self, z, batch):
+        """``(cost, LossInfo)`` of the variables ``z`` on a batch: the aggregate of the
+        per-scenario costs (``LossInfo.per_scenario``)."""
+        cost, info, _ = self._rollouts(z, batch, SaveSummary())
+        return cost, info
+
+    def _goal_loss(self, z, batch):
+        """``(cost, LossInfo, c)`` from one rollout of the batch: ``c`` the goals' constraints
+        ``1 - stat / bound`` (:func:`tuning.goals.values`)."""
+        cost, info, out = self._rollouts(z, batch, self._record)
+        m = jax.vmap(from_summary)(out["summary"], out["inputs"])
+        return cost, info, goallib.values(self.goals, m, ~out["summary"].diverged)
+
+    def cost(self, z):
+        """The aggregated cost of ``z`` on the training batch."""
+        return self.batch_loss(z, self.training)[0]
+
+    def per_scenario(self, z, batch) -> np.ndarray:
+        """``(B,)`` each scenario's cost ``J`` under ``z`` (the penalty where it diverged)."""
+        _, info = _jitted_loss(self)(z, batch)
+        return np.asarray(info.per_scenario, float)
+
+    # -- forward evaluation
+
+    def outcome(self, gains, scenario: Scenario, noise: MeasurementNoise | None = None, *,
+                dt: float | None = None) -> dict[str, Any]:  # fmt: skip
+        """:func:`outcome` of one scenario under this problem's rollout and cost weights."""
+        return outcome(self.rollout, self.weights, gains, scenario, noise, dt=dt)
+
+    def metrics(self, gains, batch, *, dt: float | None = None) -> dict[str, np.ndarray]:
+        """:meth:`outcome` of every scenario of a batch (host arrays with a leading batch
+        axis), compiled once per loop and step and shared by every gain set."""
+        scenarios, noise = _batch(batch)
+        run = _batch_outcomes(self.cfg.controller, self.cfg.plant, self.cfg.simulation,
+                              self.cfg.actuator, self.cfg.objective,
+                              self.rollout.dt if dt is None else dt)  # fmt: skip
+        return jax.tree.map(np.asarray, run(gains, scenarios, noise))
+
+    def report(self, gains, batch, *, dt: float | None = None) -> dict[str, Any]:
+        """Per-axis mean RMS error, RMS control, control variation and divergence count; the
+        peak ``|u|`` over the batch (``max_abs_control``) and the mean share of the horizon at
+        the actuator's limit (``saturated_fraction``), at the step ``dt`` (the config's by
+        default): the held-out report of a gain file."""
+        m = self.metrics(gains, batch, dt=dt)
+        ok = ~m["diverged"]
+        n_ok = int(ok.sum())
+
+        def mean(v):
+            return np.mean(v[ok], axis=0).tolist() if n_ok else None
+
+        def peak(v):
+            return np.max(v[ok], axis=0).tolist() if n_ok else None
+
+        return {
+            "n": int(ok.size),
+            "diverged": int((~ok).sum()),
+            "diverged_index": np.flatnonzero(~ok).tolist(),
+            "rms_error": mean(m["rms_error"]),
+            "max_rms_error": peak(m["rms_error"]),
+            "rms_control": mean(m["rms_control"]),
+            "control_variation_per_s": mean(m["control_variation_per_s"]),
+            "max_abs_control": peak(m["max_abs_control"]),
+            "saturated_fraction": mean(m["saturated_fraction"]),
+        }
+
+    def goal_statistics(self, z, batch) -> np.ndarray:
+        """``(k,)`` every goal's statistic on a batch, from the tuner's own differentiable
+        objective (:attr:`goal_loss`), axis by axis."""
+        _, _, c = _jitted_goal_loss(self)(z, batch)
+        return (1.0 - np.asarray(c, float)) * goallib.bounds(self.goals)
+
+    def goal_report(self, z, batch=None) -> tuple[list[dict], str | None]:
+        """The gain file's ``goals`` list (:func:`tuning.goals.report`) of the variables ``z``:
+        each goal's statistic on the training batch and on ``batch`` (the held-out one by
+        default); and the reason the run ends with when a goal is missed on the training batch
+        (None when every goal is met)."""
+        batch = self.heldout if batch is None else batch
+        training = self.goal_statistics(z, self.training)
+        m = self.metrics(self.param.to_gains(z), batch)
+        per = Metrics(**{f: jnp.asarray(m[f]) for f in Metrics._fields})
+        held = np.asarray(goallib.statistics(self.goals, per, ~m["diverged"]), float)
+        return (goallib.report(self.goals, training, held),
+                goallib.unmet(self.goals, training, self.spec.axes))  # fmt: skip
+
+    def document(self, record: dict, z_start, z) -> dict[str, Any]:
+        """The gain-set document of a finished tune on this problem: ``record`` is what the job
+        kept of it (:func:`tuning.stages.record`: its summary, history and wall time), ``z`` its
+        variables, ``z_start`` the start the held-out report compares them with."""
+        problem, cfg = self, self.cfg
+        t0 = time.perf_counter()
+        summary, history = dict(record["summary"]), record["history"]
+        goal_doc = None
+        if problem.goals:
+            goal_doc, missed = problem.goal_report(z)
+            if missed is not None:  # the run ends with the goals it could not meet
+                summary = {**summary, "method_reason": record["reason"], "reason": missed}
+        wall = record["wall_s"] + time.perf_counter() - t0
+        gains = problem.param.to_gains(z)
+        gains0 = problem.param.to_gains(z_start)
+        heldout = problem.heldout
+        start = problem.report(gains0, heldout)
+        tuned = problem.report(gains, heldout)
+        fine = problem.report(gains, heldout, dt=cfg.simulation.dt / 4)
+        step_change = None
+        if tuned["rms_error"] is not None and fine["rms_error"] is not None:
+            step_change = float(
+                np.max(np.abs(np.subtract(tuned["rms_error"], fine["rms_error"]))
+                       / np.abs(fine["rms_error"]))
+            )  # fmt: skip
+        doc = {
+            "controller": cfg.controller,
+            **({} if problem.spec.implied else {"plant": cfg.plant}),
+            **gainset.describe_gains(cfg.controller, gains, cfg.plant),
+            "variables": gainset.variables_to_json(z),
+            "seed": cfg.seed,
+            "config": cfg.to_dict(),
+            "history": {**summary, "wall_s": wall, "per_step": history},
+            "heldout": {
+                "seed": cfg.seed + 1,
+                "start": start,
+                "tuned": tuned,
+                "tuned_quarter_step": fine,
+                "rms_error_change_at_quarter_step": step_change,
+            },
+        }
+        if goal_doc is not None:
+            doc["goals"] = goal_doc
+        return doc
+
+    def trajectory(self, gains, scenario: Scenario, noise: MeasurementNoise | None = None):
+        """The whole trajectory of one scenario (:class:`~dobjax.record.Trajectory`)."""
+        return _jitted_trajectory(self.rollout)(gains, scenario, noise)
+
+
+def outcome(
+    rollout: Rollout, weights, gains, scenario: Scenario, noise: MeasurementNoise | None = None,
+    *, dt: float | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """What one forward rollout says of one scenario: every per-axis metric of
+    :class:`dobjax.metrics.Metrics`, the weighted RMS error, the cost ``J`` of the cost
+    ``weights`` (:func:`tuning.objective.scenario_cost`; not replaced by the penalty) and the
+    divergence flag and time."""
+    out = rollout(gains, scenario, noise, record=OUTCOME_RECORD, dt=dt)
+    s = out["summary"]
+    m = from_summary(s, out["inputs"])
+    w = jnp.asarray(weights[0])
+    return {
+        **m._asdict(),
+        "weighted_rms_error": jnp.sqrt(jnp.sum(w * s.sq_error) / s.horizon),
+        "cost": scenario_cost(s, *weights),
+        "diverged": s.diverged,
+        "diverged_at": s.diverged_at,
+    }
+
+
+@functools.lru_cache(maxsize=16)
+def _batch_outcomes(controller, plant, simulation, actuator, objective, dt: float):
+    """One compiled batch of :func:`outcome` per loop (the controller, plant, simulation and
+    actuator sections), cost weights and step, shared by every gain set and every problem of
+    that loop."""
+    loop = tloop.loop_of(controller, plant, simulation, actuator)
+    rollout = Rollout(loop, float(simulation.horizon), float(simulation.dt))
+    weights = (tuple(float(w) for w in objective.error_weights), float(objective.control_weight),
+               float(objective.smoothness_weight))  # fmt: skip
+
+    def one(gains, sc, nz):
+        return outcome(rollout, weights, gains, sc, nz, dt=dt)
+
+    @jax.jit
+    def run(gains, scenarios, noise):
+        if noise is None:
+            return jax.vmap(lambda sc: one(gains, sc, None))(scenarios)
+        return jax.vmap(lambda sc, nz: one(gains, sc, nz))(scenarios, noise)
+
+    return run
+
+
+def _jitted_loss(problem: Problem):
+    return _cached(problem, "_loss", lambda: jax.jit(problem.batch_loss))
+
+
+def _jitted_goal_loss(problem: Problem):
+    return _cached(problem, "_goal", lambda: jax.jit(problem.goal_loss))
+
+
+def _cached(problem: Problem, name: str, build):
+    fn = problem.__dict__.get(name)
+    if fn is None:
+        fn = problem.__dict__[name] = build()
+    return fn
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_trajectory(rollout: Rollout):
+    return jax.jit(lambda g, sc, nz: rollout(g, sc, nz))
