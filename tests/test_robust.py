@@ -19,7 +19,6 @@ TINY = {
     ("training", "match"),
     [
         ({"worst_case_rounds": 1, "worst_cases": 3, "batch": 2}, "more than the training.batch"),
-        ({"worst_case_rounds": 1, "continuation": True}, "does not combine"),
         ({"worst_case_rounds": -1}, "must not be negative"),
         ({"worst_case_rounds": 101}, "beyond the limit of 100"),
         ({"worst_cases": 0}, "must be positive"),

@@ -231,18 +231,12 @@ def _goals(cfg: Config) -> None:
 #: The checks between keys, called by :func:`validate` in this order.
 def _robust_rounds(cfg: Config) -> None:
     """Robust rounds (:mod:`tuning.robust`) search as many worst cases as the batch has
-    scenarios at most, and do not combine with a continuation."""
+    scenarios at most."""
     t = cfg.training
     if t.worst_case_rounds and t.worst_cases > t.batch:
         raise ConfigError(
             f"config key 'training.worst_cases' = {t.worst_cases} is more than the "
             f"training.batch of {t.batch} scenarios the search starts from"
-        )
-    if t.worst_case_rounds and t.continuation:
-        raise ConfigError(
-            "config key 'training.worst_case_rounds' does not combine with "
-            "'training.continuation': tune the ideal loop first, then run the rounds from it "
-            "with --init"
         )
 
 
