@@ -149,8 +149,11 @@ def test_replot_onto_its_own_results_file_is_refused(tmp_path, capsys):
     path = _results_file(tmp_path)
     before = path.read_bytes()
     assert pareto.main(["--replot", str(path), "--figure", str(path)]) == 2
+    assert "must be a .png file" in _one_line(capsys)
+    named = path.rename(tmp_path / "results.png")  # a results file under a figure's name
+    assert pareto.main(["--replot", str(named), "--figure", str(named)]) == 2
     assert "must not be the --replot file" in _one_line(capsys)
-    assert path.read_bytes() == before
+    assert named.read_bytes() == before
 
 
 @pytest.mark.parametrize(
@@ -159,8 +162,9 @@ def test_replot_onto_its_own_results_file_is_refused(tmp_path, capsys):
         ("/proc/dobjax-nowhere/p.png", ["--figure", "cannot write in '/proc'"]),
         ("/dev/null", ["--figure '/dev/null'", "not a regular file"]),
         ("SAME", ["--figure and --out must be different files"]),
-        ("FOLDER", ["is a folder, not a file"]),
+        ("FOLDER.png", ["is a folder, not a file"]),
         ("UNDER_FILE", ["exists and is not a folder"]),
+        ("p.json", ["--figure 'p.json' must be a .png file"]),
     ],
 )
 def test_a_figure_that_cannot_be_written_is_refused_before_any_tune(
@@ -175,16 +179,18 @@ def test_a_figure_that_cannot_be_written_is_refused_before_any_tune(
         raise AssertionError("a tune started")
 
     monkeypatch.setattr(tune, "tune", no_tune)
-    out = tmp_path / "new" / "p.json"
+    monkeypatch.setattr(tune, "run", no_tune)
+    out = tmp_path / "new" / ("p.png" if figure == "SAME" else "p.json")
     (tmp_path / "a_file").write_text("")
-    figure = {"SAME": str(out), "FOLDER": str(tmp_path),
+    (tmp_path / "a_folder.png").mkdir()
+    figure = {"SAME": str(out), "FOLDER.png": str(tmp_path / "a_folder.png"),
               "UNDER_FILE": str(tmp_path / "a_file" / "p.png")}.get(figure, figure)  # fmt: skip
     args = ["--metric", "rms_error", "--fractions", "0.8", "--out", str(out), "--figure", figure]
     assert pareto.main(args) == 2
     err = _one_line(capsys)
     for w in words:
         assert w in err, err
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "a_folder.png"]
 
 
 # ----------------------------------------------------------------------------- orchestration

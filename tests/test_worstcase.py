@@ -13,10 +13,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import ROOT
+
 from dobjax import paper, sampling
 from dobjax.plant import ArmParams
 from dobjax.sampling import Range, ScenarioDistribution, fixed
-from helpers import ROOT
 from tuning import cli, config, registry, worstcase
 from tuning.problem import Problem
 
@@ -178,7 +179,7 @@ def test_a_diverging_step_is_the_worst_and_ends_the_ascent():
     (a,) = worstcase.ascend(problem, [paper_gains("computed_torque")], [start], [None])
     assert a.diverged and a.stopped == "diverged" and a.steps < worstcase.STEPS
     assert a.cost == problem.penalty == a.history[-1]
-    assert math.isfinite(a.diverged_at) and 0.0 <= a.diverged_at <= problem.horizon
+    assert math.isfinite(a.diverged_at) and 0.0 <= a.diverged_at <= problem.rollout.horizon
     assert all(c < problem.penalty for c in a.history[:-1])  # nothing averaged in
     assert float(a.u.initial_offset[2]) < 1 - 0.999 / 1.2
     assert a.diverged_at == 0.0
@@ -289,3 +290,123 @@ def test_bad_worst_case_is_a_one_line_error_and_writes_nothing(tmp_path, capsys,
     err = capsys.readouterr().err
     assert rc == 2 and "--worst-case" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- every task and plant
+
+WAYPOINT_TASK = {
+    "reference": {"kind": "waypoints", "times": [0.0, 0.1, 0.25],
+                  "positions": [[-0.8, 1.2], [-0.7, 1.1], [-0.8, 1.2]]},
+    "disturbance": [{"kind": "steps", "times": [0.05, 0.12], "values": [[1.0, 0.5], [-0.5, 0.2]]},
+                    {"kind": "ramps", "start": [0.02], "end": [0.2], "values": [[0.3, -0.3]]}],
+}  # fmt: skip
+
+
+def _samples(tmp_path, name, rows):
+    path = tmp_path / name
+    path.write_text("t,a,b\n" + "".join(",".join(repr(float(v)) for v in r) + "\n" for r in rows))
+    return str(path)
+
+
+def _task_configs(tmp_path):
+    """A config of every task kind (the sinusoid, waypoints, samples; steps, ramps, a trace)
+    on every shipped plant kind (the arm, the two-link arm, a URDF robot)."""
+    t = np.linspace(0.0, 0.3, 7)
+    ref = _samples(tmp_path, "ref.csv", [(x, 3.0 + 0.2 * x, 1.0 + 0.1 * x) for x in t])
+    trace = _samples(tmp_path, "trace.csv", [(x, np.sin(x), np.cos(x)) for x in t])
+    return {
+        "arm sinusoid": {"simulation": {"horizon": 0.3}},
+        "arm samples and trace": {
+            "simulation": {"horizon": 0.3},
+            "task": {
+                "reference": {"kind": "samples", "file": ref},
+                "disturbance": {"kind": "samples", "file": trace},
+            },
+        },
+        "two_link waypoints, steps, ramps, jittered": {
+            "plant": "two_link",
+            "simulation": {"horizon": 0.3},
+            "task": WAYPOINT_TASK,
+            "distribution": {
+                "task": {
+                    "waypoint_time": [-0.01, 0.01],
+                    "step_time": [-0.01, 0.01],
+                    "waypoint_position": [-0.02, 0.02],
+                    "step_value_scale": [0.5, 1.5],
+                }
+            },
+        },
+        "urdf planar3": {
+            "plant": {"urdf": str(ROOT / "robots" / "planar3.urdf")},
+            "simulation": {"horizon": 0.3},
+        },
+    }
+
+
+def _round_trip(sc, plant):
+    entry = json.loads(json.dumps(worstcase.scenario_entry(sc)))
+    back, noise = worstcase.scenario_from_entry(entry, plant)
+    assert noise is None
+    assert jax.tree.structure(back) == jax.tree.structure(sc)
+    for a, b in zip(leaves(sc), leaves(back), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert worstcase.scenario_entry(back) == entry
+    return entry
+
+
+def test_a_waypoint_task_with_steps_and_ramps_goes_through_its_entry(tmp_path):
+    """The regression of issue 35: the search's JSON entry only knew the sinusoid ('Piecewise'
+    object has no attribute 'offset')."""
+    cfg = config.load(None, _task_configs(tmp_path)["two_link waypoints, steps, ramps, jittered"])
+    entry = _round_trip(config.distribution(cfg).centre, "two_link")
+    assert entry["reference"]["kind"] == "piecewise"
+    assert [t["kind"] for t in entry["disturbance"]["terms"]] == ["steps", "ramps"]
+
+
+@pytest.mark.expensive  # samples scenarios (a compile per distribution) and reads a URDF robot
+def test_scenario_entries_rebuild_every_task_kind_on_every_plant_exactly(tmp_path):
+    """worst_case.json's scenarios (sampled, jittered, and as the box's ascent makes them) go
+    through JSON and back bit for bit: a piecewise reference and the disturbance terms too
+    (the search crashed on a waypoint task: 'Piecewise' object has no attribute 'offset')."""
+    for _name, over in _task_configs(tmp_path).items():
+        cfg = config.load(None, over)
+        dist = config.distribution(cfg)
+        batch = sampling.sample_scenarios_at(dist, jax.random.PRNGKey(5), jnp.arange(2))
+        one = jax.tree.map(lambda a: a[1], batch)
+        boxed = sampling.scenario_at(dist, sampling.unit_of(dist, one))
+        for sc in (one, boxed):
+            _round_trip(sc, cfg.to_dict()["plant"])
+
+
+@pytest.mark.expensive
+@pytest.mark.slow  # the whole command on the two-link arm: in .ci/run's -m slow step
+def test_the_command_on_a_waypoint_task_with_steps_and_ramps(tmp_path, monkeypatch, capsys):
+    """``dobjax evaluate --worst-case 1`` on the gains tuned for pick and place, on a short
+    waypoint task with steps and ramps: it runs, and the found scenario, rebuilt from the file,
+    keeps the task and costs what the file says."""
+    cfg_path = tmp_path / "task.json"
+    cfg_path.write_text(
+        json.dumps(
+            {
+                **_task_configs(tmp_path)["two_link waypoints, steps, ramps, jittered"],
+                "evaluation": {"scenarios": 2},
+            }
+        )
+    )
+    gains = ROOT / "results" / "tuned_pick_and_place.json"
+    monkeypatch.setattr(worstcase, "STEPS", 2)
+    out = tmp_path / "out"
+    rc = cli.main(["evaluate", "--gains", str(gains), "--config", str(cfg_path), "--no-paper",
+                   "--worst-case", "1", "--out", str(out)])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    doc = strict_json(out / "worst_case.json")
+    (g,) = doc["gain_sets"].values()
+    entry = g["found"]["scenario"]
+    assert entry["reference"]["kind"] == "piecewise"
+    assert [t["kind"] for t in entry["disturbance"]["terms"]] == ["steps", "ramps"]
+    cfg = config.load(cfg_path)
+    sc, _ = worstcase.scenario_from_entry(entry, doc["plant"])
+    from tuning import gainset
+
+    J, div, _ = worstcase.cost_of(Problem.of(cfg), gainset.read(gains)[2], sc)
+    assert not div and pytest.approx(g["found"]["cost"], rel=1e-9) == J

@@ -24,9 +24,7 @@ def cmd_reproduce(args) -> int:
     t0 = time.perf_counter()
     if not (math.isfinite(args.horizon) and args.horizon > 0):
         raise UsageError(f"--horizon must be positive and finite, got {args.horizon}")
-    out = io.check_out_path(args.out)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {str(out)!r} exists and is not a folder")
+    out = io.check_out_folder(args.out)  # a folder that can be written: before any simulation
     from dobjax import paper
 
     if args.config is not None:

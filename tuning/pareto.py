@@ -486,7 +486,10 @@ def _check_png(path: str | None) -> Path | None:
 
     if path is None:
         return None
-    return io.check_out_file(path, "--figure")
+    out = io.check_out_file(path, "--figure")
+    if not str(path).lower().endswith(".png"):  # a PNG under another name: a .json, say
+        raise UsageError(f"--figure {path!r} must be a .png file")
+    return out
 
 
 def _is_number(v) -> bool:

@@ -39,10 +39,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from dobjax import sampling
-from dobjax.scenario import Disturbance, MeasurementNoise, Reference, Scenario
-from dobjax.simulation import Checkpoint, SaveSummary
 from jax.flatten_util import ravel_pytree
+
+from dobjax import sampling
+from dobjax.scenario import (
+    Disturbance,
+    DisturbanceSum,
+    MeasurementNoise,
+    Piecewise,
+    Ramps,
+    Reference,
+    Scenario,
+    Steps,
+    Trace,
+)
+from dobjax.simulation import Checkpoint, SaveSummary
 from tuning import io, plants, plots
 from tuning.checkpointing import checkpoint_policy
 from tuning.objective import scenario_cost
@@ -205,22 +216,51 @@ def ascend(
 # ------------------------------------------------------------------ scenarios as plain JSON
 
 
+def _floats(a):
+    """An array as plain floats and lists (a 0-d array as one float), full precision."""
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+#: The disturbance terms of a :class:`~dobjax.scenario.DisturbanceSum` by the kind an entry
+#: names, and their fields.
+_TERMS = {"steps": Steps, "ramps": Ramps, "trace": Trace}
+
+
+def _reference_entry(r) -> dict[str, Any]:
+    if isinstance(r, Piecewise):  # waypoints or samples: its knots and coefficients exactly
+        return {"kind": "piecewise", "times": _floats(r.times), "coeffs": _floats(r.coeffs)}
+    if isinstance(r, Reference):
+        return {f: _floats(getattr(r, f)) for f in Reference._fields}
+    raise ValueError(f"the worst-case search has no entry for a reference {type(r).__name__}")
+
+
+def _disturbance_entry(d) -> dict[str, Any]:
+    out = {f: _floats(getattr(d, f)) for f in Disturbance._fields}  # a sum's are its base's
+    if isinstance(d, DisturbanceSum):
+        kinds = {cls: kind for kind, cls in _TERMS.items()}
+        out["terms"] = [
+            {"kind": kinds[type(t)], **{f: _floats(getattr(t, f)) for f in type(t)._fields}}
+            for t in d.terms
+        ]
+    elif not isinstance(d, Disturbance):
+        raise ValueError(f"the worst-case search has no entry for a disturbance {type(d).__name__}")
+    return out
+
+
 def scenario_entry(scenario: Scenario, noise: MeasurementNoise | None = None) -> dict[str, Any]:
     """Every parameter of one scenario (and its measurement noise, or None) as plain floats and
     lists at full precision (Python's shortest round-tripping repr): enough to rebuild it
-    exactly (:func:`scenario_from_entry`)."""
-
-    def floats(a):
-        return np.asarray(a, dtype=np.float64).tolist()
-
-    d, r = scenario.disturbance, scenario.reference
+    exactly (:func:`scenario_from_entry`). A sinusoid reference is its four fields; a
+    piecewise one (waypoints, samples) is ``{"kind": "piecewise", "times", "coeffs"}``; the
+    disturbance is its (base's) four fields, with ``"terms"`` (each with its ``"kind"``:
+    steps, ramps, trace) where the task adds any."""
     return {
-        "params": {f: float(getattr(scenario.params, f)) for f in type(scenario.params)._fields},
-        "reference": {f: floats(getattr(r, f)) for f in Reference._fields},
-        "disturbance": {f: floats(getattr(d, f)) for f in Disturbance._fields},
-        "initial_offset": floats(scenario.initial_offset),
+        "params": {f: _floats(getattr(scenario.params, f)) for f in type(scenario.params)._fields},
+        "reference": _reference_entry(scenario.reference),
+        "disturbance": _disturbance_entry(scenario.disturbance),
+        "initial_offset": _floats(scenario.initial_offset),
         "noise": None if noise is None else {
-            "std": floats(noise.std), "key": np.asarray(noise.key).astype(np.uint32).tolist()
+            "std": _floats(noise.std), "key": np.asarray(noise.key).astype(np.uint32).tolist()
         },
     }  # fmt: skip
 
@@ -229,16 +269,29 @@ def scenario_from_entry(
     entry: dict, plant: str = "arm"
 ) -> tuple[Scenario, MeasurementNoise | None]:
     """The scenario (and its measurement noise, or None) of a :func:`scenario_entry`, e.g. a
-    ``scenario`` of ``worst_case.json``, on the plant of that name."""
+    ``scenario`` of ``worst_case.json``, on the plant of that name (or a config's
+    ``{"urdf": path}``)."""
     ptype = type(plants.get(plant).nominal)
 
     def arr(v):
         return jnp.asarray(np.asarray(v, dtype=np.float64))
 
+    r, d = entry["reference"], entry["disturbance"]
+    if r.get("kind") == "piecewise":
+        reference = Piecewise(arr(r["times"]), arr(r["coeffs"]))
+    else:
+        reference = Reference(**{f: arr(r[f]) for f in Reference._fields})
+    disturbance = Disturbance(**{f: arr(d[f]) for f in Disturbance._fields})
+    if "terms" in d:
+        terms = tuple(
+            _TERMS[t["kind"]](**{f: arr(t[f]) for f in _TERMS[t["kind"]]._fields})
+            for t in d["terms"]
+        )
+        disturbance = DisturbanceSum(disturbance, terms)
     sc = Scenario(
         ptype(**{f: arr(entry["params"][f]) for f in ptype._fields}),
-        Reference(**{f: arr(entry["reference"][f]) for f in Reference._fields}),
-        Disturbance(**{f: arr(entry["disturbance"][f]) for f in Disturbance._fields}),
+        reference,
+        disturbance,
         arr(entry["initial_offset"]),
     )
     nz = entry.get("noise")
