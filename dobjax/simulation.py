@@ -31,7 +31,7 @@ steps ``dt``). The controller runs at the sample instants ``t_j = j T`` only, as
 does: at ``t_j`` its ``step`` is evaluated on that sample's measurement ``y_j`` (one noise draw
 per sample), and
 
-    c_{j+1} = c_j + T f_c(c_j, y_j, r(t_j))      (forward Euler over the period)
+    c_{j+1} = c_j + Gamma f_c(c_j, y_j, r(t_j))  (Gamma = T I: forward Euler, the default)
     u(t) = u_j  for t in [t_j, t_{j+1})           (zero-order hold; with delay = 1,
                                                    u_{j-1}, and 0 before the first sample)
 
@@ -43,6 +43,11 @@ O(T), so a higher-order update of ``c`` with the measurement frozen would not ra
 max state difference halving with dt). The plant is integrated by the rollout's integrator at
 ``dt`` with the held input. A controller pole ``-p`` becomes ``1 - p T`` per sample, stable for
 ``p T < 2``; the tuner keeps ``p T <= 0.5`` (``tuning.parameterisation.MAX_POLE_PERIOD``).
+``SampledData(..., discretisation="exact")`` takes ``Gamma = int_0^T exp(A s) ds`` with
+``A = df_c/dc`` at the first sample, the zero-order-hold exact update of the part of ``f_c``
+linear in ``c`` (the pole becomes ``exp(-p T)``, stable for any ``p T``), and ``"tustin"`` the
+bilinear ``Gamma = (I - A T/2)^-1 T`` (:func:`state_update_gain`, :func:`sample_update`;
+docs/deployment.md#discretisation).
 
 Actuator saturation (:class:`~dobjax.loop.ActuatorLimit`, (n,) > 0): the plant receives
 ``clip(u, -limit, limit)`` (:func:`~dobjax.loop.saturate`), in either loop; ``u`` in the records
@@ -59,6 +64,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array
+from jax.flatten_util import ravel_pytree
 
 from dobjax import integrate
 from dobjax.controllers.base import Controller
@@ -72,6 +78,7 @@ from dobjax.loop import (
     measurement,
     parts,
     saturate,
+    update_gain,
 )
 from dobjax.plants.arm import ARM
 from dobjax.plants.base import Plant
@@ -224,7 +231,7 @@ def simulate(
         kernel = _continuous(loop.controller, gains, scenario, plant, tableau, dt, sensor, limit)
     else:
         kernel = _sampled(
-            loop.controller, gains, scenario, plant, tableau, dt, m, sampled.delay, sensor, limit
+            loop.controller, gains, scenario, plant, tableau, dt, m, sampled, sensor, limit
         )
     dtype = kernel.y0[0].dtype
     run = Run(n, dt, horizon, plant.dof, m, limit, dtype)
@@ -269,7 +276,7 @@ def _continuous(controller, gains, scenario, plant, tableau, dt, sensor, limit) 
     return _Kernel((x0, c0), step, sample, lambda y: y)
 
 
-class _Hold(NamedTuple):
+class Hold(NamedTuple):
     """What the sampled-data controller's output stage holds between samples."""
 
     u: Array  # (n,) the command applied since the last sample (before saturation)
@@ -277,27 +284,93 @@ class _Hold(NamedTuple):
     estimate: Any  # the estimates of the last sample
 
 
-def _sampled(controller, gains, scenario, plant, tableau, dt, m, delay, sensor, limit) -> _Kernel:
+def state_update_gain(
+    controller: Controller, gains: Any, discretisation: str, period, c0, x0, r0
+) -> Array | None:
+    """``Gamma`` of the sampled-data controller's update ``c_{j+1} = c_j + Gamma f(c_j, y_j)``
+    (:func:`dobjax.loop.update_gain`), or None for forward Euler (``c + T f``, leaf by leaf)
+    and for a controller without a state.
+
+    ``A = df/dc`` is taken once, at the first sample (``c0``, the measurement ``x0`` and the
+    reference ``r0`` at t = 0), so ``Gamma`` is one matrix per rollout, differentiable in the
+    gains. Where ``f`` is affine in ``c`` with a Jacobian of the gains alone (the DOB with the
+    steady ``K_o``, unsaturated at t = 0: docs/deployment.md#discretisation) that is the
+    update exact under the zero-order hold; elsewhere (the adaptive law, whose Jacobian moves
+    with its estimates) it is the first sample's linearisation, a first-order update still.
+    """
+    if discretisation == "euler" or not jax.tree.leaves(c0):
+        return None
+    flat0, unravel = ravel_pytree(c0)
+    t0 = jnp.asarray(0.0, flat0.dtype)
+
+    def f(flat):
+        return ravel_pytree(controller.step(gains, unravel(flat), t0, x0, r0).state_dot)[0]
+
+    return update_gain(discretisation, period, jax.jacfwd(f)(flat0))
+
+
+def sample_update(controller: Controller, gains: Any, period, delay: int, gamma: Array | None):
+    """The sampled-data controller at one sample instant:
+    ``update(c, hold, t, x, r) -> (c_next, hold_next)``, ``x`` the measurement.
+
+    The controller's ``step`` is evaluated once; its state advances over the period by forward
+    Euler (``gamma`` None: ``c + T f``) or by ``c + Gamma f`` (:func:`state_update_gain`), and
+    its command is latched: applied from now on (``delay`` 0) or from the next sample
+    (``delay`` 1, ``hold.pending``). ``hold_next.u`` is the command to hold until the next
+    sample, before any saturation. It is what :func:`dobjax.simulate` runs at each sample of a
+    :class:`~dobjax.loop.SampledData` loop, and what ``dobjax export`` translates to C.
+    """
+
+    def advance(c, c_dot):
+        if gamma is None:
+            return jax.tree.map(lambda a, b: a + period * b, c, c_dot)
+        flat, unravel = ravel_pytree(c)
+        return unravel(flat + gamma @ ravel_pytree(c_dot)[0])
+
+    def update(c, hold, t, x, r):
+        out = controller.step(gains, c, t, x, r)
+        c_next = advance(c, out.state_dot)
+        if delay:
+            return c_next, Hold(hold.pending, out.u, out.estimate)
+        return c_next, Hold(out.u, (), out.estimate)
+
+    return update
+
+
+def initial_hold(u, estimate, delay: int) -> Hold:
+    """The output stage before the first sample: zeros (``u`` and ``estimate`` give the
+    shapes)."""
+    zeros_u = jnp.zeros_like(u)
+    return Hold(zeros_u, zeros_u if delay else (), jax.tree.map(jnp.zeros_like, estimate))
+
+
+def _sampled(controller, gains, scenario, plant, tableau, dt, m, sampled, sensor, limit) -> _Kernel:
     """The sampled-data loop (the module docstring, "Sampled-data control").
 
     Step ``k`` of the plant (``t = k dt``) is a sample instant when ``k`` is a multiple of the
     period's ``m`` steps. There the controller's ``step`` is evaluated on the measurement of
-    sample ``j = k / m`` (its own noise draw), its state advanced by forward Euler over the
-    period ``T = m dt``, and its command latched: applied at once (``delay`` 0) or at the next
-    sample (``delay`` 1; zero before the first). Between samples the command is held (ZOH) and
-    the controller state does not change. The plant is integrated at ``dt`` with the held,
-    saturated input. The sample records that input and ``u_dot = 0`` (the input is piecewise
-    constant), and the estimates of the last sample.
+    sample ``j = k / m`` (its own noise draw), its state advanced over the period ``T = m dt``
+    (:func:`sample_update`: forward Euler, or the ``exact`` or ``tustin`` update of
+    ``sampled.discretisation``), and its command latched: applied at once (``delay`` 0) or at
+    the next sample (``delay`` 1; zero before the first). Between samples the command is held
+    (ZOH) and the controller state does not change. The plant is integrated at ``dt`` with the
+    held, saturated input. The sample records that input and ``u_dot = 0`` (the input is
+    piecewise constant), and the estimates of the last sample.
     """
     noise = None if sensor is None else sensor.noise
+    delay = sampled.delay
     x0 = initial_state(scenario)
     dtype = x0.dtype
     period = jnp.asarray(m * dt, dtype)
     r0 = reference_at(scenario.reference, 0.0)
-    c0 = controller.init(gains, 0.0, measurement(noise, 0, x0), r0)
+    x0m = measurement(noise, 0, x0)
+    c0 = controller.init(gains, 0.0, x0m, r0)
     out0 = controller.step(gains, c0, jnp.asarray(0.0, dtype), unstack(x0), r0)
-    zeros_u = jnp.zeros_like(out0.u)
-    hold0 = _Hold(zeros_u, zeros_u if delay else (), jax.tree.map(jnp.zeros_like, out0.estimate))
+    hold0 = initial_hold(out0.u, out0.estimate, delay)
+    gamma = state_update_gain(
+        controller, gains, sampled.discretisation, period, c0, unstack(x0m), r0
+    )
+    update = sample_update(controller, gains, period, delay, gamma)
     params = scenario.params
 
     def controller_update(y, t, k, r):
@@ -305,17 +378,9 @@ def _sampled(controller, gains, scenario, plant, tableau, dt, m, delay, sensor, 
         x, c, hold = y
         j = jnp.floor(k / m)
         is_sample = k - j * m == 0
-        out = controller.step(gains, c, t, unstack(measurement(noise, j, x)), r)
-        c_euler = jax.tree.map(lambda a, b: a + period * b, c, out.state_dot)
-        c_new = jax.tree.map(lambda a, b: jnp.where(is_sample, a, b), c_euler, c)
-        if delay:
-            u = jnp.where(is_sample, hold.pending, hold.u)
-            pending = jnp.where(is_sample, out.u, hold.pending)
-        else:
-            u = jnp.where(is_sample, out.u, hold.u)
-            pending = ()
-        est = jax.tree.map(lambda a, b: jnp.where(is_sample, a, b), out.estimate, hold.estimate)
-        return c_new, _Hold(u, pending, est)
+        c_next, hold_next = update(c, hold, t, unstack(measurement(noise, j, x)), r)
+        keep = lambda a, b: jnp.where(is_sample, a, b)  # noqa: E731
+        return jax.tree.map(keep, c_next, c), jax.tree.map(keep, hold_next, hold)
 
     def step(y, t, k, inputs, with_sample):
         r = inputs[0.0][0]

@@ -70,7 +70,7 @@ def test_file_then_overrides_are_merged(tmp_path):
     cfg = config.load(p, {"training": {"batch": 2}, "seed": 4})
     assert cfg.simulation.to_dict() == {
         "horizon": 0.5, "dt": 1e-3, "checkpoint": "auto", "control_period": None,
-        "control_delay": 0,
+        "control_delay": 0, "discretisation": "euler",
     }  # fmt: skip
     assert config.load(overrides={"simulation": {"dt": 5e-4}}).simulation.dt == 5e-4
     zeros = dict.fromkeys(("phi", "dphi", "l", "dl"), 0.0)

@@ -21,7 +21,9 @@ def parts(simulation: SimulationConfig, actuator: ActuatorConfig) -> tuple:
     s, lim = simulation, actuator.limit
     out = []
     if s.control_period is not None:
-        out.append(SampledData(float(s.control_period), int(s.control_delay)))
+        out.append(
+            SampledData(float(s.control_period), int(s.control_delay), str(s.discretisation))
+        )
     if lim is not None:
         out.append(ActuatorLimit(tuple(float(v) for v in lim)))
     return tuple(out)

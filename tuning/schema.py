@@ -33,6 +33,7 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from dobjax import simulation
+from dobjax.loop import DISCRETISATIONS
 from dobjax.sampling import NoiseDistribution, Range, ScenarioDistribution, TaskJitter
 from tuning import methods, plants, registry, tasks
 from tuning.keys import (  # noqa: F401  (re-exported: the names other modules read here)
@@ -323,6 +324,12 @@ class SimulationConfig(Section):
     control_delay: int = key(
         0, Among((0, 1), "periods"),
         "periods between a sample and the command it gives (needs control_period)",
+    )  # fmt: skip
+    discretisation: str = key(
+        "euler", Choice(DISCRETISATIONS),
+        "how the sampled-data controller's own state advances over a period: forward Euler, the "
+        "zero-order-hold exact update of its linear part, or Tustin's (docs/deployment.md); "
+        "without control_period it has no effect",
     )  # fmt: skip
 
 
