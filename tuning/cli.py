@@ -294,6 +294,49 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from tuning.export import command
+
+    t0 = time.perf_counter()
+    out = command.check_out(args.out, args.force)  # before the work: a bad --out fails at once
+    export = command.build(args.gains, period=args.period, samples=args.samples)
+    written = command.write(export, out)
+    g = export.generated
+    print(
+        f"exported {g.statements} C statements of "
+        f"dobjax_step ({len(g.state_layout)} state components), {args.samples} golden samples"
+    )
+    print(f"wrote {len(written)} files to {out} in {time.perf_counter() - t0:.1f} s; "
+          f"run `make -C {out} test`")  # fmt: skip
+    if not args.check:
+        return 0
+    if command.compiler() is None:
+        print("--check: no C compiler (cc, gcc or clang) found; nothing compiled")
+        return 1
+    r = command.check(export, out)
+    cl = r["closed_loop"]
+    print(f"compiled: {r['compile']}")
+    print(r["replay"])
+    print(
+        f"closed around the plant, {cl['horizon']:g} s: largest relative difference from "
+        f"dobjax.simulate {cl['max_state_difference']:.3g} in the state, "
+        f"{cl['max_input_difference']:.3g} in the input"
+        + (" (a run diverged)" if cl["diverged"] else "")
+    )
+    one = r["one_step"]
+    print(
+        f"stepped from the Python controller's state at each of the {one['samples']} samples: "
+        f"largest relative difference {one['max_input_difference']:.3g} in the command, "
+        f"{one['max_state_difference']:.3g} in the next state (the Python controller rerun: "
+        f"{one['python_rerun_input_difference']:.3g})"
+    )
+    print(
+        f"code: {r['source_bytes']} bytes of C, {r['object_text_bytes']} bytes of object code (-O2)"
+    )
+    ok = r["replay_passed"] and cl["max_state_difference"] <= command.TOLERANCE
+    return 0 if ok and not cl["diverged"] else 1
+
+
 def cmd_config(args) -> int:
     from tuning import config, io
 
@@ -427,6 +470,23 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="small sizes (well under a minute)")
     b.add_argument("--out", default="out/bench.json", help="JSON file (default out/bench.json)")
     b.set_defaults(func=cmd_bench)
+
+    x = sub.add_parser(
+        "export", help="write a gain file's sampled-data controller as C99 (docs/export.md)"
+    )
+    x.add_argument("--gains", required=True, metavar="FILE", help="gain-set file from dobjax tune")
+    x.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    x.add_argument(
+        "--period", type=float, default=None, metavar="SECONDS",
+        help="the control period, for a gain file tuned without simulation.control_period",
+    )  # fmt: skip
+    x.add_argument("--samples", type=whole, default=10_000, help="golden samples (default 10000)")
+    x.add_argument("--force", action="store_true", help="write into a folder that is not empty")
+    x.add_argument(
+        "--check", action="store_true",
+        help="compile the C, replay the golden file and close the C around the plant (5 s)",
+    )  # fmt: skip
+    x.set_defaults(func=cmd_export)
 
     for name, (_, text) in DELEGATED.items():  # listed here; main() hands them their arguments
         sub.add_parser(name, help=text, add_help=False)
