@@ -451,7 +451,7 @@ def test_refused_in_one_line(case, tmp_path):
 def test_missing_file_and_bad_joint_selection(tmp_path):
     with pytest.raises(UrdfError, match="no URDF file"):
         from_urdf(tmp_path / "absent.urdf")
-    with pytest.raises(UrdfError, match="not movable joints"):
+    with pytest.raises(UrdfError, match="names the fixed joint 'flange'"):
         from_urdf(PLANAR3, joints=["shoulder", "flange"])
-    with pytest.raises(UrdfError, match="chain order"):
+    with pytest.raises(UrdfError, match="not in order on one path from the root"):
         from_urdf(PLANAR3, joints=["elbow", "shoulder"])

@@ -33,15 +33,21 @@ def spec():
 
 def test_the_config_takes_a_urdf_plant_with_its_defaults():
     cfg = config.load(overrides={"plant": REF})
-    assert cfg.plant == REF and cfg.to_dict()["plant"] == REF
+    # the record: the path as written and every option resolved from the file
+    rec = cfg.to_dict()["plant"]
+    assert rec["urdf"] == REF["urdf"] and rec["joints"] == ["shoulder", "elbow", "wrist"]
+    assert rec["tool"] == "tool_flange" and rec["lock"] == {}
     s = spec()
     assert s.name == "planar3" and s.axes == ("shoulder", "elbow", "wrist")
     assert type(s.nominal)._fields == ("m1", "m2", "m3", "f1", "f2", "f3", "payload")
-    # the file's masses (the wrist body carries the 0.5 kg flange) and damping, no payload
-    assert tuple(s.nominal) == (5.0, 3.0, 1.5, 1.0, 0.6, 0.3, 0.0)
+    # the file's masses (the wrist body carries the 0.5 kg flange) and damping, and the
+    # payload's mid-range: the model the controllers are designed on
+    assert tuple(s.nominal) == (5.0, 3.0, 1.5, 1.0, 0.6, 0.3, 1.1875)
     d = config.distribution(cfg).params
     assert d.m1 == Range(4.0, 6.0) and d.m3 == Range(1.2, 1.8)
-    assert d.f2 == Range(0.48, 0.72) and d.payload == Range(0.0, 0.75)
+    # the payload: a quarter of the 9.5 kg the joints move, stated where no plant.payload is
+    assert d.f2 == Range(0.48, 0.72) and d.payload == Range(0.0, 2.375)
+    assert cfg.actuator.limit == (200.0, 100.0, 30.0)  # the file's effort limits
     assert cfg.objective.error_weights == (1.0, 1.0, 1.0)
     # the recorded config loads back as the same config
     assert config.load(None, cfg.to_dict()) == cfg
@@ -62,10 +68,9 @@ def test_the_spec_is_built_once_per_file_version(tmp_path):
 def test_scalar_parameters_give_the_chain_parameters():
     s, u = spec(), spec().plant
     chain, _ = urdf.read_chain(PLANAR3)
-    up = urdf._CACHE[str(PLANAR3.resolve())][1]
-    assert up is s
-    model = urdf.UrdfPlant(PLANAR3, chain, "planar3", urdf._read(PLANAR3, None, (0, 0, -9.81))[2])
-    rp = model.rigid(s.nominal)  # the file's values
+    assert plants.get(REF) is s  # cached
+    model = urdf.UrdfPlant(PLANAR3, chain, "planar3", urdf.reduce(urdf.read_model(PLANAR3)).tip)
+    rp = model.rigid(s.nominal._replace(payload=0.0))  # the file's values
     for got, want in zip(rp, chain.params, strict=True):
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
     # heavier bodies keep their centres of mass and scale their inertias; the payload is a
@@ -119,13 +124,18 @@ def test_default_scenario_is_the_distribution_centre():
     sc = s.scenario()
     ref = sc.reference
     np.testing.assert_allclose(ref.offset, 0.0)  # the middle of the symmetric limits
-    np.testing.assert_allclose(ref.amplitude, 0.5)
+    # 0.5 rad, or a peak speed of half the joint's limit (the shoulder's 3 rad/s at 0.5 Hz)
+    np.testing.assert_allclose(ref.amplitude, [0.5 * 3 / np.pi, 0.5, 0.5], rtol=1e-14)
     np.testing.assert_allclose(ref.phase, [0.0, np.pi / 2, np.pi])
-    assert float(sc.params.payload) == pytest.approx(0.375)  # half the payload's range
+    assert float(sc.params.payload) == pytest.approx(1.1875)  # half the payload's range
     amp = np.asarray(sc.disturbance.amplitude)
-    assert amp.shape == (3, 2) and np.all(amp[:, 0] == 4 * amp[:, 1]) and np.all(amp > 0)
-    bias = s.distribution["bias"]
-    assert bias[0] == -bias[1] and 0 < bias[1] < amp[:, 0].min()
+    assert amp.shape == (3, 3) and np.all(amp[:, 1] == 4 * amp[:, 2]) and np.all(amp > 0)
+    # no common bias: each joint's constant load is a harmonic at 0 Hz of 10% of its own torque
+    # scale (half the 1 Hz harmonic's), a sin(phase), zero at the centre's phase 0
+    assert s.distribution["bias"] == 0.0
+    np.testing.assert_allclose(sc.disturbance.frequency[:, 0], 0.0)
+    np.testing.assert_allclose(amp[:, 0], 0.5 * amp[:, 1], rtol=1e-14)
+    np.testing.assert_allclose(sc.disturbance.phase, 0.0)
 
 
 def test_start_gains_scale_with_the_nominal_inertia():
@@ -172,7 +182,8 @@ def test_a_batched_rollout_with_traced_gains_compiles_and_runs():
     [
         ({"urdf": "no/such/robot.urdf"}, "no URDF file at 'no/such/robot.urdf'"),
         ({"urdf": 3}, "config key 'plant.urdf' must be the path of a URDF file"),
-        ({"urdf": str(PLANAR3), "joints": []}, "unknown config key 'plant.joints'"),
+        ({"urdf": str(PLANAR3), "joints": []}, "config key 'plant.joints' must be a non-empty"),
+        ({"urdf": str(PLANAR3), "speed": 1}, "unknown config key 'plant.speed'"),
         ({"file": "x"}, "unknown config key 'plant.file'"),
     ],
 )
@@ -206,7 +217,7 @@ def test_the_shipped_gain_file_records_its_plant():
         os.chdir(ROOT)  # the recorded path is relative to the current folder
         controller, _, gains, _ = gainset.read(path, expect_plant=doc["plant"])
         assert controller == "dob" and np.asarray(gains.k).shape == (6,)
-        with pytest.raises(gainset.GainSetError, match="not 'two_link'"):
+        with pytest.raises(gainset.GainSetError, match=r"robots/planar3\.urdf, not 'two_link'"):
             gainset.read(path, expect_plant="two_link")
     finally:
         os.chdir(cwd)

@@ -67,8 +67,9 @@ def _merge(base: dict, over: dict, path: str) -> dict:
         key = f"{path}{k}"
         if k not in base:
             raise ConfigError(f"unknown config key '{key}'")
-        # an object with a "kind" (the task's) is replaced whole, not merged
-        if isinstance(base[k], dict) and not _is_range_dict(base[k]) and "kind" not in base[k]:
+        # an object with a "kind" (the task's) and the plant are replaced whole, not merged
+        whole = (path == "" and k == "plant") or (isinstance(base[k], dict) and "kind" in base[k])
+        if isinstance(base[k], dict) and not _is_range_dict(base[k]) and not whole:
             if not isinstance(v, dict):
                 raise ConfigError(f"config key '{key}' must be an object")
             out[k] = _merge(base[k], v, key + ".")
@@ -105,7 +106,8 @@ def _controller_on_plant(cfg: Config) -> None:
     if not registry.available(cfg.controller, cfg.plant):
         raise ConfigError(
             f"config key 'controller': {cfg.controller!r} is not available for plant "
-            f"{cfg.plant!r} (the adaptive controller's regressor is the arm's, Eq. 7)"
+            f"{plants.describe(cfg.plant)} (the adaptive controller's regressor is the arm's, "
+            "Eq. 7)"
         )
 
 
@@ -350,4 +352,9 @@ def load(path: str | Path | None = None, overrides: Mapping | None = None) -> Co
         cfg = _merge(cfg, user, "")
     if overrides:
         cfg = _merge(cfg, overrides, "")
-    return validate(cfg)
+    valid = validate(cfg)
+    if isinstance(valid.plant, Mapping):  # a URDF robot: what its file has that is not used
+        from tuning import urdf
+
+        urdf.print_notes(plants.get(valid.plant))
+    return valid

@@ -73,10 +73,17 @@ def read(path, *, expect_controller: str | None = None, expect_plant: str | None
     plant = doc.get("plant", "arm")
     try:
         plants.get(plant)
+    except UserError as e:  # a URDF robot's file gone or changed: its own line
+        raise GainSetError(f"gain file '{p}': {e}") from None
     except ValueError:
-        raise GainSetError(f"gain file '{p}' names an unknown plant {plant!r}") from None
-    if expect_plant is not None and plant != expect_plant:
-        raise GainSetError(f"gain file '{p}' holds gains for plant {plant!r}, not {expect_plant!r}")
+        raise GainSetError(
+            f"gain file '{p}' names an unknown plant {plants.describe(plant)}"
+        ) from None
+    if expect_plant is not None and not plants.same(plant, expect_plant):
+        raise GainSetError(
+            f"gain file '{p}' holds gains for plant {plants.describe(plant)}, not "
+            f"{plants.describe(expect_plant)}"
+        )
     _check_recorded_task(doc, p, plant)
     try:
         param = pz.for_controller(controller, plant)
@@ -90,7 +97,8 @@ def read(path, *, expect_controller: str | None = None, expect_plant: str | None
         template = param.from_gains(registry.paper_gains(controller, plant))
     except ValueError:
         raise GainSetError(
-            f"gain file '{p}': controller {controller!r} is not available for plant {plant!r}"
+            f"gain file '{p}': controller {controller!r} is not available for plant "
+            f"{plants.describe(plant)}"
         ) from None
     raw = doc.get("variables")
     if not isinstance(raw, dict) or set(raw) != set(template._fields):

@@ -133,6 +133,32 @@ def get(name) -> PlantSpec:
         raise ValueError(f"unknown plant {name!r}") from None
 
 
+def describe(name) -> str:
+    """A plant as a message names it, in plain text: ``'two_link'``, or a URDF robot's file
+    (with its kept joints where a ``joints`` is given)."""
+    if isinstance(name, Mapping):
+        path = name.get("urdf")
+        text = f"the URDF robot at {path}" if isinstance(path, str) else "a URDF robot"
+        joints = name.get("joints")
+        if isinstance(joints, list | tuple) and joints:
+            text += " (joints " + ", ".join(str(j) for j in joints) + ")"
+        return text
+    return repr(name)
+
+
+def same(a, b) -> bool:
+    """Whether two plant references name the same plant: equal names, or URDF robots whose
+    resolved files, contents (a recorded SHA-256, else the file's) and resolved options match
+    (:func:`tuning.urdf.identity`), whatever the spelling of the path."""
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        from tuning import urdf
+
+        return urdf.identity(a) == urdf.identity(b)
+    if isinstance(a, Mapping) or isinstance(b, Mapping):
+        return False
+    return a == b
+
+
 def register(spec: PlantSpec) -> PlantSpec:
     """Makes a user's plant known by ``spec.name`` (replacing one of the same name, except the
     shipped ones). Its default distribution must name every parameter of ``spec.nominal``."""

@@ -3,8 +3,11 @@ in :mod:`tuning.plants`; a URDF robot's is built by :func:`tuning.urdf.plant_spe
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
+
+import numpy as np
 
 from dobjax.plants import Plant
 from dobjax.scenario import Scenario
@@ -29,6 +32,18 @@ class PlantSpec(NamedTuple):
     # joint), from which the controllers' per-joint start gains are derived (tuning.registry);
     # None: the paper's per-axis design on every axis
     inertia: tuple[float, ...] | None = None
+    # the default actuator.limit, one bound per input (a URDF robot's effort limits); None: none
+    input_limit: tuple[float, ...] | None = None
+    # the box of valid states [q1, q1', ...] as (low, high) per component, +-inf where open:
+    # the region plant.out_of_range tests (besides its run-away bound), for messages that name
+    # the component (violation); None: the plant's region is not a box (out_of_range only)
+    bounds: tuple[tuple[float, float], ...] | None = None
+    # a URDF robot's resolved options (tuning.urdf.Options): kept joints, locks, gravity, tool,
+    # payload, the file's SHA-256; None for the other plants
+    urdf_options: Any = None
+    # notes for the user on stderr once the config is valid (what the file has that the model
+    # does not use, a default stated): tuning.urdf.print_notes
+    notes: tuple[str, ...] = ()
 
     @property
     def axes(self) -> tuple[str, ...]:
@@ -45,3 +60,38 @@ class PlantSpec(NamedTuple):
         if self.units is None:
             return list(self.axes)
         return [f"{a} [{u}]" for a, u in zip(self.axes, self.units, strict=True)]
+
+    def violation(self, times, states, what: str = "the reference") -> str | None:
+        """The first state of a trajectory outside the plant's valid region, as one line naming
+        the joint (or component), its value, the bound and the time; None if every state is
+        inside. ``times`` (T,) [s], ``states`` (T, 2n) ``[q1, q1', ...]``. Uses :attr:`bounds`
+        where the plant has them and ``plant.out_of_range`` otherwise (then the line names the
+        time only)."""
+        x = np.asarray(states, dtype=float)
+        t = np.asarray(times, dtype=float)
+        if self.bounds is None:
+            if self.plant.out_of_range is None:
+                return None
+            import jax
+
+            flags = np.asarray(jax.vmap(self.plant.out_of_range)(x))
+            if not flags.any():
+                return None
+            k = int(np.argmax(flags))
+            return f"{what} leaves the valid region of plant {self.name!r} at t = {t[k]:.4g} s"
+        box = np.asarray(self.bounds, dtype=float)
+        out = (x < box[:, 0]) | (x > box[:, 1])
+        if not out.any():
+            return None
+        k, c = np.unravel_index(int(np.argmax(out.reshape(-1))), out.shape)
+        axis, rate = self.axes[c // 2], c % 2 == 1
+        unit = (self.units or ("",) * len(self.axes))[c // 2]
+        unit = f"{unit}/s" if rate and unit else unit
+        low, high = box[c]
+        bound = high if x[k, c] > high else low
+        kind = "speed" if rate else "position"
+        limit = "limit" if math.isfinite(bound) else "bound"
+        return (
+            f"{what} takes joint {axis!r} to the {kind} {x[k, c]:.4g} {unit} at t = {t[k]:.4g} s, "
+            f"beyond its {limit} {bound:.4g} {unit}"
+        ).replace("  ", " ")

@@ -102,11 +102,15 @@ class PlantChoice(Choice):
 
     def parse(self, v, key, ctx):
         if isinstance(v, Mapping):
-            return dict(v), plants.get(v)
+            from tuning import urdf
+
+            return urdf.resolve(v)  # the record with every default filled, and the spec
         return super().parse(v, key, ctx)
 
     def describe(self):
-        return super().describe() + ', or `{"urdf": "path/to/robot.urdf"}` (docs/urdf.md)'
+        return super().describe() + (
+            ', or `{"urdf": "path/to/robot.urdf", ...}` (the keys below; docs/urdf.md)'
+        )
 
 
 @dataclass(frozen=True)
@@ -336,9 +340,10 @@ class SimulationConfig(Section):
 @dataclass(frozen=True)
 class ActuatorConfig(Section):
     limit: tuple[float, ...] | None = key(
-        None,
+        lambda spec: None if spec.input_limit is None else list(spec.input_limit),
         PerAxis(Number(positive=True), "one positive bound per input", _per_axis("u"), True),
-        "actuator bound per input: the plant gets clip(u, -limit, limit); null: no limit",
+        "actuator bound per input: the plant gets clip(u, -limit, limit); null: no limit; a "
+        "URDF robot's default: its joints' effort limits [N m or N]",
     )
     anti_windup: bool = key(
         True, Flag(), "the DOB's observer is driven by the applied input (docs/deployment.md)"
@@ -742,7 +747,26 @@ def markdown() -> str:
         lines.append(
             f"| `{path}` | {_cell(default)} | {_cell(k.check.describe())} | {_cell(k.doc)} |"
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + _urdf_rows()) + "\n"
+
+
+def _urdf_rows() -> list[str]:
+    """The keys of ``"plant": {"urdf": ...}`` (:data:`tuning.urdf.PLANT_KEYS`), a table of their
+    own: ``dobjax config`` shows each resolved."""
+    from tuning import urdf
+
+    lines = [
+        "",
+        '## `plant` as `{"urdf": ...}`: a robot from a URDF file (docs/urdf.md, docs/robots.md)',
+        "",
+        "`dobjax config` shows every key with its default resolved from the file.",
+        "",
+        "| key | default | type | description |",
+        "|---|---|---|---|",
+    ]
+    for name, default, kind, doc in urdf.PLANT_KEYS:
+        lines.append(f"| `plant.{name}` | {_cell(default)} | {_cell(kind)} | {_cell(doc)} |")
+    return lines
 
 
 def _section_doc(name: str) -> str:

@@ -16,9 +16,9 @@ the external disturbance ``d`` entering like the two-link arm's (:mod:`dobjax.pl
 
 Everything is computed in the base frame, about its origin (Featherstone's "absolute"
 coordinates, *Rigid Body Dynamics Algorithms*, 2008, Sec. 5.3 and 6.2): the links' poses are the
-prefix products of the joints' transforms (:func:`jax.lax.associative_scan`, log-depth), each
-joint's spatial axis ``s_i`` and each body's spatial inertia ``I_i`` are then expressed there,
-and the recursions become sums along the chain:
+prefix products of the joints' transforms (one short ``lax.scan`` of a 3 x 3 product per body),
+each joint's spatial axis ``s_i`` and each body's spatial inertia ``I_i`` are then expressed
+there, and the recursions become sums along the chain:
 
 - velocities ``v_i = sum_{j <= i} s_j q'_j``, accelerations ``a_i = a_0 + sum_{j <= i}
   (s_j q''_j + (v_j x s_j) q'_j)`` with gravity as the base accelerating at ``a_0 = -g``;
@@ -28,14 +28,13 @@ and the recursions become sums along the chain:
   and angular Jacobians (:func:`mass_matrix`), whose columns are the joints' axes and their
   lever arms; the sum over the bodies is a contraction.
 
-The sums along the chain are products with triangular matrices of ones, so every operation acts
-on all bodies at once: the program's size grows with ``log n`` (the poses' scan), not ``n``, and
-no loop over the bodies runs inside a rollout step. :func:`bias` is ``h(q, q') = RNEA(q, q', 0)``,
-:func:`mass_and_bias` both from one pose computation and :func:`forward`
-``q'' = M^-1 (u - d - h)`` by a Cholesky solve. No Python control flow touches a traced value:
-every function is jit-, vmap- and grad-clean. :func:`plant` wraps a :class:`Chain` as a
-:class:`dobjax.plants.Plant`. Reading a URDF into a :class:`Chain` is
-:func:`tuning.urdf.from_urdf` (docs/urdf.md).
+The sums along the chain are products with triangular matrices of ones, so every operation but
+the poses' scan acts on all bodies at once, and the program's size does not grow with ``n``.
+:func:`bias` is ``h(q, q') = RNEA(q, q', 0)``, :func:`mass_and_bias` both from one pose
+computation and :func:`forward` ``q'' = M^-1 (u - d - h)`` by a Cholesky solve. No Python
+control flow touches a traced value: every function is jit-, vmap- and grad-clean.
+:func:`plant` wraps a :class:`Chain` as a :class:`dobjax.plants.Plant`. Reading a URDF into a
+:class:`Chain` is :func:`tuning.urdf.from_urdf` (docs/urdf.md).
 """
 
 from __future__ import annotations
@@ -115,11 +114,11 @@ jax.tree_util.register_dataclass(
 )  # fmt: skip
 
 
-# The products are einsums (dots), over every body at once. An earlier version ran RNEA as two
+# The products over every body at once are einsums (dots). An earlier version ran RNEA as two
 # ``lax.scan``s over the bodies with its 3 x 3 products written as sums, because XLA's CPU
-# backend (jaxlib 0.10) aborted on dots inside that scan (a layout check in its dot emitter);
-# without a scan over the bodies the dots compile, and they ran 3 to 6 times faster than
-# elementwise sums here (docs/urdf.md, "Speed").
+# backend (jaxlib 0.10) aborted on dots inside that scan (a layout check in its dot emitter):
+# the one scan left, the poses', keeps its products as sums. Outside a scan the dots ran 3 to 6
+# times faster than elementwise sums here (docs/urdf.md, "Speed").
 
 
 def _mm(a, b):
@@ -175,21 +174,29 @@ class _Frames(NamedTuple):
 
 
 def _compose(a, b):
-    """The transform ``a`` then ``b`` (each ``(R, p)``, ``x_outer = p + R x_inner``)."""
+    """The transform ``a`` then ``b`` (each ``(R, p)``, ``x_outer = p + R x_inner``), its
+    products as elementwise sums (the body of a scan over the bodies: no dot there, see the
+    note on dots above)."""
     (ra, pa), (rb, pb) = a, b
-    return _mm(ra, rb), pa + _mv(ra, pb)
+    return jnp.sum(ra[:, :, None] * rb[None, :, :], axis=1), pa + jnp.sum(ra * pb[None, :], axis=1)
 
 
 def _frames(chain: Chain, q: Array) -> _Frames:
-    """The links' poses (the prefix products of the joints' transforms, by an associative scan
-    over the bodies) and the joints' spatial axes at ``q``."""
+    """The links' poses (the prefix products of the joints' transforms: a ``lax.scan`` over the
+    bodies of one 3 x 3 product each) and the joints' spatial axes at ``q``."""
     revolute, prismatic = _kinds(chain)
     axes = jnp.asarray(chain.axes)
     rot0 = jnp.asarray(chain.rotations)
     turn = _axis_rotation(axes, q * revolute)
     local_r = _mm(rot0, turn)
     local_p = jnp.asarray(chain.translations) + _mv(rot0, axes * (q * prismatic)[:, None])
-    rot, origin = jax.lax.associative_scan(_compose, (local_r, local_p))
+
+    def step(pose, local):
+        pose = _compose(pose, local)
+        return pose, pose
+
+    start = (jnp.eye(3, dtype=local_r.dtype), jnp.zeros(3, local_p.dtype))
+    _, (rot, origin) = jax.lax.scan(step, start, (local_r, local_p))
     z = _mv(rot, axes)  # the joint axes in the base frame (a turn leaves its own axis)
     s_w = z * revolute[:, None]
     s_v = _cross(origin, z) * revolute[:, None] + z * prismatic[:, None]
