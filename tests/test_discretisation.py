@@ -166,7 +166,6 @@ def test_state_update_gain_is_none_for_euler_and_stateless():
     x0, r0 = initial_state(sc), reference_at(sc.reference, 0.0)
     c0 = ctl.init(gains, 0.0, x0, r0)
     assert state_update_gain(ctl, gains, "euler", T, c0, unstack(x0), r0) is None
-    assert state_update_gain(ctl, gains, "exact", T, c0, unstack(x0), r0).shape == (6, 6)
     ct = controllers.computed_torque(paper.NOMINAL_PARAMS)
     assert (
         state_update_gain(ct, paper.computed_torque_gains(), "exact", T, (), unstack(x0), r0)

@@ -84,14 +84,36 @@ def test_the_translated_c_computes_what_jax_does(tmp_path):
         np.testing.assert_allclose(f(x), np.asarray(jax.jit(_mixed)(x)), rtol=1e-14, atol=1e-15)
 
 
+def _linear_algebra(x):
+    """A Cholesky solve and triangular solves from either side, of a matrix made from x."""
+    a = x[:9].reshape(3, 3)
+    m = a @ a.T + 3.0 * jnp.eye(3)
+    b = x[9:12]
+    lo = jnp.tril(m)
+    return jnp.concatenate([
+        jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(m), True), b),
+        jax.scipy.linalg.solve_triangular(lo, b, lower=True, trans=1),
+        jax.scipy.linalg.solve_triangular(lo.T, b, lower=False),
+        jax.lax.linalg.triangular_solve(lo, b[None, :], left_side=False, lower=True)[0],
+    ])  # fmt: skip
+
+
+@needs_cc
+def test_the_translated_linear_algebra(tmp_path):
+    f, _ = _c_function(_linear_algebra, 12, tmp_path)
+    for x in np.random.default_rng(1).normal(size=(10, 12)):
+        np.testing.assert_allclose(f(x), np.asarray(jax.jit(_linear_algebra)(x)), rtol=1e-12)
+
+
 def test_constants_are_folded_and_named():
-    """What depends on constants alone (a matrix exponential of them) is folded; a constant
-    that is an element of a named input keeps its C name."""
+    """What depends on constants alone (here a loop over them, a primitive the translator
+    could not emit) is folded; a constant that is an element of a named input keeps its C
+    name."""
     gains = jnp.array([2.0, -3.0])
 
     def fn(g, x):
-        e = jax.scipy.linalg.expm(jnp.diag(g) * 0.01)
-        return e @ x + g[1] * x
+        e = jax.lax.fori_loop(0, 3, lambda i, v: v * 1.5 + 1.0, g)
+        return e * x + g[1] * x
 
     t = Translator()
     closed = jax.make_jaxpr(fn)(gains, jnp.zeros(2))
@@ -99,16 +121,17 @@ def test_constants_are_folded_and_named():
         closed, [Translator.constant(np.asarray(gains), "G"), Translator.symbolic("x", (2,))]
     )
     lines = t.statements(list(out))
-    assert any("G[1] * x[0]" in line for line in lines)
-    assert any(f"{np.exp(0.02):.17g}"[:12] in line for line in lines)  # expm folded to numbers
-    assert not any("while" in line or "expm" in line for line in lines)
+    folded = 2.0 * 1.5**3 + 1.5**2 + 1.5 + 1.0  # the loop's value for g[0] = 2
+    assert any(f"{folded!r} * x[0]" in line for line in lines), lines
+    assert any("G[1] * x[0]" in line for line in lines), lines
+    assert len(lines) == 6  # e * x, G[1] * x and their sums, per element
 
 
 @pytest.mark.parametrize(
     ("fn", "name"),
     [
         (lambda x: jax.lax.while_loop(lambda c: c[0] < 3.0, lambda c: c + 1.0, x), "while"),
-        (lambda x: jnp.linalg.cholesky(jnp.outer(x, x) + jnp.eye(2)), "cholesky"),
+        (lambda x: jnp.linalg.eigh(jnp.outer(x, x) + jnp.eye(2))[0], "eigh"),
     ],
 )
 def test_an_unknown_primitive_is_refused_by_name(fn, name):
@@ -303,16 +326,6 @@ def test_bad_input_gets_one_line_and_nothing_written(tmp_path):
     proc = _in_process("export", "--gains", bad, "--out", fresh)
     _one_line_error(proc, "adaptive", "depends on the measured state")
     assert not fresh.exists()
-    # a URDF plant whose anti-windup needs its forward dynamics: a Cholesky factorisation
-    doc = json.loads((ROOT / "results/tuned_urdf_planar3.json").read_text())
-    doc["config"]["actuator"]["limit"] = [50.0, 30.0, 10.0]
-    doc["config"]["plant"]["urdf"] = str(ROOT / doc["config"]["plant"]["urdf"])
-    doc["plant"] = doc["config"]["plant"]
-    urdf = tmp_path / "urdf_limit.json"
-    urdf.write_text(json.dumps(doc))
-    proc = _in_process("export", "--gains", urdf, "--out", fresh, "--period", "0.002")
-    _one_line_error(proc, "'cholesky'")
-    assert not fresh.exists()
     # the same gain file with --force writes into a folder that is not empty
     proc = _in_process("export", "--gains", ROOT / "results/tuned_dob_T5ms.json", "--out", out,
                    "--samples", "20", "--force")  # fmt: skip
@@ -322,16 +335,24 @@ def test_bad_input_gets_one_line_and_nothing_written(tmp_path):
 
 @needs_cc
 @pytest.mark.expensive
+@pytest.mark.slow
 def test_a_urdf_plant_exports(tmp_path):
-    """The shipped 3-joint URDF arm's tuned DOB at 2 ms (its RNEA unrolled): make test passes."""
-    out = tmp_path / "urdf"
-    proc = run_cli("export", "--gains", ROOT / "results/tuned_urdf_planar3.json", "--out", out,
-                   "--period", "0.002", "--samples", "500")  # fmt: skip
-    assert proc.returncode == 0, proc.stderr
-    assert "#define DOBJAX_AXES 3" in (out / "dobjax_controller.h").read_text()
-    run = subprocess.run(["make", "-C", str(out), "test", f"CC={CC}"], capture_output=True,
-                         text=True)  # fmt: skip
-    assert run.returncode == 0 and "PASS" in run.stdout, run.stdout + run.stderr
+    """The shipped 3-joint URDF arm's tuned DOB at 1 ms (its RNEA unrolled), and with an
+    actuator limit (the anti-windup's forward dynamics: a Cholesky solve): make test passes."""
+    doc = json.loads((ROOT / "results/tuned_urdf_planar3.json").read_text())
+    doc["config"]["actuator"]["limit"] = [50.0, 30.0, 10.0]
+    limited = tmp_path / "urdf_limit.json"
+    limited.write_text(json.dumps(doc))
+    for gains in (ROOT / "results/tuned_urdf_planar3.json", limited):
+        out = tmp_path / gains.stem
+        proc = run_cli("export", "--gains", gains, "--out", out, "--period", "0.001",
+                       "--samples", "500")  # fmt: skip
+        assert proc.returncode == 0, proc.stderr
+        assert "#define DOBJAX_AXES 3" in (out / "dobjax_controller.h").read_text()
+        run = subprocess.run(["make", "-C", str(out), "test", f"CC={CC}"], capture_output=True,
+                             text=True)  # fmt: skip
+        assert run.returncode == 0 and "PASS" in run.stdout, run.stdout + run.stderr
+    assert "sqrt(" in (tmp_path / "urdf_limit" / "dobjax_controller.c").read_text()
 
 
 def test_no_compiler_is_reported(monkeypatch):

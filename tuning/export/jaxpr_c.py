@@ -331,6 +331,10 @@ class Translator:
             return [self._dot(ins, eqn.params["dimension_numbers"], out_avals[0])]
         if name in ("reduce_sum", "reduce_max", "reduce_min", "reduce_prod"):
             return [self._reduce(name, ins[0], eqn.params["axes"], out_avals[0])]
+        if name == "cholesky":
+            return [self._cholesky(ins[0], out_avals[0])]
+        if name == "triangular_solve":
+            return [self._triangular_solve(*ins, eqn.params, out_avals[0])]
         if name in ("cumsum", "cumprod", "cummax", "cummin"):
             p = eqn.params
             return [self._cumulative(name, ins[0], p["axis"], p["reverse"], out_avals[0])]
@@ -573,6 +577,58 @@ class Translator:
                 acc = self._binary(op, acc, v, dt)
             flat.append(acc)
         return _array(flat, aval.shape)
+
+    def _cholesky(self, a, aval):
+        """``L`` with ``a = L L^T`` (lower; the upper part zero), row by row, per batch."""
+        dt = aval.dtype
+        out = np.empty(a.shape, dtype=object)
+        n = a.shape[-1]
+        for idx in np.ndindex(*a.shape[:-2]):
+            m, L = a[idx], np.empty((n, n), dtype=object)
+            for i in range(n):
+                for j in range(n):
+                    if j > i:
+                        L[i, j] = Const(np.dtype(dt).type(0))
+                        continue
+                    acc = m[i, j]
+                    for k in range(j):
+                        acc = self._binary(
+                            "sub", acc, self._binary("mul", L[i, k], L[j, k], dt), dt
+                        )
+                    L[i, j] = (
+                        self._unary("sqrt", acc, dt) if i == j
+                        else self._binary("div", acc, L[j, j], dt)
+                    )  # fmt: skip
+            out[idx] = L
+        return out
+
+    def _triangular_solve(self, a, b, params, aval):
+        """``op(a) x = b`` (``left_side``) or ``x op(a) = b`` by substitution, per batch."""
+        dt = aval.dtype
+        lower, left = bool(params["lower"]), bool(params["left_side"])
+        transpose, unit = bool(params["transpose_a"]), bool(params["unit_diagonal"])
+        out = np.empty(b.shape, dtype=object)
+        n = a.shape[-1]
+        for idx in np.ndindex(*b.shape[:-2]):
+            m = a[idx] if a.ndim == b.ndim else a
+            m = m.T if transpose else m
+            low = lower != transpose  # op(a) is lower triangular
+            rhs = b[idx]
+            if not left:  # x M = B  <=>  M^T x^T = B^T
+                m, low, rhs = m.T, not low, rhs.T
+            x = np.empty(rhs.shape, dtype=object)
+            order = range(n) if low else range(n - 1, -1, -1)
+            for col in range(rhs.shape[1]):
+                for i in order:
+                    acc = rhs[i, col]
+                    others = range(i) if low else range(i + 1, n)
+                    for k in others:
+                        acc = self._binary(
+                            "sub", acc, self._binary("mul", m[i, k], x[k, col], dt), dt
+                        )
+                    x[i, col] = acc if unit else self._binary("div", acc, m[i, i], dt)
+            out[idx] = x if left else x.T
+        return out
 
     def _cumulative(self, name, a, axis, reverse, aval):
         """Prefix sums (products, maxima, minima) along ``axis``, in order."""
