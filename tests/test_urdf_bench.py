@@ -1,5 +1,5 @@
 """``dobjax bench``'s per-plant rows (tuning.bench.workers ``plants``): the arm beside the URDF
-example, each from its config, and their table."""
+examples (planar3, the 7-joint arm), each from its config, and their table."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def test_plant_rows_measure_the_arm_and_the_urdf_example():
         rows = workers._worker_plants({**params, "configs": list(params["configs"])})["rows"]
     finally:
         os.chdir(cwd)
-    assert [(r["plant"], r["dof"]) for r in rows] == [("arm", 2), ("planar3", 3)]
+    assert [(r["plant"], r["dof"]) for r in rows] == [("arm", 2), ("planar3", 3), ("arm7", 7)]
     for r in rows:
         assert r["steps"] == 50 and r["batch"] == 2
         assert r["forward_scenario_steps_per_s"] > 0 and r["grad_scenario_steps_per_s"] > 0

@@ -53,7 +53,11 @@ SIZES: dict[bool, dict[str, Any]] = {
         compile_rollout=dict(batch=64, horizon=5.0),  # the held-out evaluation of dobjax tune
         compile_tune=dict(batch=16, horizon=5.0),  # the default training batch and horizon
         # each plant's loop from its config (workers' "plants"): the arm, the URDF example
-        plants=dict(configs=(None, "configs/urdf_planar3.json"), batch=64, horizon=1.0),
+        plants=dict(
+            configs=(None, "configs/urdf_planar3.json", "configs/urdf_arm7.json"),
+            batch=64,
+            horizon=1.0,
+        ),
         min_time_s=1.0,  # repeat a timing until this much time is spent (at least twice)
         max_repeats=5,
     ),
@@ -71,7 +75,11 @@ SIZES: dict[bool, dict[str, Any]] = {
         memory_parallel=True,
         compile_rollout=dict(batch=2, horizon=0.05),
         compile_tune=dict(batch=2, horizon=0.05),
-        plants=dict(configs=(None, "configs/urdf_planar3.json"), batch=2, horizon=0.05),
+        plants=dict(
+            configs=(None, "configs/urdf_planar3.json", "configs/urdf_arm7.json"),
+            batch=2,
+            horizon=0.05,
+        ),
         min_time_s=0.0,
         max_repeats=2,
     ),
