@@ -71,6 +71,7 @@ PUBLISHED = {
 }
 
 
+@pytest.mark.expensive  # 3 to 5 s each: builds the plants and compiles their dynamics
 @pytest.mark.parametrize("source", sorted(PUBLISHED))
 def test_published_shapes_agree_with_mujoco_with_the_gripper_locked(source):
     from pathlib import Path

@@ -68,6 +68,7 @@ def test_default_joints_lock_the_gripper_only_when_named():
     assert plain.chain.names == ("j1", "j2", "j3") and plain.options.tool == "tool0"
 
 
+@pytest.mark.expensive  # 3 s: builds the 7-joint arm's spec
 def test_notes_list_what_the_model_does_not_use_once(capsys):
     spec = plants.get({"urdf": str(ARM7), "joints": ARM7_JOINTS})
     (unused,) = [n for n in spec.notes if "not in the model" in n]
@@ -128,6 +129,7 @@ def test_gravity_and_the_tool_change_the_model():
     np.testing.assert_allclose(at_tool.tip, [0, 0, 0])  # link3's own origin
 
 
+@pytest.mark.expensive  # 5 s: builds planar3 under four sets of options and reads a gain file
 def test_plants_are_compared_by_what_they_are(tmp_path):
     cwd = os.getcwd()
     try:
