@@ -195,3 +195,150 @@ def test_the_atomic_writer_never_replaces_a_device_or_fifo(work):
     with pytest.raises(UserError, match="exists and is a folder"):
         io.write_text_atomic(Path("folder"), "x")
     assert {p.name for p in work.iterdir()} <= {"fifo", "folder"}  # no temporary file left
+
+
+# ----------------------------------------------------------------------------- --out before work
+
+
+def _no_work(monkeypatch, *targets):
+    """Makes each ``(module, name)`` raise: a refusal must come before it runs."""
+
+    def started(*a, **k):
+        raise AssertionError("the work started before the inputs were checked")
+
+    for module, name in targets:
+        monkeypatch.setattr(module, name, started)
+
+
+PROC = Path("/proc/self").exists()  # /proc takes no new file, even as root
+
+
+@pytest.mark.skipif(not PROC, reason="needs /proc")
+def test_tune_refuses_an_unwritable_out_before_tuning(work, capsys, monkeypatch):
+    """It failed at the first checkpoint, after the compile and the first iterations."""
+    from tuning import tune
+
+    _no_work(monkeypatch, (tune, "tune"))
+    refused(capsys, work, ["tune", "--out", "/proc/t.json"],
+            r"^dobjax tune: error: --out '/proc/t.json': cannot write in '/proc'")  # fmt: skip
+    refused(capsys, work, ["tune", "--out", "/dev/null"], "'/dev/null' exists and is not a regular")
+
+
+@pytest.mark.skipif(not PROC, reason="needs /proc")
+def test_bench_refuses_an_unwritable_out_before_measuring(work, capsys, monkeypatch):
+    pytest.importorskip("scipy")  # else the missing baseline is the first refusal
+    from tuning.bench import harness
+
+    _no_work(monkeypatch, (harness, "run_bench"))
+    refused(capsys, work, ["bench", "--quick", "--out", "/proc/b.json"],
+            r"^dobjax bench: error: --out '/proc/b.json': cannot write in '/proc'")  # fmt: skip
+    refused(capsys, work, ["bench", "--quick", "--out", "/dev/null"], "is not a regular file")
+
+
+# ----------------------------------------------------------------------------- dobjax compare
+
+
+def test_compare_report_of_a_file_that_is_no_summary(work, capsys):
+    """``report missing.json`` ended in FileNotFoundError, ``report`` of ``{}`` in KeyError."""
+    (work / "empty.json").write_text("{}")
+    (work / "gains.json").write_text(TUNED_DOB.read_text())
+    (work / "broken.json").write_text(json.dumps({"runs": [{"label": "x", "controller": 3}]}))
+    for argv, message in [
+        (["missing.json"], r"^dobjax compare: error: summary 'missing.json' does not exist$"),
+        (["empty.json"], r"'empty.json' is not a summary of dobjax compare run: it has no 'runs'"),
+        (["gains.json"], "'gains.json' is not a summary of dobjax compare run: it has no 'runs'"),
+        (["broken.json"], r"'runs\[0\].controller' must be a string"),
+        (["/dev/zero"], "summary '/dev/zero' is not a regular file"),
+        (["empty.json", "--figure", "f.json"], "--figure 'f.json' must be a .png file"),
+    ]:
+        refused(capsys, work, ["compare", "report", *argv], message)
+
+
+def test_compare_run_checks_every_input_before_the_first_tune(work, capsys, monkeypatch):
+    """``--out`` was written only after every tune, ``--work`` made first, and ``--extra``
+    checked by the first tune's failure (a multi-line message)."""
+    import subprocess
+
+    _no_work(monkeypatch, (subprocess, "run"))
+    (work / "empty.json").write_text("{}")
+    (work / "file").write_text("")
+    run = ["compare", "run", "--controllers", "dob", "--methods", "lbfgs", "--seeds", "0"]
+    cases = [
+        (["--out", "/dev/null"], r"^dobjax compare: error: --out '/dev/null' exists and is not"),
+        (["--out", "empty.json"], "'empty.json' is not a summary of dobjax compare run"),
+        (["--work", "file"], "--work 'file' exists and is not a folder"),
+        (["--seeds", "-1"], "--seeds must be in 0 <= seed"),
+        (["--tag", "../up"], "--tag must be letters, digits"),
+        (["--extra", "--bogus"], r"--extra is not what dobjax tune takes: unrecognized "
+         r"arguments: --bogus$"),
+        (["--extra", "--steps", "ten"], "--extra is not what dobjax tune takes: argument --steps"),
+        (["--extra", "--out", "x.json"], "--extra must not set --out: dobjax compare sets it"),
+        (["--extra", "--seed", "3"], "--extra must not set --seed"),
+        (["--extra", "--config", "missing.json"], r"--extra, run of dob with lbfgs: config file "
+         r"'missing.json' does not exist"),
+        (["--extra", "--init", "empty.json"], "gain file 'empty.json' is not a dobjax gain set"),
+    ]  # fmt: skip
+    if PROC:
+        cases.append((["--out", "/proc/c.json"], "cannot write in '/proc'"))
+    for extra, message in cases:
+        refused(capsys, work, run + extra, message)
+    assert not (work / "out").exists()  # the default --work, never made
+
+
+# ----------------------------------------------------------------------------- dobjax deploy
+
+
+@pytest.fixture
+def no_study(monkeypatch):
+    from tuning import deploy, tune
+
+    _no_work(monkeypatch, (deploy, "table_study"), (deploy, "sweep_study"), (tune, "tune"))
+
+
+def test_deploy_refuses_bad_numbers_and_files_before_any_study(work, capsys, no_study):
+    """``--scenarios 0`` ended in a ConfigError traceback, ``--init missing.json`` in one after
+    the table study, ``--skip-table`` of a missing or empty ``--out`` in KeyError: 'table', and
+    ``--out /dev/zero`` read forever."""
+    (work / "empty.json").write_text("{}")
+    (work / "sub" / "deployment.png").mkdir(parents=True)
+    cases = [
+        (["--scenarios", "0"], r"^dobjax deploy: error: --scenarios must be at least 1, got 0$"),
+        (["--periods", "-1"], "--periods must be finite and at least 0 ms, got -1"),
+        (["--periods", "0.5"], r"--periods 0.5: config key 'simulation.control_period'"),
+        (["--iterations", "-1"], "--iterations must be at least 0"),
+        (["--init", "missing.json"], r"gain file 'missing.json' does not exist$"),
+        (["--init", "empty.json"], "gain file 'empty.json' is not a dobjax gain set"),
+        (["--skip-table", "--out", "missing.json"], r"--skip-table re-uses the table of --out, "
+         r"but 'missing.json' does not exist$"),
+        (["--skip-table", "--out", "empty.json"], "but 'empty.json' holds none$"),
+        (["--out", "/dev/zero"], r"--out '/dev/zero' exists and is not a regular file$"),
+        (["--out", "sub/r.json"], r"the figure beside --out 'sub/deployment.png' is a folder"),
+        (["--out", "deployment.png"], "--out must not be named deployment.png"),
+        # outside the repository: the first file the studies read
+        (["--out", "r.json"], "config file 'configs/deployable.json' does not exist"),
+    ]  # fmt: skip
+    if PROC:
+        cases.append((["--out", "/proc/d.json"], "--out '/proc/d.json': cannot write in '/proc'"))
+    for argv, message in cases:
+        refused(capsys, work, ["deploy", *argv], message)
+
+
+def test_deploy_skip_table_checks_the_results_it_reuses(work, capsys, no_study):
+    good = json.loads((ROOT / "docs" / "deployment_results.json").read_text())
+    broken = [
+        ({"sweep": {}}, "it has no 'table' \\(drop --skip-table to compute it\\)"),
+        ({**good, "table": []}, "'table' must be a non-empty object of loops"),
+        ({**good, "table": {"ideal": good["table"]["ideal"], "other": {}}},
+         r"'table.other' must have the gain sets \['paper', 'tuned_dob', 'tuned_dob_deployable'\]"),
+        ({**good, "table": {"ideal": {"paper": {"n": 1}}}},
+         "'table.ideal.paper' has no 'diverged'"),
+        ({**good, "sweep": {"1": {**good["sweep"]["1"], "period_ms": "1"}}},
+         "'sweep.1.period_ms' must be a number, at least 0"),
+        ({**good, "sweep": {"1": {**good["sweep"]["1"], "retuned": {
+            **good["sweep"]["1"]["retuned"], "rms_error_p50": [1.0]}}}},
+         r"'sweep.1.retuned.rms_error_p50' must be null or a list of 2 numbers"),
+    ]  # fmt: skip
+    for doc, message in broken:
+        (work / "r.json").write_text(json.dumps(doc))
+        refused(capsys, work, ["deploy", "--skip-table", "--periods", "--out", "r.json"],
+                r"--out 'r.json' is not a results file of dobjax deploy: " + message)  # fmt: skip

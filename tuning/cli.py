@@ -151,9 +151,7 @@ def cmd_tune(args) -> int:
         section, key = config.budget_key(cfg.optimizer.method)
         cfg = config.load(args.config, {**overrides, section: {
             **overrides.get(section, {}), key: args.steps}})  # fmt: skip
-    out = io.check_out_path(args.out)
-    if out.exists() and out.is_dir():
-        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
+    out = io.check_out_file(args.out)  # writable, before the compile: not at the first checkpoint
     limits.check_tune(cfg)
     init_z = None
     if args.init is not None:
@@ -199,10 +197,7 @@ def cmd_bench(args) -> int:
 
     if importlib.util.find_spec("scipy") is None:
         raise UsageError("the solve_ivp baseline needs scipy: install the extra '.[bench]'")
-    out = io.check_out_path(args.out)
-    if out.exists() and out.is_dir():
-        raise UsageError(f"--out {str(out)!r} is a folder, not a file")
-    io.prepare_out_dir(out.parent)  # before the measurements: a bad --out fails at once
+    out = io.check_out_file(args.out)  # writable, before the measurements; nothing made yet
     try:
         doc = harness.run_bench(
             args.quick, progress=lambda msg: print(f"  {msg} ...", file=sys.stderr, flush=True)

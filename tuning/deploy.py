@@ -22,12 +22,21 @@ markdown. ``--scenarios`` sets how many scenarios each evaluation uses (default 
 ``--periods`` the sweep's periods in ms, ``--iterations`` the re-tunes' L-BFGS budget,
 ``--init`` another start for the re-tunes (rows ``<period>_from_<stem>``, added to the sweep of
 ``--out``).
+
+Every input is checked before the first evaluation, each problem one line (``dobjax deploy:
+error: ...``, exit code 2) with nothing written: the numbers (``--scenarios`` at least 1,
+``--periods`` finite and non-negative, each period's config), ``--init`` (a DOB gain file of
+the arm), ``--out`` and ``deployment.png`` beside it (writable files, not devices), an existing
+``--out`` (read as a results file of this module: its table with ``--skip-table``, its sweep),
+the files the studies read (``configs/deployable.json``, the two gain files) and each re-tune's
+file (re-used when it is a DOB gain file, else checked writable).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -40,12 +49,16 @@ configure_jax()  # as the command line does, before JAX is imported
 
 from tuning import config as cfglib  # noqa: E402
 from tuning import evaluate, gainset, io, tune  # noqa: E402
+from tuning.errors import UsageError, UserError  # noqa: E402
 from tuning.parameterisation import MAX_POLE_PERIOD  # noqa: E402
 from tuning.schema import Config  # noqa: E402
 
 DEPLOYABLE = "configs/deployable.json"
 IDEAL_GAINS = "results/tuned_dob.json"
 DEPLOYABLE_GAINS = "results/tuned_dob_deployable.json"
+#: The figure, written beside ``--out``.
+FIGURE = "deployment.png"
+PROG = "dobjax deploy"
 
 
 def evaluate_gain_sets(cfg: Config, files: list[str], include_paper: bool) -> dict[str, Any]:
@@ -108,13 +121,12 @@ def sweep_study(
     init_z = None if init is None else gainset.read(init, expect_controller="dob")[1]
     for p in periods_ms:
         cfg = period_config(p, scenarios, iterations)
-        # period 0, the continuous loop: the ideal-tuned gains are its tune
-        path = Path(IDEAL_GAINS if p == 0 else f"results/tuned_dob_T{p:g}ms{tag}.json")
+        path = retune_path(p, init)
         if not path.exists():
             doc = tune.tune(cfg, init_z=init_z, out=path)
             gainset.write(path, doc)
             tune.checkpoint_path(path).unlink(missing_ok=True)
-        retune = json.loads(path.read_text())
+        retune = gainset.read(path, expect_controller="dob")[3]
         res = evaluate_gain_sets(cfg, [IDEAL_GAINS] if p == 0 else [IDEAL_GAINS, str(path)], False)
         rows[f"{p:g}{tag}"] = {
             "period_ms": p,
@@ -127,6 +139,13 @@ def sweep_study(
             "retuned": res[path.stem],
         }
     return rows
+
+
+def retune_path(period_ms: float, init: str | None = None) -> Path:
+    """The gain file of the re-tune at that period (from ``init``, or the paper's gains); period
+    0, the continuous loop, is the ideal-tuned gains' own tune."""
+    tag = "" if init is None else f"_from_{Path(init).stem}"
+    return Path(IDEAL_GAINS if period_ms == 0 else f"results/tuned_dob_T{period_ms:g}ms{tag}.json")
 
 
 def steady_peaks(n: int = 64) -> str:
@@ -155,7 +174,7 @@ def steady_peaks(n: int = 64) -> str:
 def _cell(v, digits=4) -> str:
     if v is None:
         return "n/a"
-    return ", ".join(f"{x:.{digits}g}" for x in v)
+    return ", ".join("n/a" if x is None else f"{x:.{digits}g}" for x in v)
 
 
 def table_markdown(table: dict[str, Any]) -> str:
@@ -265,25 +284,161 @@ def figure(doc: dict[str, Any], path: Path) -> Path:
     return _save(fig, path)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="dobjax deploy", description=__doc__.split("\n")[0])
-    p.add_argument("--scenarios", type=int, default=1000)
+# ----------------------------------------------------------------------------- checks
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _pair(v) -> bool:
+    """A statistic per axis of the arm: two numbers (or nulls: no scenario survived)."""
+    return isinstance(v, list) and len(v) == 2 and all(x is None or _is_number(x) for x in v)
+
+
+#: What :func:`table_markdown`, :func:`sweep_markdown` and :func:`figure` read of one gain set's
+#: statistics; the optional ones may be absent. Each may be null (no scenario survived).
+STAT_KEYS = ("rms_error_mean", "rms_error_max", "max_abs_control", "saturated_fraction")
+OPTIONAL_STAT_KEYS = ("rms_error_p50", "rms_error_p99")
+
+
+def _check_stats(m, where: str, at: str) -> None:
+    if not isinstance(m, dict):
+        raise UsageError(f"{where} '{at}' must be an object")
+    for key in ("n", "diverged"):
+        if key not in m:
+            raise UsageError(f"{where} '{at}' has no {key!r}")
+        if not (isinstance(m[key], int) and not isinstance(m[key], bool)):
+            raise UsageError(f"{where} '{at}.{key}' must be an integer")
+    for key in STAT_KEYS + OPTIONAL_STAT_KEYS:
+        if key not in m:
+            if key in OPTIONAL_STAT_KEYS:
+                continue
+            raise UsageError(f"{where} '{at}' has no {key!r}")
+        if m[key] is not None and not _pair(m[key]):
+            raise UsageError(f"{where} '{at}.{key}' must be null or a list of 2 numbers or nulls")
+
+
+def check_results(doc: dict, path, *, table: bool) -> None:
+    """That ``doc``, read from ``path`` (an existing ``--out``), is a results file of this
+    module: its sweep (if any) and, with ``table`` (``--skip-table``), its table and its
+    scenario count, holding what the tables and the figure read. Raises :class:`UsageError`
+    naming the first problem."""
+    where = f"--out {str(path)!r} is not a results file of {PROG}:"
+    if table:
+        for key in ("table", "table_scenarios"):
+            if key not in doc:
+                raise UsageError(f"{where} it has no {key!r} (drop --skip-table to compute it)")
+        t = doc["table"]
+        if not isinstance(t, dict) or not t or not all(isinstance(v, dict) for v in t.values()):
+            raise UsageError(f"{where} 'table' must be a non-empty object of loops")
+        labels = list(next(iter(t.values())))
+        if not labels:
+            raise UsageError(f"{where} 'table' has no gain sets")
+        for loop, res in t.items():
+            if list(res) != labels:
+                raise UsageError(f"{where} 'table.{loop}' must have the gain sets {labels}")
+            for label, m in res.items():
+                _check_stats(m, where, f"table.{loop}.{label}")
+    sweep = doc.get("sweep")
+    if sweep is None:
+        return
+    if not isinstance(sweep, dict):
+        raise UsageError(f"{where} 'sweep' must be an object of rows")
+    for key, r in sweep.items():
+        at = f"sweep.{key}"
+        if not isinstance(r, dict):
+            raise UsageError(f"{where} '{at}' must be an object")
+        for k in ("period_ms", "max_pole", "ideal_tuned", "retuned"):
+            if k not in r:
+                raise UsageError(f"{where} '{at}' has no {k!r}")
+        for k in ("period_ms", "max_pole"):
+            if not (_is_number(r[k]) and math.isfinite(r[k]) and r[k] >= 0):
+                raise UsageError(f"{where} '{at}.{k}' must be a number, at least 0")
+        if "start" in r and not isinstance(r["start"], str):
+            raise UsageError(f"{where} '{at}.start' must be a string")
+        for k in ("ideal_tuned", "retuned"):
+            _check_stats(r[k], where, f"{at}.{k}")
+
+
+def check_inputs(args) -> tuple[Path, Path, dict]:
+    """Every input of a run (module docstring), before any evaluation: returns ``--out``, the
+    figure's path and the document of an existing ``--out`` (empty if none)."""
+    if args.scenarios < 1:
+        raise UsageError(f"--scenarios must be at least 1, got {args.scenarios}")
+    if args.iterations is not None and args.iterations < 0:
+        raise UsageError(f"--iterations must be at least 0, got {args.iterations}")
+    for p in args.periods or []:
+        if not (math.isfinite(p) and p >= 0):
+            raise UsageError(f"--periods must be finite and at least 0 ms, got {p:g}")
+        try:
+            period_config(p, args.scenarios, args.iterations)
+        except UserError as e:
+            raise UsageError(f"--periods {p:g}: {e}") from None
+    if args.init is not None:
+        gainset.read(args.init, expect_controller="dob", expect_plant="arm")
+    out = io.check_out_file(args.out)
+    png = out.with_name(FIGURE)
+    if io.same_file(out, png):
+        raise UsageError(f"--out must not be named {FIGURE}: the figure is written beside it")
+    io.check_out_file(png, "the figure beside --out")
+    old = io.read_json(out, "--out: results file") if out.exists() else {}
+    if args.skip_table and not old:
+        raise UsageError(f"--skip-table re-uses the table of --out, but {args.out!r} "
+                         + ("holds none" if out.exists() else "does not exist"))  # fmt: skip
+    check_results(old, out, table=args.skip_table)
+    # the files the studies read, and each re-tune's, re-used or written
+    if not args.skip_table:
+        cfglib.load(DEPLOYABLE, {"evaluation": {"scenarios": args.scenarios}})
+        gainset.read(DEPLOYABLE_GAINS, expect_controller="dob", expect_plant="arm")
+    if args.periods or not args.skip_table:
+        gainset.read(IDEAL_GAINS, expect_controller="dob", expect_plant="arm")
+    for p in args.periods or []:
+        path = retune_path(p, args.init)
+        if path.exists():
+            gainset.read(path, expect_controller="dob", expect_plant="arm")
+        else:
+            io.check_out_file(path, f"the re-tune file of --periods {p:g}")
+    return out, png, old
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from tuning.cli import OneLineParser, whole
+
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n")[0])
+    p.add_argument("--scenarios", type=whole, default=1000)
     p.add_argument(
         "--periods", type=float, nargs="*", default=[1, 2, 5, 10],
         help="the sweep's periods [ms]; none: keep the sweep of --out",
     )  # fmt: skip
-    p.add_argument("--iterations", type=int, default=None, help="re-tunes' L-BFGS budget")
+    p.add_argument("--iterations", type=whole, default=None, help="re-tunes' L-BFGS budget")
     p.add_argument("--init", default=None, help="re-tune from this gain file, not the paper's")
     p.add_argument("--skip-table", action="store_true", help="re-use the table of --out")
     p.add_argument("--out", default="docs/deployment_results.json")
     p.add_argument("--peaks", action="store_true", help="only the ideal-tuned gains' peaks")
-    args = p.parse_args(argv)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    from dobjax.design import DesignError
+
+    try:
+        return _main(args)
+    except (UserError, DesignError, OSError) as e:
+        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(args) -> int:
     if args.peaks:
         print(steady_peaks())
         return 0
-    out = Path(args.out)
+    out, png, old = check_inputs(args)
     t0 = time.perf_counter()
-    old = json.loads(out.read_text()) if out.exists() else {}
     table = old["table"] if args.skip_table else table_study(args.scenarios)
     # "--periods" with no value keeps the sweep of --out; new rows replace those of --out
     sweep = dict(old.get("sweep", {}))
@@ -297,8 +452,8 @@ def main(argv=None) -> int:
         "sweep": sweep,
         "wall_s": time.perf_counter() - t0,
     }
-    io.write_text_atomic(out, json.dumps(doc, indent=2) + "\n")
-    figure(doc, out.with_name("deployment.png"))
+    io.write_text_atomic(out, io.dumps_strict(doc, indent=2) + "\n")
+    figure(doc, png)
     print(table_markdown(table))
     if sweep:
         print()
