@@ -38,9 +38,11 @@ def write(tmp_path, text, name="cfg.json"):
 
 
 def _without_dt(cfg):
-    """The config less ``simulation.dt`` (which the defaults may leave to the controller)."""
+    """The config less the keys a ``null`` default leaves to another: ``simulation.dt`` (to
+    the controller) and ``certificate.seed`` (to the seed)."""
     cfg = copy.deepcopy(cfg)
     del cfg["simulation"]["dt"]
+    del cfg["certificate"]["seed"]
     return cfg
 
 
@@ -76,7 +78,8 @@ def test_file_then_overrides_are_merged(tmp_path):
     zeros = dict.fromkeys(("phi", "dphi", "l", "dl"), 0.0)
     assert cfg.training.to_dict() == {
         "batch": 2, "heldout_batch": 64, "measurement_noise": zeros, "continuation": False,
-        "worst_case_rounds": 0, "worst_cases": 4,
+        "worst_case_rounds": 0, "worst_cases": 4, "starts": 1, "start_spread": 1.4,
+        "goal_continuation": True, "goal_rounds": 3, "goal_scenarios": 1024,
     }  # fmt: skip
     assert cfg.seed == 4
 
@@ -381,6 +384,7 @@ def test_to_dict_is_the_validated_json_form(tmp_path):
     p = write(tmp_path, text)
     merged = config._merge(config.defaults(), json.loads(text), "")
     merged["simulation"]["dt"] = 1e-3
+    merged["certificate"]["seed"] = merged["seed"] + 2
     merged["training"]["batch"] = 4
     cfg = config.load(p)
     d = cfg.to_dict()

@@ -110,12 +110,14 @@ THROUGH_ZERO = {"reference": {"kind": "waypoints", "times": [0.0, 1.0, 2.0],
 
 
 def test_a_recorded_task_through_the_arms_zero_length(work, capsys):
-    """dobjax reproduce --gains runs the file's task: a reference through l = 0 is refused
-    naming the axis and the time, before anything runs (it was accepted and diverged)."""
+    """A gain file whose task's reference runs through l = 0 is refused by dobjax reproduce,
+    which runs the file's task, naming the axis and the time, before anything runs (it was
+    accepted and diverged): its recorded config does not load."""
     gains = gain_file(work, THROUGH_ZERO)
-    refused(capsys, work, commands(gains)[0], r"^dobjax reproduce: error: the task of gain file "
-            r"'gains.json': config key 'task.reference' leaves the valid region of plant 'arm' "
-            r"at t = 0\.[0-9]+ s: axis 'l' \(q = ")  # fmt: skip
+    for argv in commands(gains)[:1]:  # evaluate and tune --init run their own config's task
+        refused(capsys, work, argv, r"gain file 'gains.json': its recorded config: config key "
+                r"'task.reference' leaves the valid region of plant 'arm' at t = 0\.[0-9]+ s: "
+                r"axis 'l' \(q = ")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- input files

@@ -482,7 +482,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="compile the C, replay the golden file and close the C around the plant (5 s)",
     )  # fmt: skip
     x.set_defaults(func=cmd_export)
-
     for name, (_, text) in DELEGATED.items():  # listed here; main() hands them their arguments
         sub.add_parser(name, help=text, add_help=False)
     return p

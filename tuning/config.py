@@ -198,6 +198,12 @@ def _task(cfg: Config) -> None:
         )
 
 
+def _task_in_region(cfg: Config) -> None:
+    """The task's reference stays in the plant's valid region (:func:`tuning.tasks.check_config`:
+    its path, at the waypoints' jitter extremes too): a rollout outside would count as diverged."""
+    tasks.check_config(cfg, ConfigError)
+
+
 def _plant_checks(cfg: Config) -> None:
     """The plant's own checks of the distribution (:attr:`tuning.plants.PlantSpec.checks`: the
     arm's initial length)."""
@@ -228,6 +234,28 @@ def _goals(cfg: Config) -> None:
                 f"config key 'goals[{i}].metric' = \"{g.metric}\" needs 'actuator.limit': the "
                 "loop has no limit to saturate at"
             )
+    c = cfg.certificate
+    limits.check_seed(c.seed, "config key 'certificate.seed'")
+    for name, used in (("seed", cfg.seed), ("the held-out seed, seed + 1", cfg.seed + 1)):
+        if c.seed == used:
+            raise ConfigError(
+                f"config key 'certificate.seed' = {c.seed} is {name}: the certificate needs "
+                "scenarios that neither the training nor the held-out batch used"
+            )
+    from tuning import certificate
+
+    for i, g in enumerate(cfg.parsed["goals"]):
+        if g.stat == "quantile" and certificate.allowed_violations(
+            g.alpha, c.scenarios, c.confidence
+        ) < 0:  # fmt: skip
+            need = certificate.scenarios_needed(g.alpha, c.confidence)
+            raise ConfigError(
+                f"config key 'certificate.scenarios' = {c.scenarios} can never certify "
+                f"goals[{i}] (alpha {g.alpha:g}) at confidence {c.confidence:g}: even 0 "
+                f"violations bound P(violation) by "
+                f"{certificate.clopper_pearson_upper(0, c.scenarios, c.confidence):.3g} > "
+                f"{1 - g.alpha:.3g}; use at least {need} scenarios"
+            )
 
 
 #: The checks between keys, called by :func:`validate` in this order.
@@ -244,8 +272,15 @@ def _robust_rounds(cfg: Config) -> None:
 
 def _method(cfg: Config) -> None:
     """What the config's method cannot honour (its spec's check: goals it cannot keep, an
-    aggregate it does not minimise)."""
-    problem = methods.get(cfg.optimizer.method).check(cfg)
+    aggregate it does not minimise; several starting points)."""
+    spec = methods.get(cfg.optimizer.method)
+    if cfg.training.starts > 1 and not spec.starts:
+        raise ConfigError(
+            f"config key 'training.starts' = {cfg.training.starts}: optimizer.method "
+            f'"{spec.name}" runs from one start; use '
+            + " or ".join(f'"{n}"' for n, m in methods.SPECS.items() if m.starts)
+        )
+    problem = spec.check(cfg)
     if problem is not None:
         raise ConfigError(f"config key 'optimizer.method' = \"{cfg.optimizer.method}\": {problem}")
 
@@ -257,6 +292,7 @@ CROSS_CHECKS: tuple[Callable[[Config], None], ...] = (
     _step_resolves_max_pole,
     _control_period,
     _task,
+    _task_in_region,
     check_simulable,
     _goals,
     _robust_rounds,

@@ -1,17 +1,27 @@
-"""Hard goals: limits the tuned loop must meet on the training batch (the config's ``goals``).
+"""Goals: limits the tuned loop must meet (the config's ``goals``, docs/requirements.md).
 
 A goal is a per-axis (or per-input) metric of :class:`dobjax.metrics.Metrics`, a statistic of it
-over the training scenarios (``mean``, ``max`` or ``cvar`` at ``alpha``: the mean of the worst
-``ceil((1 - alpha) B)``) and a bound per axis/input:
+and a bound per axis/input:
 
-    {"metric": "max_abs_control", "stat": "max", "bound": [1150, 1000]}
+    {"metric": "max_abs_control", "stat": "quantile", "alpha": 0.98, "bound": [1300, 1000]}
+
+- ``"quantile"`` (a chance goal): a plant drawn from the distribution meets the bound on every
+  axis/input, and does not diverge, with probability at least ``alpha``. It is the population's
+  statement, kept by the tuner as a CVaR (:func:`quantile_constraint`: the mean of the worst
+  ``K`` normalised values of a goal batch, a diverged scenario at twice the bound) and judged by
+  the certificate of :mod:`tuning.certificate` on fresh scenarios;
+- ``"mean"``: the mean over the plants, estimated by the training batch and corrected by a
+  shift per axis (the goal rounds of :mod:`tuning.stages` measure it on a larger pool);
+- ``"max"`` and ``"cvar"`` (at ``alpha``: the mean of the worst ``ceil((1 - alpha) B)``):
+  statistics of the training batch itself.
 
 Each axis of each goal is one constraint of the tuner,
 
     c = 1 - stat(metric) / bound >= 0,
 
-differentiable through the rollout like the cost (:func:`values` of the per-scenario metrics,
-the diverged scenarios left out of the statistic). L-BFGS keeps them with its structural
+differentiable through the rollout like the cost (:func:`values` of the per-scenario metrics;
+the diverged scenarios are left out of a mean, max or CVaR, and count as violations of a chance
+goal). L-BFGS keeps them with its structural
 constraints (:mod:`tuning.methods.lbfgs`), Adam joins them to its barrier and rejects a step that
 leaves them (:mod:`tuning.methods.adam`), CMA-ES ranks a candidate that violates one after every
 feasible one (:mod:`tuning.methods.cmaes`). A start outside is first brought inside by minimising
@@ -39,8 +49,14 @@ METRICS = (
     "max_abs_control",
     "saturated_fraction",
 )
-#: The statistics over the training scenarios.
-STATS = ("mean", "max", "cvar")
+#: The statistics: over the training scenarios, or (``quantile``) the population's probability.
+STATS = ("mean", "max", "cvar", "quantile")
+#: The statistics that take ``alpha``: the CVaR's level and the chance goal's probability.
+WITH_ALPHA = ("cvar", "quantile")
+#: The largest bound a metric can have beyond which a goal says nothing (a share of the horizon).
+RANGE = {"saturated_fraction": 1.0}
+#: A diverged scenario's normalised value in a chance goal's CVaR: beyond the bound, constant.
+DIVERGED_VALUE = 2.0
 #: The keys of a goal's object.
 KEYS = ("metric", "stat", "alpha", "bound")
 #: The CVaR level of a goal that names none.
@@ -60,7 +76,7 @@ class Goal(NamedTuple):
     bound: tuple[float, ...]
 
     def label(self) -> str:
-        tail = f" (alpha {self.alpha:g})" if self.stat == "cvar" else ""
+        tail = f" (alpha {self.alpha:g})" if self.stat in WITH_ALPHA else ""
         return f"{self.metric} {self.stat}{tail}"
 
 
@@ -92,11 +108,27 @@ def parse(v, key: str, n: int, error, *, number, show) -> tuple[Goal, ...]:
             raise error(f"config key '{at}.stat' must be one of {list(STATS)}, got {show(stat)}")
         alpha = DEFAULT_ALPHA
         if "alpha" in g:
-            if stat != "cvar":
-                raise error(f"config key '{at}.alpha' is the CVaR's level: only for stat \"cvar\"")
+            if stat not in WITH_ALPHA:
+                raise error(
+                    f"config key '{at}.alpha' is the CVaR's level or a chance goal's probability: "
+                    'only for stat "cvar" or "quantile"'
+                )
             alpha = number(g["alpha"], f"{at}.alpha", nonneg=True)
             if not alpha < 1.0:
                 raise error(f"config key '{at}.alpha' must be in [0, 1), got {alpha:g}")
+        if stat == "quantile":
+            if "alpha" not in g:
+                raise error(
+                    f"config key '{at}.alpha' is missing: a chance goal states P(met) >= alpha"
+                )
+            if not alpha > 0.0:
+                raise error(f"config key '{at}.alpha' of a chance goal must be in (0, 1), got 0")
+        same = [j for j, h in enumerate(out) if (h.metric, h.stat) == (metric, stat)]
+        if same:
+            raise error(
+                f"config key '{at}' repeats goals[{same[0]}]'s metric and stat "
+                f"({metric} {stat}): give one goal with a bound per axis/input"
+            )
         b = g["bound"]
         if isinstance(b, list):
             if len(b) != n:
@@ -113,6 +145,11 @@ def parse(v, key: str, n: int, error, *, number, show) -> tuple[Goal, ...]:
         for name, x in zip(names, bounds, strict=True):
             if not x > 0:
                 raise error(f"config key '{name}' must be positive, got {x:g}")
+            if metric in RANGE and x > RANGE[metric]:
+                raise error(
+                    f"config key '{name}' = {x:g} is outside the range of {metric}, [0, "
+                    f"{RANGE[metric]:g}]: the goal would bound nothing"
+                )
         out.append(Goal(metric, stat, float(alpha), bounds))
     return tuple(out)
 
@@ -138,10 +175,42 @@ def stat(m: Array, ok: Array, how: str, alpha: float) -> Array:
     raise ValueError(f"unknown statistic {how!r}")
 
 
-def statistics(goals: Sequence[Goal], metrics, ok: Array) -> Array:
+def worst(rate: float, axes: int, batch: int) -> int:
+    """How many of a chance goal's worst normalised values its CVaR averages over a batch of
+    ``batch`` scenarios: one more than the violations it may allow there, when the certificate
+    allows a share ``rate`` of its scenarios to violate (:func:`tuning.certificate.
+    allowed_violations` over the certificate's scenarios) and each of ``axes`` axes/inputs
+    takes an equal part of it (a union bound)."""
+    return 1 + math.floor(rate * batch / max(axes, 1) + 1e-9)
+
+
+def quantile_constraint(g: Goal, m: Array, ok: Array, k: int) -> Array:
+    """``(n,)`` a chance goal's constraints on a batch: ``1 - `` the mean of the ``k`` largest
+    normalised values ``m / bound`` of each axis/input, a diverged scenario at
+    :data:`DIVERGED_VALUE` (beyond the bound, without gradient). Positive only when at most
+    ``k - 1`` scenarios of the batch exceed the bound there (a CVaR bounds the quantile)."""
+    b = jnp.asarray(g.bound, m.dtype)[None, :]
+    v = jnp.where(ok[:, None], m / b, jnp.asarray(DIVERGED_VALUE, m.dtype))
+    k = min(int(k), v.shape[0])
+    return 1.0 - jnp.mean(jax.lax.top_k(v.T, k)[0], axis=1)
+
+
+def statistics(goals: Sequence[Goal], metrics, ok: Array, *, worst_k=None, tail=None) -> Array:
     """``(k,)`` every goal's statistic, axis by axis, from per-scenario
-    :class:`~dobjax.metrics.Metrics` (leading batch axis)."""
-    return jnp.concatenate([stat(getattr(metrics, g.metric), ok, g.stat, g.alpha) for g in goals])
+    :class:`~dobjax.metrics.Metrics` (leading batch axis) and the mask of the scenarios that did
+    not diverge; a chance goal's is its CVaR of :func:`quantile_constraint` in the metric's
+    units, of ``worst_k[i]`` values (by default the worst one), over ``tail`` (a goal batch's
+    ``(metrics, ok)``) when given."""
+    out = []
+    for i, g in enumerate(goals):
+        if g.stat == "quantile":
+            k = 1 if worst_k is None else worst_k[i]
+            m, good = (metrics, ok) if tail is None else tail
+            c = quantile_constraint(g, getattr(m, g.metric), good, k)
+            out.append((1.0 - c) * jnp.asarray(g.bound, c.dtype))
+        else:
+            out.append(stat(getattr(metrics, g.metric), ok, g.stat, g.alpha))
+    return jnp.concatenate(out)
 
 
 def bounds(goals: Sequence[Goal]) -> np.ndarray:
@@ -149,9 +218,14 @@ def bounds(goals: Sequence[Goal]) -> np.ndarray:
     return np.asarray([b for g in goals for b in g.bound], float)
 
 
-def values(goals: Sequence[Goal], metrics, ok: Array) -> Array:
-    """``(k,)`` the constraints ``1 - stat / bound`` (positive where a goal is met)."""
-    s = statistics(goals, metrics, ok)
+def values(goals: Sequence[Goal], metrics, ok: Array, *, worst_k=None, shift=None,
+           tail=None) -> Array:  # fmt: skip
+    """``(k,)`` the constraints ``1 - (stat + shift) / bound`` (positive where a goal is met);
+    ``shift`` (k,) a constant added to each statistic (a mean goal's correction from a larger
+    pool of scenarios; zero by default), ``worst_k`` and ``tail`` as in :func:`statistics`."""
+    s = statistics(goals, metrics, ok, worst_k=worst_k, tail=tail)
+    if shift is not None:
+        s = s + jnp.asarray(shift, s.dtype)
     return 1.0 - s / jnp.asarray(bounds(goals), s.dtype)
 
 
@@ -174,9 +248,10 @@ def split(goals: Sequence[Goal], flat) -> list[list[float]]:
 
 
 def as_json(g: Goal) -> dict:
-    """The goal as the file writes it (bound per axis/input, alpha only for the CVaR)."""
+    """The goal as the file writes it (bound per axis/input, alpha for the CVaR and a chance
+    goal)."""
     d = {"metric": g.metric, "stat": g.stat}
-    if g.stat == "cvar":
+    if g.stat in WITH_ALPHA:
         d["alpha"] = g.alpha
     d["bound"] = list(g.bound)
     return d
@@ -184,7 +259,8 @@ def as_json(g: Goal) -> dict:
 
 def report(goals: Sequence[Goal], training, heldout) -> list[dict]:
     """The gain file's ``goals`` list: each goal, its statistic on the training and held-out
-    batches (per axis/input; ``heldout`` may be None) and ``met`` (training within the bound)."""
+    batches (per axis/input; ``heldout`` may be None) and ``met`` (training within the bound; a
+    chance goal's is its certificate's, :mod:`tuning.certificate`)."""
     tr = split(goals, training)
     ho = None if heldout is None else split(goals, heldout)
     out = []
@@ -196,6 +272,32 @@ def report(goals: Sequence[Goal], training, heldout) -> list[dict]:
             "met": bool(all(v <= b for v, b in zip(tr[i], g.bound, strict=True))),
         })  # fmt: skip
     return out
+
+
+#: The two-sided 99% normal quantile: a mean's interval is ``mean +- Z99 * std / sqrt(n)``.
+Z99 = 2.5758293035489004
+
+
+def heldout_detail(g: Goal, m: np.ndarray, ok: np.ndarray) -> dict:
+    """What the held-out batch says of a goal beyond its statistic: a chance goal's scenarios
+    that violate it (a diverged one does) and its empirical ``alpha`` quantile per axis/input
+    (the chance goal's ``heldout``); a mean goal's 99% confidence interval."""
+    m, ok = np.asarray(m, float), np.asarray(ok, bool)
+    b = np.asarray(g.bound, float)
+    if g.stat == "quantile":
+        v = np.where(ok[:, None], m, np.inf)
+        q = np.quantile(v, g.alpha, axis=0, method="higher")
+        return {"heldout": [float(x) if np.isfinite(x) else None for x in q],
+                "heldout_violations": int(np.sum(~ok | np.any(m > b, axis=1))),
+                "heldout_n": int(ok.size)}  # fmt: skip
+    if g.stat == "mean" and ok.sum() > 1:
+        x = m[ok]
+        half = Z99 * x.std(axis=0, ddof=1) / np.sqrt(len(x))
+        mean = x.mean(axis=0)
+        return {
+            "heldout_ci99": [[float(a - h), float(a + h)] for a, h in zip(mean, half, strict=True)]
+        }
+    return {}
 
 
 def unmet(goals: Sequence[Goal], training, names: Sequence[str]) -> str | None:

@@ -15,7 +15,11 @@ A :class:`Problem` is what a config says about the loop and what to ask of it
 - the objective: the per-scenario cost ``J`` of :func:`tuning.objective.scenario_cost`, a
   diverged scenario at the divergence penalty, and the aggregate over a batch (mean, CVaR or
   worst case);
-- the goals (:mod:`tuning.goals`): their constraints from the same rollout as the cost.
+- the goals (:mod:`tuning.goals`): their constraints from the same rollout as the cost, a
+  chance goal's on its goal batch (:class:`GoalBatch`: the tail scenarios of the goal pool, a
+  fresh batch of ``training.goal_scenarios`` that the goal rounds of :mod:`tuning.stages`
+  measure), a mean goal's corrected by the pool's shift; and their certificate on fresh
+  scenarios (:meth:`Problem.certify`).
 
 Jobs take a Problem (or build one with :meth:`Problem.of`) and never rebuild the loop, the
 distribution or the penalty from the config themselves. A Problem is immutable: a robust round's
@@ -25,6 +29,7 @@ larger training batch is :meth:`Problem.with_extra`, the ideal loop of a continu
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from typing import Any, NamedTuple
@@ -39,8 +44,8 @@ from dobjax.metrics import Metrics, from_summary
 from dobjax.sampling import sample_scenarios
 from dobjax.scenario import MeasurementNoise, Scenario
 from dobjax.simulation import Checkpoint, SaveInputs, SaveSummary, simulate
+from tuning import certificate, gainset, plants
 from tuning import config as cfglib
-from tuning import gainset, plants
 from tuning import goals as goallib
 from tuning import loop as tloop
 from tuning import parameterisation as pz
@@ -49,6 +54,24 @@ from tuning.driver import InfeasibleStart
 from tuning.objective import LossInfo, NoisyBatch, aggregate, sample_noise, scenario_cost
 from tuning.schema import Config
 from tuning.sharding import spread_batch
+
+#: The goal pool of a job is drawn from ``fold_in(PRNGKey(seed), POOL_STREAM)``: a stream of its
+#: own, apart from the training batch (``PRNGKey(seed)``) and the held-out one (seed + 1).
+POOL_STREAM = 5
+
+
+class GoalBatch(NamedTuple):
+    """What the goal rounds (:mod:`tuning.stages`) measured of the goals on the goal pool.
+
+    ``tail``: the pool's scenarios where a chance goal's CVaR is taken (None: the training
+    batch); ``index`` their indices in the pool; ``worst_k``: per goal, the number of worst
+    normalised values its CVaR averages; ``shift``: per goal row, a constant added to a mean
+    goal's training mean (the pool's mean minus the training batch's, plus a margin)."""
+
+    tail: Any
+    index: tuple[int, ...]
+    worst_k: tuple[int, ...]
+    shift: tuple[float, ...]
 
 
 def keys(seed: int):
@@ -101,10 +124,11 @@ class Problem:
     """The tuning problem of a validated config (module docstring); build it with :meth:`of`.
 
     ``extra`` scenarios (a batch like the training batch) join the training batch: the robust
-    rounds' worst cases (:meth:`with_extra`).
+    rounds' worst cases (:meth:`with_extra`); ``goal_batch`` is what the goal rounds measured
+    (:class:`GoalBatch`, :meth:`with_goal_batch`).
     """
 
-    def __init__(self, cfg: Config, *, extra=None):
+    def __init__(self, cfg: Config, *, extra=None, goal_batch: GoalBatch | None = None):
         sim, obj = cfg.simulation, cfg.objective
         self.cfg = cfg
         self.spec = plants.get(cfg.plant)
@@ -122,6 +146,7 @@ class Problem:
         self.penalty = float(obj.divergence_penalty)
         self.goals: tuple[goallib.Goal, ...] = tuple(cfg.parsed["goals"])
         self.extra = extra
+        self.goal_batch = goal_batch
         self._record = OUTCOME_RECORD if self.goals else SaveSummary()
         #: ``goal_loss(z, batch) -> (cost, LossInfo, c)``, the goals' constraints ``c`` from the
         #: rollout of the cost (:mod:`tuning.goals`); None without goals
@@ -136,12 +161,20 @@ class Problem:
 
     def with_extra(self, extra) -> Problem:
         """This problem with ``extra`` scenarios after its training batch (None: none)."""
-        return Problem(self.cfg, extra=extra)
+        return Problem(self.cfg, extra=extra, goal_batch=self.goal_batch)
+
+    def with_goal_batch(self, goal_batch: GoalBatch | None) -> Problem:
+        """This problem with the goal rounds' measurement ``goal_batch``."""
+        return Problem(self.cfg, extra=self.extra, goal_batch=goal_batch)
 
     def ideal(self) -> Problem:
         """The problem of the ideal loop (:func:`tuning.config.ideal_loop`: no control period,
         limit or training noise), the first stage of a continuation."""
         return Problem(cfglib.ideal_loop(self.cfg))
+
+    def without_goals(self) -> Problem:
+        """The problem without its goals (the unconstrained tune before the goals)."""
+        return Problem(dataclasses.replace(self.cfg, goals=()), extra=self.extra)
 
     # -- the batches
 
@@ -161,6 +194,12 @@ class Problem:
         return train if self.extra is None else concat(train, self.extra)
 
     @functools.cached_property
+    def pool(self):
+        """The goal pool: ``training.goal_scenarios`` fresh scenarios of :data:`POOL_STREAM`."""
+        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), POOL_STREAM)
+        return self.sample(key, self.cfg.training.goal_scenarios)
+
+    @functools.cached_property
     def heldout(self):
         """The held-out batch: ``training.heldout_batch`` scenarios of seed + 1."""
         return self.sample(keys(self.cfg.seed)[1], self.cfg.training.heldout_batch)
@@ -171,6 +210,24 @@ class Problem:
         """The tuner's default start: the variables of the paper's gains (on the arm; the
         paper's per-axis design on another plant)."""
         return self.param.from_gains(pz.paper_gains(self.cfg.controller, self.cfg.plant))
+
+    def variable_axes(self, z) -> np.ndarray:
+        """The axis of every free variable of ``z`` (in the order of
+        :func:`jax.flatten_util.ravel_pytree`): each leaf's leading dimension holds a whole number
+        of entries per axis, in the axes' order (the DOB's ``log_k`` two per axis, its observer
+        and ``Q`` one row each)."""
+        axes, out = self.spec.plant.dof, []
+        for leaf in jax.tree.leaves(z):
+            a = np.asarray(leaf)
+            rows = a.shape[0] if a.ndim else 1
+            per = max(rows // axes, 1)
+            axis = np.minimum(np.arange(rows) // per, axes - 1)
+            out.append(np.repeat(axis, int(np.prod(a.shape[1:], dtype=int)) if a.ndim > 1 else 1))
+        return np.concatenate(out)
+
+    def goal_row_axes(self) -> tuple[int, ...]:
+        """The axis (or input: input ``i`` drives axis ``i``) of every goal constraint."""
+        return tuple(j for g in self.goals for j in range(len(g.bound)))
 
     def constraints(self, z):
         """The structural constraints at ``z`` (positive where kept,
@@ -202,9 +259,10 @@ class Problem:
 
     # -- the objective
 
-    def _rollouts(self, z, batch, record):
+    def _rollouts(self, z, batch, record, n_cost: int | None = None):
         """The batch's cost, its :class:`~tuning.objective.LossInfo` and the rollouts' records
-        (differentiable in ``z``)."""
+        (differentiable in ``z``); the cost and the information of the first ``n_cost``
+        scenarios only, if given (the others are a goal batch's)."""
         sim, obj = self.cfg.simulation, self.cfg.objective
         scenarios, noise = _batch(spread_batch(batch))
         gains = self.param.to_gains(z)
@@ -228,6 +286,8 @@ class Problem:
         # simulated (state frozen at the divergence) can be astronomically large and would
         # swamp the direction of every other scenario.
         J = jnp.where(s.diverged, jnp.asarray(self.penalty, J.dtype), J)
+        if n_cost is not None:
+            J, s = J[:n_cost], jax.tree.map(lambda a: a[:n_cost], s)
         cost = aggregate(J, obj.aggregate, obj.cvar_alpha)
         ok = (~s.diverged).astype(J.dtype)[:, None]
         rms = jnp.sum(ok * jnp.sqrt(s.sq_error / s.horizon[:, None]), axis=0) / jnp.maximum(
@@ -242,11 +302,39 @@ class Problem:
         return cost, info
 
     def _goal_loss(self, z, batch):
-        """``(cost, LossInfo, c)`` from one rollout of the batch: ``c`` the goals' constraints
-        ``1 - stat / bound`` (:func:`tuning.goals.values`)."""
-        cost, info, out = self._rollouts(z, batch, self._record)
+        """``(cost, LossInfo, c)`` from one rollout of the batch (and of the goal batch's tail
+        after it): ``c`` the goals' constraints ``1 - stat / bound``
+        (:func:`tuning.goals.values`)."""
+        gb = self.goal_batch
+        tail = None if gb is None else gb.tail
+        n = size(batch)
+        both = batch if tail is None else concat(batch, tail)
+        cost, info, out = self._rollouts(z, both, self._record, None if tail is None else n)
         m = jax.vmap(from_summary)(out["summary"], out["inputs"])
-        return cost, info, goallib.values(self.goals, m, ~out["summary"].diverged)
+        ok = ~out["summary"].diverged
+        worst_k, shift = self.worst_k(n), None if gb is None else gb.shift
+        if tail is None:
+            return cost, info, goallib.values(self.goals, m, ok, worst_k=worst_k, shift=shift)
+        first = jax.tree.map(lambda a: a[:n], (m, ok))
+        rest = jax.tree.map(lambda a: a[n:], (m, ok))
+        c = goallib.values(self.goals, *first, worst_k=worst_k, shift=shift, tail=rest)
+        return cost, info, c
+
+    def worst_k(self, n: int) -> tuple[int, ...]:
+        """Per goal, how many worst values a chance goal's CVaR averages: the goal batch's, or
+        on a training batch of ``n`` scenarios :func:`tuning.goals.worst` of the share of
+        violations its certificate allows (1 for the other goals)."""
+        if self.goal_batch is not None:
+            return self.goal_batch.worst_k
+        return tuple(goallib.worst(self.allowed_rate(g), len(g.bound), n)
+                     if g.stat == "quantile" else 1 for g in self.goals)  # fmt: skip
+
+    def allowed_rate(self, goal) -> float:
+        """The share of the certificate's scenarios that may violate a chance goal and still
+        certify it (:func:`tuning.certificate.allowed_violations`)."""
+        c = self.cfg.certificate
+        k = certificate.allowed_violations(goal.alpha, c.scenarios, c.confidence)
+        return max(k, 0) / c.scenarios
 
     def cost(self, z):
         """The aggregated cost of ``z`` on the training batch."""
@@ -316,8 +404,10 @@ class Problem:
         m = self.metrics(self.param.to_gains(z), batch)
         per = Metrics(**{f: jnp.asarray(m[f]) for f in Metrics._fields})
         held = np.asarray(goallib.statistics(self.goals, per, ~m["diverged"]), float)
-        return (goallib.report(self.goals, training, held),
-                goallib.unmet(self.goals, training, self.spec.axes))  # fmt: skip
+        entries = goallib.report(self.goals, training, held)
+        for g, entry in zip(self.goals, entries, strict=True):
+            entry.update(goallib.heldout_detail(g, m[g.metric], ~m["diverged"]))
+        return entries, goallib.unmet(self.goals, training, self.spec.axes)
 
     def document(self, record: dict, z_start, z) -> dict[str, Any]:
         """The gain-set document of a finished tune on this problem: ``record`` is what the job

@@ -156,8 +156,10 @@ class GoalList(Check):
         return (
             'list of `{"metric", "stat", "bound"}`: metric one of '
             + ", ".join(f"`{m}`" for m in goals.METRICS)
-            + "; stat `mean`, `max` or `cvar` (with `alpha`, default 0.9); bound > 0, a number "
-            "or one per axis/input"
+            + "; stat `mean`, `max`, `cvar` (with `alpha`, default 0.9) or `quantile` (with "
+            "`alpha` in (0, 1): P(met on every axis/input, not diverged) >= alpha, certified on "
+            "fresh scenarios); bound > 0, a number or one per axis/input; one goal per metric "
+            "and stat"
         )
 
 
@@ -409,6 +411,28 @@ class TrainingConfig(Section):
         4, Number(positive=True, whole=True, limit=(1024, "one ascent each, in one batch")),
         "worst cases each robust round searches for and adds (from the costliest scenarios)",
     )  # fmt: skip
+    starts: int = key(
+        1, Number(positive=True, whole=True, limit=(256, "run as one batch of rollouts")),
+        "starting points: the start, with goals its per-axis blends with the unconstrained "
+        "optimum, then points spread over the gains' log box (L-BFGS runs them as one batch)",
+    )  # fmt: skip
+    start_spread: float = key(
+        1.4, Number(positive=True, within=(0.0, SPREAD_MAX, SPREAD)),
+        "half-width of the log box of training.starts in each free variable (1.4: a factor 4)",
+    )  # fmt: skip
+    goal_continuation: bool = key(
+        True, Flag(),
+        "with goals: tune without them first and start from that optimum too (its axes blended "
+        "with the start's)",
+    )  # fmt: skip
+    goal_rounds: int = key(
+        3, Number(nonneg=True, whole=True, limit=(100, "each round is a tune")),
+        "with chance or mean goals: rounds that measure them on the goal pool and tune again",
+    )  # fmt: skip
+    goal_scenarios: int = key(
+        1024, Number(positive=True, whole=True),
+        "the goal pool of the goal rounds: fresh scenarios of the training seed's own stream",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -558,6 +582,37 @@ class EvaluationConfig(Section):
     )
 
 
+@dataclass(frozen=True)
+class CertificateConfig(Section):
+    """The certificate of the goals (docs/requirements.md#certificate): fresh scenarios of a seed
+    of their own, drawn as ``dobjax evaluate`` draws its own (so ``dobjax evaluate --seed``
+    rechecks it)."""
+
+    scenarios: int = key(
+        2000, Number(positive=True, whole=True), "fresh scenarios of the certificate"
+    )
+    confidence: float = key(
+        0.999, Number(positive=True, below=1.0),
+        "confidence of the Clopper-Pearson bound on a goal's violation probability",
+    )  # fmt: skip
+    seed: int = key(
+        None, Number(nonneg=True, whole=True),
+        "seed of the certificate's scenarios, not the training or held-out seed; null: seed + 2 "
+        "(seed - 1 when that would reach 2**31 - 1)",
+        fill=lambda ctx: _certificate_seed(ctx.values["seed"]),
+    )  # fmt: skip
+
+
+def _certificate_seed(seed: int) -> int:
+    """The certificate's default seed: ``seed + 2`` (the training batch takes ``seed``, the
+    held-out one ``seed + 1``), ``seed - 1`` where that would pass the seeds' limit of
+    ``2**31 - 1`` (a seed beyond the limit is left for its own check, which names ``seed``)."""
+    limit = 2**31 - 1
+    if seed + 2 < limit or seed >= limit:
+        return min(seed + 2, MAX_INT)
+    return seed - 1
+
+
 def _method_sections(cls):
     """``cls`` with the methods' own sections (:attr:`tuning.methods.spec.Spec.settings`) after
     ``optimizer``, in the registry's order: each method declares its section, the schema
@@ -596,6 +651,9 @@ class Config(Section):
     actuator: ActuatorConfig = section(ActuatorConfig, "the actuator")
     objective: ObjectiveConfig = section(ObjectiveConfig, "the tuning cost")
     training: TrainingConfig = section(TrainingConfig, "the batches of dobjax tune")
+    certificate: CertificateConfig = section(
+        CertificateConfig, "the goals' certificate on fresh scenarios"
+    )
     optimizer: OptimizerConfig = section(OptimizerConfig, "the method, and Adam's settings")
     constraints: ConstraintsConfig = section(ConstraintsConfig, "the tuner's constraints")
     distribution: DistributionConfig = section(DistributionConfig, "the scenario distribution")

@@ -8,7 +8,16 @@
   period, limit or noise), whose result is also written beside the job's file as a gain file
   of its own (:func:`stage_path`);
 - :class:`RobustRound`: the worst cases of the tuned gains (``training.worst_case_rounds``,
-  :mod:`tuning.robust`) join the training batch of the next stage.
+  :mod:`tuning.robust`) join the training batch of the next stage;
+- with goals (docs/requirements.md): :class:`Unconstrained`, the tune without them
+  (``training.goal_continuation``), whose optimum starts the goals' tune; :class:`GoalTune`,
+  round ``r`` of the goals: the goal pool measured at the current gains (a chance goal's worst
+  scenarios become its goal batch, a mean goal's training mean is shifted to the pool's), then,
+  in round 0, the candidate starts screened (the start, the unconstrained optimum, their
+  per-axis blends, points of the gains' log box: ``training.starts`` of them kept) and the method
+  run from them; in later rounds a tune from the current gains, unless the pool already meets
+  the goals; :class:`Certify`, the goals counted on fresh scenarios
+  (:mod:`tuning.certificate`).
 
 A stage maps ``(problem, z, state)`` to ``(problem, z, state)``: ``z`` the variables, ``state``
 what the job records of its stages (a JSON dict) and the scenarios the rounds added. Stages
@@ -25,15 +34,16 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.flatten_util import ravel_pytree
 
 from tuning import config as cfglib
 from tuning import driver, gainset, methods
-from tuning.problem import Problem, concat, size
+from tuning.problem import GoalBatch, Problem, concat, size
 
 #: The layout of the job's state between stages (``meta["format"]``).
 PLAN_FORMAT = "dobjax-plan/1"
@@ -98,6 +108,9 @@ class Tune:
     def steps(self, cfg) -> int:
         return progress_steps(cfg)
 
+    def checkpoint(self, out: Path) -> Path:
+        return checkpoint_path(out if self.path_of is None else self.path_of(out))
+
     def problem(self, problem: Problem) -> Problem:
         return problem
 
@@ -110,7 +123,7 @@ class Tune:
         )  # fmt: skip
         if outcome is None:
             return None
-        tunes = [*state.get("tunes", []), record(outcome)]
+        tunes = [*state.get("tunes", []), record_of(outcome)]
         return outcome.z, {**state, "tunes": tunes}
 
 
@@ -136,7 +149,7 @@ class Ideal(Tune):
                             progress=ctx.progress(), stop_after=ctx.stop_after)  # fmt: skip
         if outcome is None:
             return None
-        doc = ideal.document(record(outcome), z, outcome.z)
+        doc = ideal.document(record_of(outcome), z, outcome.z)
         doc["start"] = self.start
         gainset.write(path, doc)
         checkpoint_path(path).unlink(missing_ok=True)
@@ -165,22 +178,344 @@ class RobustRound:
                    "extra": extra}  # fmt: skip
 
 
+def _side(out: Path, name: str) -> Path:
+    """A stage's own file beside the job's: ``<stem>.<name><suffix>``."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}.{name}{out.suffix or '.json'}")
+
+
+def _flat(z) -> list[float]:
+    return [float(v) for v in np.asarray(ravel_pytree(z)[0])]
+
+
+@dataclass(frozen=True)
+class Unconstrained:
+    """With goals, the tune without them from the start (``training.goal_continuation``): its
+    optimum, kept in the state, is a candidate start of the goals' tune."""
+
+    def steps(self, cfg) -> int:
+        return progress_steps(cfg)
+
+    def checkpoint(self, out: Path) -> Path:
+        return checkpoint_path(_side(out, "unconstrained"))
+
+    def run(self, problem: Problem, z, state: dict, ctx: Context):
+        outcome = tune_once(
+            problem.without_goals(), z, self.checkpoint(ctx.out), resume=ctx.resume,
+            progress=ctx.progress("unconstrained: "), stop_after=ctx.stop_after,
+        )  # fmt: skip
+        if outcome is None:
+            return None
+        summary = {k: outcome.summary.get(k) for k in ("iterations", "final_cost")}
+        summary.update(reason=outcome.reason, wall_s=outcome.summary["_wall_s"])
+        return z, {**state, "unconstrained": _flat(outcome.z), "unconstrained_summary": summary}
+
+
+#: The pool goals: the statistics the goal rounds measure on the goal pool.
+POOL_STATS = ("quantile", "mean")
+#: A chance goal's goal batch holds, per axis/input, this many times the worst values its CVaR
+#: averages (so that the worst of the pool stay in it while the gains move).
+TAIL_FACTOR = 3
+#: A mean goal's margin above the pool's mean: this many of its standard errors (99%, one-sided).
+Z_MEAN = 2.3263478740408408
+
+
+def pool_goals(problem: Problem) -> bool:
+    return any(g.stat in POOL_STATS for g in problem.goals)
+
+
+def measure(problem: Problem, z, previous: GoalBatch | None = None):
+    """The goal pool at the variables ``z``: the :class:`GoalBatch` of the next tune (the tail
+    of every chance goal, grown from ``previous``; every mean goal's shift), whether the pool
+    already meets every pool goal, and the round's record."""
+    from tuning import goals as goallib
+
+    gains = problem.param.to_gains(z)
+    pool, train = problem.metrics(gains, problem.pool), problem.metrics(gains, problem.training)
+    n_pool = int(pool["diverged"].size)
+    ok = ~pool["diverged"]
+    index = set() if previous is None else set(previous.index)
+    worst_k, shift, rows, met = [], [], [], True
+    for g in problem.goals:
+        b = np.asarray(g.bound, float)
+        row = {**goallib.as_json(g)}
+        if g.stat == "quantile":
+            k = goallib.worst(problem.allowed_rate(g), len(b), n_pool)
+            v = np.where(ok[:, None], pool[g.metric] / b, goallib.DIVERGED_VALUE)
+            top = np.sort(v, axis=0)[::-1]
+            cvar = top[:k].mean(axis=0)
+            for j in range(v.shape[1]):
+                index.update(int(i) for i in np.argsort(-v[:, j], kind="stable")[: TAIL_FACTOR * k])
+            violations = int(np.sum(np.any(v > 1.0, axis=1)))
+            row.update(worst=k, cvar=(cvar * b).tolist(), violations=violations)
+            met &= bool(np.all(cvar <= 1.0))
+            worst_k.append(k)
+            shift += [0.0] * len(b)
+        elif g.stat == "mean":
+            m = pool[g.metric][ok]
+            mean, std = m.mean(axis=0), m.std(axis=0, ddof=1)
+            margin = Z_MEAN * std / np.sqrt(max(len(m), 1))
+            t_ok = ~train["diverged"]
+            d = mean + margin - train[g.metric][t_ok].mean(axis=0)
+            row.update(pool_mean=mean.tolist(), margin=margin.tolist(), shift=d.tolist())
+            met &= bool(np.all(mean + margin <= b))
+            worst_k.append(1)
+            shift += d.tolist()
+        else:
+            worst_k.append(1)
+            shift += [0.0] * len(b)
+        rows.append(row)
+    index = tuple(sorted(index))
+    tail = None
+    if index:
+        tail = jax.tree.map(lambda a: jnp.asarray(a)[np.asarray(index)], problem.pool)
+    gb = GoalBatch(tail, index, tuple(worst_k), tuple(float(v) for v in shift))
+    record = {"pool": n_pool, "tail": len(index), "met_on_pool": met, "goals": rows}
+    return gb, met, record
+
+
+def goal_batch_of(problem: Problem, entry: dict | None) -> GoalBatch | None:
+    """The :class:`GoalBatch` a state records (its tail's indices in the pool)."""
+    if entry is None:
+        return None
+    index = tuple(int(i) for i in entry["index"])
+    tail = None
+    if index:
+        tail = jax.tree.map(lambda a: jnp.asarray(a)[np.asarray(index)], problem.pool)
+    return GoalBatch(tail, index, tuple(entry["worst_k"]), tuple(entry["shift"]))
+
+
+def _goal_entry(gb: GoalBatch) -> dict:
+    return {"index": list(gb.index), "worst_k": list(gb.worst_k), "shift": list(gb.shift)}
+
+
+#: The bandwidth factors of the per-axis designs the goals' start is composed from: the plant's
+#: per-axis start (the paper's design on every axis, :data:`tuning.registry.Entry.per_axis`) with
+#: every pole of an axis scaled by the factor.
+BANDWIDTHS = (0.25, 0.35, 0.5, 0.7, 1.0, 1.4, 2.0, 2.8, 4.0)
+
+
+class _Screen(NamedTuple):
+    """One evaluation of candidate points on the goal problem (host arrays, one row each)."""
+
+    feasible: np.ndarray  # within the structural constraints
+    diverged: np.ndarray  # training scenarios that diverged
+    violation: np.ndarray  # the goals' total shortfall (0: every goal met)
+    error: np.ndarray  # (S, n) each axis's weighted squared RMS error
+
+
+def _screen(problem: Problem, unravel, X: np.ndarray) -> _Screen:
+    con = jax.jit(jax.vmap(lambda x: problem.constraints(unravel(x))))
+    train = problem.training
+    Xj = jnp.asarray(X)
+    if problem.goal_loss is not None:
+        _, info, c = jax.jit(jax.vmap(lambda x: problem.goal_loss(unravel(x), train)))(Xj)
+        violation = np.sum(np.maximum(-np.asarray(c), 0.0), axis=1)
+    else:
+        _, info = jax.jit(jax.vmap(lambda x: problem.batch_loss(unravel(x), train)))(Xj)
+        violation = np.zeros(len(X))
+    w = np.asarray(problem.weights[0])[None, :]
+    return _Screen(np.all(np.asarray(con(Xj)) > 0, axis=1), np.asarray(info.diverged),
+                   violation, w * np.asarray(info.rms_error) ** 2)  # fmt: skip
+
+
+def _score(ev: _Screen, i: int, axis: int | None = None) -> tuple:
+    """Within the constraints and not diverging, then every goal met (on every axis: they
+    couple), then the lowest violation, then the lowest error (of ``axis``, or in all)."""
+    v = float(ev.violation[i])
+    e = float(ev.error[i].sum() if axis is None else ev.error[i, axis])
+    return (not ev.feasible[i], int(ev.diverged[i]) > 0, v > 0, v if v > 0 else e)
+
+
+def candidates(problem: Problem, z, state: dict, count: int) -> tuple[Any, np.ndarray, list]:
+    """The starts of the goals' tune, composed axis by axis (the goals of input ``i`` depend
+    mostly on the gains of axis ``i``, which it drives).
+
+    Each axis's candidate designs are the start's, the unconstrained optimum's, the per-axis
+    designs of :data:`BANDWIDTHS` and points of the gains' log box around the start
+    (``training.start_spread``), each tried in the loop of the others' base (the unconstrained
+    optimum where there is one, else the start), in one evaluation on the goal problem. The
+    compositions of every axis's best (and of one axis's second best with the others' best) are
+    evaluated next; of all these points the best ``training.starts`` are kept, by
+    :func:`_score`. Returns the first as variables, the others as flat points, and a record of
+    every candidate."""
+    from dobjax.design import DesignError
+    from tuning import registry
+
+    cfg = problem.cfg
+    x0, unravel = ravel_pytree(z)
+    x0 = np.asarray(x0)
+    n = problem.spec.plant.dof
+    axis = problem.variable_axes(z)
+    designs = [("start", x0)]
+    if "unconstrained" in state:
+        designs.append(("unconstrained", np.asarray(state["unconstrained"])))
+    base_label, base = designs[-1]
+    entry = registry.get(cfg.controller)
+    if entry.per_axis is not None:
+        for r in BANDWIDTHS:
+            try:  # a design whose correction gain has no solution (Eq. 5) is no candidate
+                zr = problem.param.from_gains(entry.per_axis((r,) * n))
+            except DesignError:
+                continue
+            designs.append((f"bandwidth {r:g}", np.asarray(ravel_pytree(zr)[0])))
+    con = jax.jit(jax.vmap(lambda x: problem.constraints(unravel(x))))
+    rng = np.random.default_rng([cfg.seed, 0xB0C5])
+    spread = cfg.training.start_spread
+    for i in range(max(count - 1, 0)):
+        trial = x0 + rng.uniform(-spread, spread, x0.size)
+        for _ in range(30):  # halved towards the start until within the constraints
+            if np.all(np.asarray(con(jnp.asarray(trial[None])))[0] > 0):
+                break
+            trial = x0 + 0.5 * (trial - x0)
+        designs.append((f"box {i + 1}", trial))
+    labels = [("all", base_label)]
+    points = [base]
+    for a in range(n):
+        for label, d in designs:
+            labels.append((problem.spec.axes[a], label))
+            points.append(np.where(axis == a, d, base))
+    single = _screen(problem, unravel, np.stack(points))
+    ranked = []
+    for a in range(n):
+        mine = [i for i, (ax, _) in enumerate(labels) if ax == problem.spec.axes[a]]
+        ranked.append(sorted(mine, key=lambda i, a=a: _score(single, i, a)))
+
+    def compose(pick):
+        x = base.copy()
+        for a, i in enumerate(pick):
+            x = np.where(axis == a, points[i], x)
+        return x
+
+    picks = [[r[0] for r in ranked]]
+    picks += [[r[1] if b == a else r[0] for b, r in enumerate(ranked)] for a in range(n)]
+    composed = [compose(pk) for pk in picks]
+    both = _screen(problem, unravel, np.stack(composed))
+    ev = _Screen(*(np.concatenate([u, v]) for u, v in zip(single, both, strict=True)))
+    labels += [("all", f"composition {j + 1}") for j in range(len(composed))]
+    points += composed
+    kept: list[int] = []
+    for i in sorted(range(len(points)), key=lambda i: _score(ev, i)):
+        if len(kept) < count and not any(np.array_equal(points[i], points[j]) for j in kept):
+            kept.append(i)
+    record = [{"axis": ax, "design": label, "feasible": bool(ev.feasible[i]),
+               "diverged": int(ev.diverged[i]), "violation": float(ev.violation[i]),
+               "error": float(ev.error[i].sum()),
+               **({"start": kept.index(i)} if i in kept else {})}
+              for i, (ax, label) in enumerate(labels)]  # fmt: skip
+    rest = np.asarray([points[i] for i in kept[1:]]).reshape(-1, x0.size)
+    return unravel(jnp.asarray(points[kept[0]])), rest, record
+
+
+@dataclass(frozen=True)
+class GoalTune:
+    """Round ``r`` of the goals (module docstring)."""
+
+    r: int
+    final: bool = False  # the job's last tune: its checkpoint is the job's
+
+    def steps(self, cfg) -> int:
+        return progress_steps(cfg)
+
+    def checkpoint(self, out: Path) -> Path:
+        return checkpoint_path(out if self.final else _side(out, f"goals{self.r}"))
+
+    def run(self, problem: Problem, z, state: dict, ctx: Context):
+        if state.get("goals_met_on_pool"):  # an earlier round's pool met them: nothing to do
+            return z, state
+        rounds = list(state.get("goal_rounds", []))
+        gb, settled, record = None, False, None
+        if pool_goals(problem):
+            at = z
+            if self.r == 0 and "unconstrained" in state:
+                at = ravel_pytree(z)[1](jnp.asarray(state["unconstrained"]))
+            gb, settled, record = measure(problem, at, problem.goal_batch)
+            record = {"round": self.r, "at": "unconstrained" if at is not z else "tuned",
+                      **record}  # fmt: skip
+            problem = problem.with_goal_batch(gb)
+        if self.r > 0 and settled:
+            rounds.append({**record, "tuned": False})
+            return z, {**state, "goal_rounds": rounds, "goals_met_on_pool": True}
+        starts, screened = None, None
+        if self.r == 0:
+            count = problem.cfg.training.starts
+            z, starts, screened = candidates(problem, z, state, count)
+            starts = starts if len(starts) else None
+        outcome = tune_once(problem, z, self.checkpoint(ctx.out), resume=ctx.resume,
+                            progress=ctx.progress(f"goals {self.r}: "),
+                            stop_after=ctx.stop_after, starts=starts)  # fmt: skip
+        if outcome is None:
+            return None
+        new = {**state, "tunes": [*state.get("tunes", []), record_of(outcome)]}
+        if record is not None:
+            new["goal_rounds"] = [*rounds, {**record, "tuned": True}]
+            new["goal_batch"] = _goal_entry(gb)
+        if screened is not None:
+            new["starts"] = screened
+        return outcome.z, new
+
+
+@dataclass(frozen=True)
+class Certify:
+    """The goals counted on the certificate's fresh scenarios (:func:`certify`)."""
+
+    def steps(self, cfg) -> int:
+        return 0
+
+    def run(self, problem: Problem, z, state: dict, ctx: Context):
+        return z, {**state, "certificate": certify(problem, z)}
+
+
+def certify(problem: Problem, z) -> list[dict]:
+    """Every goal of the problem on ``certificate.scenarios`` fresh scenarios of
+    ``certificate.seed``, drawn and simulated as ``dobjax evaluate --seed`` draws and simulates
+    its own (:mod:`tuning.evaluate`, one forward batch in compiled chunks): per goal, the
+    scenarios that violate it and the Clopper-Pearson bound at ``certificate.confidence``; a
+    chance goal's certificate (met when the bound is at most ``1 - alpha``), a mean goal's mean
+    with its 99% interval."""
+    import dataclasses as dc
+
+    from tuning.evaluate import engine as eng
+    from tuning.evaluate import statistics
+
+    cfg, c = problem.cfg, problem.cfg.certificate
+    ev = dc.replace(cfg.evaluation, seed=c.seed, scenarios=c.scenarios)
+    engine = eng.Engine(Problem(dc.replace(cfg, evaluation=ev)))
+    gains = jax.tree.map(lambda v: jnp.asarray(np.asarray(v, float)), problem.param.to_gains(z))
+    res = eng.run(engine, [eng.GainSet("tuned", "tuned", gains)], c.scenarios,
+                  chunk=ev.chunk, budget_mib=ev.memory_budget_mib)  # fmt: skip
+    return statistics.goal_bounds(res, 0, c.confidence, c.seed)
+
+
 def plan(cfg, start_json=None) -> list:
     """The stages of a config's job (module docstring); ``start_json`` is the job's start as
     files write variables (None: the paper's gains), which a continuation's stage file
     records."""
     stages: list = []
-    rounds = cfg.training.worst_case_rounds
-    if cfg.training.continuation:
+    t = cfg.training
+    rounds = t.worst_case_rounds
+    if t.continuation:
         stages.append(Ideal(start=start_json))
-    if not rounds:
-        return [*stages, Tune()]
-    for r in range(rounds + 1):
-        stages.append(Tune(label=f"round {r}: ",
-                           path_of=lambda out, r=r: round_path(out, r, rounds)))  # fmt: skip
-        if r < rounds:
-            stages.append(RobustRound(r))
-    return stages
+    goals = tuple(cfg.parsed["goals"])
+    if not goals:
+        if not rounds:
+            return [*stages, Tune()]
+        for r in range(rounds + 1):
+            stages.append(Tune(label=f"round {r}: ",
+                               path_of=lambda out, r=r: round_path(out, r, rounds)))  # fmt: skip
+            if r < rounds:
+                stages.append(RobustRound(r))
+        return stages
+    if t.goal_continuation:
+        stages.append(Unconstrained())
+    extra = t.goal_rounds if any(g.stat in POOL_STATS for g in goals) else 0
+    for r in range(extra + 1):
+        stages.append(GoalTune(r, final=(r == extra and not rounds)))
+    for r in range(rounds):
+        stages.append(RobustRound(r))
+        stages.append(Tune(label=f"round {r + 1}: ",
+                           path_of=lambda out, r=r: round_path(out, r + 1, rounds)))  # fmt: skip
+    return [*stages, Certify()]
 
 
 def total_steps(cfg, stages: list) -> int:
@@ -189,15 +524,18 @@ def total_steps(cfg, stages: list) -> int:
 
 
 def tune_once(problem: Problem, z0, checkpoint: Path, *, resume=False, progress=None,
-              stop_after=None) -> driver.Outcome | None:  # fmt: skip
-    """The config's method on the problem from ``z0`` under the driver: checkpoints at
-    ``checkpoint``, its ``wall_s`` in the summary (the compile excluded)."""
+              stop_after=None, starts=None) -> driver.Outcome | None:  # fmt: skip
+    """The config's method on the problem from ``z0`` (and the flat points ``starts`` beside
+    it, for a method that runs several) under the driver: checkpoints at ``checkpoint``, its
+    ``wall_s`` in the summary (the compile included)."""
     cfg = problem.cfg
     problem.check_start(z0)
     t0 = time.perf_counter()
+    spec = methods.get(cfg.optimizer.method)
+    method = spec.make(problem, z0) if starts is None else spec.make(problem, z0, starts=starts)
     outcome = driver.run(
-        methods.get(cfg.optimizer.method).make(problem, z0), checkpoint=checkpoint,
-        fingerprint=fingerprint(cfg, z0, problem.extra),
+        method, checkpoint=checkpoint,
+        fingerprint=fingerprint(cfg, z0, problem.extra, problem.goal_batch, starts),
         checkpoint_every=cfg.optimizer.checkpoint_every, resume=resume, progress=progress,
         stop_after=stop_after,
     )  # fmt: skip
@@ -206,9 +544,9 @@ def tune_once(problem: Problem, z0, checkpoint: Path, *, resume=False, progress=
     return outcome._replace(summary={**outcome.summary, "_wall_s": time.perf_counter() - t0})
 
 
-def fingerprint(cfg, z0, extra=None) -> str:
-    """The identity of a run: the config, the start and any scenarios added to the batch (a
-    checkpoint of another is refused)."""
+def fingerprint(cfg, z0, extra=None, goal_batch=None, starts=None) -> str:
+    """The identity of a run: the config, the start and any scenarios added to the batch, the
+    goal batch and the other starts (a checkpoint of another is refused)."""
     blob = json.dumps({"config": cfg.to_dict(), "z0": gainset.variables_to_json(z0)},
                       sort_keys=True)  # fmt: skip
     h = hashlib.sha256(blob.encode())
@@ -216,10 +554,14 @@ def fingerprint(cfg, z0, extra=None) -> str:
         from tuning.programs import batch_digest
 
         h.update(batch_digest(extra).encode())
+    if goal_batch is not None:
+        h.update(json.dumps(_goal_entry(goal_batch)).encode())
+    if starts is not None:
+        h.update(np.ascontiguousarray(np.asarray(starts, float)).tobytes())
     return h.hexdigest()[:16]
 
 
-def record(outcome: driver.Outcome) -> dict:
+def record_of(outcome: driver.Outcome) -> dict:
     """What the job keeps of a finished tune: its summary (with ``wall_s``), history and the
     reason it ended."""
     summary = dict(outcome.summary)
@@ -259,7 +601,7 @@ def run(problem: Problem, stages: list, z0, *, out: Path, resume=False, progress
         done = total_steps(cfg, stages[:first])
     for i in range(first, len(stages)):
         stage = stages[i]
-        current = problem if state.get("extra") is None else problem.with_extra(state["extra"])
+        current = _current(problem, state)
         ctx = Context(out, i, resume, progress, stop_after, done)
         result = stage.run(current, z, state, ctx)
         if result is None:
@@ -269,8 +611,20 @@ def run(problem: Problem, stages: list, z0, *, out: Path, resume=False, progress
         if keep and i < len(stages) - 1:
             _save(path, key, i + 1, z, state)
     path.unlink(missing_ok=True)
-    final = problem if state.get("extra") is None else problem.with_extra(state["extra"])
-    return final, z, state
+    for stage in stages:  # the stages' own checkpoints; the job's is the caller's to remove
+        side = getattr(stage, "checkpoint", None)
+        if side is not None and side(out) != checkpoint_path(out):
+            side(out).unlink(missing_ok=True)
+    return _current(problem, state), z, state
+
+
+def _current(problem: Problem, state: dict) -> Problem:
+    """The problem of the state: its added scenarios and its goal batch."""
+    if state.get("extra") is not None:
+        problem = problem.with_extra(state["extra"])
+    if state.get("goal_batch") is not None:
+        problem = problem.with_goal_batch(goal_batch_of(problem, state["goal_batch"]))
+    return problem
 
 
 def _save(path: Path, key: str, index: int, z, state: dict) -> None:

@@ -60,6 +60,8 @@ def run(cfg: Config, *, init_z=None, out: Path, resume: bool = False, progress=N
     doc = final.document(last, z0, z)
     if "continuation" in state:
         doc["history"]["continuation"] = state["continuation"]
+    if "certificate" in state:
+        _certified(doc, state, final)
     if cfg.training.worst_case_rounds:
         rows = [
             *state["robust_rounds"],
@@ -71,6 +73,44 @@ def run(cfg: Config, *, init_z=None, out: Path, resume: bool = False, progress=N
                 missing_ok=True
             )
     return Job(doc, final, z)
+
+
+def _certified(doc: dict, state: dict, problem: Problem) -> None:
+    """The goals' certificate (:class:`tuning.stages.Certify`) into the document: each goal's
+    ``certificate``; a chance goal ``met`` by it alone; the run's reason ``goal_unmet`` naming
+    what failed (the training batch, or the certificate); the goal stages' records."""
+    c = problem.cfg.certificate
+    missed = []
+    for i, (entry, cert) in enumerate(zip(doc["goals"], state["certificate"], strict=True)):
+        if "certificate" in cert:  # a chance goal: met by its certificate
+            entry["certificate"] = {k: v for k, v in cert["certificate"].items() if k != "met"}
+            entry["met"] = bool(cert["certificate"]["met"])
+            if not entry["met"]:
+                k, n, p = cert["violated"], c.scenarios, cert["certificate"]["upper"]
+                missed.append(
+                    f"certificate: goals[{i}] {entry['metric']} quantile (alpha "
+                    f"{entry['alpha']:g}): {k} of {n} fresh scenarios (seed {c.seed}) violate "
+                    f"it, P(violation) <= {p:.4g} > {1 - entry['alpha']:.4g} at confidence "
+                    f"{c.confidence:g}"
+                )
+        else:  # the other goals: the same count, for information
+            fb = cert["failure_bound"]
+            entry["certificate"] = {"scenarios": fb["scenarios"], "violations": cert["violated"],
+                                    "confidence": fb["confidence"], "upper": fb["upper"],
+                                    "seed": c.seed}  # fmt: skip
+            for key in ("mean", "mean_ci99", "mean_over_bound"):
+                if key in cert:
+                    entry["certificate"][key] = cert[key]
+    h = doc["history"]
+    training_reason = h.get("reason") if str(h.get("reason", "")).startswith("goal_unmet") else None
+    if missed:
+        h.setdefault("method_reason", h.get("reason"))
+        h["reason"] = "goal_unmet: " + "; ".join(
+            ([training_reason[len("goal_unmet: "):] + " (training batch)"] if training_reason
+             else []) + missed
+        )  # fmt: skip
+    h["goal_stages"] = {k: state[k] for k in ("unconstrained_summary", "starts", "goal_rounds")
+                        if k in state}  # fmt: skip
 
 
 def stages_of(cfg: Config) -> int:

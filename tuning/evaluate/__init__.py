@@ -244,7 +244,7 @@ def _document(cfg: Config, engine: Engine, sets, res: Results) -> dict[str, Any]
             "wall_s": res.wall_s,
         },
         "influence_sample": min(e["scenarios"], INFLUENCE_SAMPLE),
-        "gain_sets": summarise(res, sets, cfg.evaluation.confidence),
+        "gain_sets": summarise(res, sets, cfg.evaluation.confidence, cfg.evaluation.seed),
         "config": c,
         "versions": gainset.versions(),
     }

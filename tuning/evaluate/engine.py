@@ -248,7 +248,7 @@ class Results(NamedTuple):
     weighted: list[np.ndarray]  # (N,)
     diverged: list[np.ndarray]  # (N,) bool
     diverged_at: list[np.ndarray]  # (N,)
-    sums: list[dict[str, dict[str, np.ndarray]]]  # metric -> {"sum", "max", "count"}
+    sums: list[dict[str, dict[str, np.ndarray]]]  # metric -> {"sum", "sumsq", "max", "count"}
     params: dict[str, np.ndarray]  # the first INFLUENCE_SAMPLE scenarios' parameters
     chunk: int
     n_chunks: int
@@ -289,7 +289,12 @@ def run(
     others = [k for k in PER_AXIS if k != "rms_error"]
     sums = [
         {
-            k: {"sum": np.zeros(dof), "max": np.full(dof, -np.inf), "count": np.zeros(dof)}
+            k: {
+                "sum": np.zeros(dof),
+                "sumsq": np.zeros(dof),
+                "max": np.full(dof, -np.inf),
+                "count": np.zeros(dof),
+            }
             for k in others
         }
         for _ in sets
@@ -317,6 +322,7 @@ def run(
                 fin = np.isfinite(v)
                 s = sums[g][k]
                 s["sum"] += np.where(fin, v, 0.0).sum(axis=0)
+                s["sumsq"] += np.where(fin, v * v, 0.0).sum(axis=0)
                 s["count"] += fin.sum(axis=0)
                 if v.size:
                     s["max"] = np.maximum(s["max"], np.where(fin, v, -np.inf).max(axis=0))

@@ -14,44 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from tuning.certificate import CONFIDENCE, clopper_pearson_upper
 from tuning.evaluate.engine import GainSet, Results
-
-#: The default confidence of :func:`failure_bound` (``dobjax evaluate --confidence``).
-CONFIDENCE = 0.999
-
-
-def clopper_pearson_upper(k: int, n: int, confidence: float = CONFIDENCE) -> float:
-    """The one-sided Clopper-Pearson upper bound on a failure probability: the ``p`` at which
-    ``k`` or fewer failures in ``n`` independent draws have probability ``1 - confidence``.
-
-    That is the ``confidence`` quantile of Beta(k + 1, n - k): for ``k = 0`` it is
-    ``1 - (1 - confidence)^(1/n)`` (the "rule of three" is its 95% approximation, ``3/n``); for
-    ``k = n`` it is 1. Otherwise it is found by bisection on the regularised incomplete beta
-    function (``jax.scipy.special.betainc``) to float64 precision.
-    """
-    if not (isinstance(k, int) and isinstance(n, int) and 0 <= k <= n and n > 0):
-        raise ValueError(f"need 0 <= k <= n and n > 0, got k={k!r}, n={n!r}")
-    if not 0.0 < confidence < 1.0:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
-    if k == n:
-        return 1.0
-    if k == 0:
-        return float(-math.expm1(math.log1p(-confidence) / n))
-    import jax
-    import jax.numpy as jnp
-    from jax.scipy.special import betainc
-
-    cdf = jax.jit(lambda p: betainc(jnp.float64(k + 1), jnp.float64(n - k), p))
-    lo, hi = 0.0, 1.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if mid in (lo, hi):
-            break
-        if float(cdf(mid)) < confidence:
-            lo = mid
-        else:
-            hi = mid
-    return hi
+from tuning.goals import Z99
 
 
 def failure_bound(k: int, n: int, confidence: float = CONFIDENCE) -> dict[str, Any]:
@@ -141,7 +106,9 @@ def worst_index(weighted: np.ndarray, diverged: np.ndarray, diverged_at: np.ndar
     return {"index": i, "diverged": False, "weighted_rms_error": float(weighted[i])}
 
 
-def summarise(res: Results, sets: list[GainSet], confidence: float = CONFIDENCE) -> dict[str, Any]:
+def summarise(
+    res: Results, sets: list[GainSet], confidence: float = CONFIDENCE, seed: int | None = None
+) -> dict[str, Any]:
     """Per gain set: ``n``, ``diverged`` (count), ``diverged_index``, the bound on the
     probability of divergence (:func:`failure_bound` at ``confidence``), statistics of the RMS
     error (per axis) and of the weighted RMS error, means and maxima of the other metrics, the
@@ -170,18 +137,59 @@ def summarise(res: Results, sets: list[GainSet], confidence: float = CONFIDENCE)
             "influence": influence(res.params, res.weighted[g], ok),
         }
         if getattr(res, "goals", ()):
-            out[s.label]["goals"] = goal_bounds(res, g, confidence)
+            out[s.label]["goals"] = goal_bounds(res, g, confidence, seed)
     return out
 
 
-def goal_bounds(res: Results, g: int, confidence: float = CONFIDENCE) -> list[dict[str, Any]]:
+def goal_bounds(res: Results, g: int, confidence: float = CONFIDENCE,
+                seed: int | None = None) -> list[dict[str, Any]]:  # fmt: skip
     """Per goal of the config (:mod:`tuning.goals`): the goal, the scenarios of gain set ``g``
     that violate it (a per-scenario metric beyond its bound on any axis/input, or diverged)
-    and the bound on the probability of a violation (:func:`failure_bound`)."""
-    from tuning import goals
+    and the bound on the probability of a violation (:func:`failure_bound`). A chance goal's
+    entry also holds its certificate (:func:`tuning.certificate.certificate`: met when the bound
+    is at most ``1 - alpha``); a mean goal's the mean over these scenarios with its 99%
+    confidence interval (normal, from the scenarios' spread), per axis/input. ``seed`` is the
+    scenarios' seed, which the certificate records."""
+    from tuning import certificate, goals
 
     n = int(res.diverged[g].size)
-    return [
-        {**goals.as_json(goal), "violated": k, "failure_bound": failure_bound(k, n, confidence)}
-        for goal, k in zip(res.goals, res.goal_violations[g], strict=True)
-    ]
+    out = []
+    for goal, k in zip(res.goals, res.goal_violations[g], strict=True):
+        entry = {**goals.as_json(goal), "violated": k,
+                 "failure_bound": failure_bound(k, n, confidence)}  # fmt: skip
+        if goal.stat == "quantile":
+            entry["certificate"] = certificate.certificate(k, n, goal.alpha, confidence, seed)
+        if goal.stat == "mean":
+            entry.update(mean_interval(_sums(res, g, goal.metric), goal.bound))
+        out.append(entry)
+    return out
+
+
+def _sums(res: Results, g: int, metric: str) -> dict[str, np.ndarray]:
+    """The streamed sums of a metric of gain set ``g`` (the RMS error's from its per-scenario
+    array, which the evaluation keeps whole)."""
+    if metric in res.sums[g]:
+        return res.sums[g][metric]
+    v = getattr(res, metric)[g][~res.diverged[g]]
+    return {"sum": v.sum(axis=0), "sumsq": (v * v).sum(axis=0),
+            "count": np.full(v.shape[1], float(len(v)))}  # fmt: skip
+
+
+def mean_interval(acc: dict[str, np.ndarray], bound) -> dict[str, Any]:
+    """``{"mean", "mean_ci99", "mean_over_bound"}`` per axis/input of the streamed sums of a
+    metric (``sum``, ``sumsq``, ``count``: the scenarios that did not diverge)."""
+    cnt = np.asarray(acc["count"], float)
+    n = np.maximum(cnt, 1.0)
+    mean = acc["sum"] / n
+    var = np.maximum(acc["sumsq"] / n - mean**2, 0.0) * cnt / np.maximum(cnt - 1.0, 1.0)
+    half = Z99 * np.sqrt(var / n)
+    ok = cnt > 0
+
+    def each(values):
+        return [v if o else None for v, o in zip(values, ok, strict=True)]
+
+    return {
+        "mean": each([float(m) for m in mean]),
+        "mean_ci99": each([[float(m - h), float(m + h)] for m, h in zip(mean, half, strict=True)]),
+        "mean_over_bound": each([float(m / b - 1.0) for m, b in zip(mean, bound, strict=True)]),
+    }

@@ -57,7 +57,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from tuning.keys import _KEY, MAX_ITERATIONS, SPREAD, SPREAD_MAX, Number, Section, key
+from tuning.keys import _KEY, MAX_ITERATIONS, SPREAD, SPREAD_MAX, Flag, Number, Section, key
 from tuning.methods.spec import Spec
 
 #: The most L-BFGS memory pairs and line-search trials.
@@ -101,6 +101,11 @@ class LbfgsConfig(Section):
         Number(nonneg=True, within=(0.0, SPREAD_MAX, SPREAD)),
         "standard deviation of the starts' perturbations of the free variables",
     )
+    feasibility_axes: bool = key(
+        True, Flag(),
+        "with goals, a start outside them moves only the variables of the axes (inputs) whose "
+        "goals it misses until it meets them",
+    )  # fmt: skip
 
 
 #: Why a start stopped; ``None`` while it runs.
@@ -160,6 +165,9 @@ class Start(NamedTuple):
     #: are then the violation's (:func:`_merit`), not the cost's.
     gc: np.ndarray = np.zeros(0)
     gJ: np.ndarray = np.zeros((0, 0))
+    #: (n,) in the feasibility phase, 1 for the variables it may move (those of the axes whose
+    #: goals the start misses, ``Settings.variable_axes``), 0 for the others; empty: all
+    fmask: np.ndarray = np.zeros(0)
 
     @property
     def outside_goals(self) -> bool:
@@ -200,6 +208,10 @@ class Settings(NamedTuple):
     grad_growth: float = GRAD_GROWTH
     stall_tol: float = _DEFAULT.stall_tol
     stall_iterations: int = _DEFAULT.stall_iterations
+    #: the axis of each free variable and of each goal constraint: the feasibility phase then
+    #: moves only the variables of the axes whose goals the start misses (None: every variable)
+    variable_axes: tuple | None = None
+    row_axes: tuple | None = None
 
     @classmethod
     def from_config(cls, c: LbfgsConfig) -> Settings:
@@ -222,13 +234,31 @@ def _goals_met(ev: Evaluation) -> bool:
     return ev.goals is None or bool(np.all(np.asarray(ev.goals) > 0.0))
 
 
+def feasibility_mask(gc, settings: Settings) -> np.ndarray:
+    """The variables a start's feasibility phase moves: those of the axes of the goal
+    constraints it misses (:attr:`Settings.variable_axes`); empty (every variable) without the
+    axes, or when every axis misses one."""
+    if settings.variable_axes is None or settings.row_axes is None:
+        return np.zeros(0)
+    missed = {int(a) for a, c in zip(settings.row_axes, np.asarray(gc), strict=True) if c <= 0}
+    mask = np.isin(np.asarray(settings.variable_axes), sorted(missed)).astype(float)
+    return np.zeros(0) if not missed or mask.all() else mask
+
+
+def _masked(ev: Evaluation, mask: np.ndarray) -> Evaluation:
+    """The merit's gradient in the variables the feasibility phase moves."""
+    return ev if not mask.size else ev._replace(grad=np.asarray(ev.grad) * mask)
+
+
 def new_start(x, ev: Evaluation, c, J, settings: Settings) -> Start:
     n = x.size
     m = settings.memory
     goal = {}
     if ev.goals is not None:
         goal = dict(gc=np.asarray(ev.goals, float), gJ=np.asarray(ev.goal_jac, float))
-        ev = _merit(ev, not _goals_met(ev))
+        if not _goals_met(ev):
+            goal["fmask"] = feasibility_mask(ev.goals, settings)
+        ev = _masked(_merit(ev, not _goals_met(ev)), goal.get("fmask", np.zeros(0)))
     return Start(
         x=np.asarray(x, float), f=float(ev.cost), g=np.asarray(ev.grad, float),
         diverged=int(ev.diverged), rms_error=np.asarray(ev.rms_error, float),
@@ -436,11 +466,16 @@ def _view(st: Start) -> _View:
     if not st.gc.size:
         return _View(st, None, None)
     if st.outside_goals:
+        mask = st.fmask
 
         def merit(trial: Trial) -> Trial:
-            return trial if trial.ev is None else trial._replace(ev=_merit(trial.ev, True))
+            if trial.ev is None:
+                return trial
+            ev = _masked(_merit(trial.ev, True), mask)
+            return trial._replace(ev=ev, J=trial.J * mask if mask.size else trial.J)
 
-        return _View(st, merit, _goals_met)
+        sv = st if not mask.size else st._replace(g=st.g * mask, J=st.J * mask)
+        return _View(sv, merit, _goals_met)
     k, n = st.gJ.shape
 
     def joined(trial: Trial) -> Trial:
@@ -565,8 +600,11 @@ def iterate(st: Start, settings: Settings):
         trial = seen[id(found.trial)][1]
         inside = _goals_met(trial.ev)
         switched = st.outside_goals and inside
-        goal = dict(gc=np.asarray(trial.ev.goals, float), gJ=np.asarray(trial.ev.goal_jac, float))
+        goal = dict(gc=np.asarray(trial.ev.goals, float), gJ=np.asarray(trial.ev.goal_jac, float),
+                    fmask=st.fmask)  # fmt: skip
         ev = _merit(trial.ev, not inside)
+        if not inside:
+            ev = _masked(ev, st.fmask)
     else:
         ev = trial.ev
     s, y = found.x - st.x, ev.grad - st.g
@@ -800,7 +838,7 @@ class Tuner:
                     fields[k] = reason
                     continue
                 name = f"s{i}_{k}"
-                if k in ("gc", "gJ") and name not in arrays:  # a checkpoint from before goals
+                if k in ("gc", "gJ", "fmask") and name not in arrays:  # an older checkpoint
                     continue
                 v = arrays[name]
                 fields[k] = v.item() if v.ndim == 0 else np.array(v)
@@ -912,24 +950,34 @@ def _evaluations(raw) -> list:
     ]
 
 
-def make(problem, z0) -> Tuner:
-    """L-BFGS on the problem's training batch from the variables ``z0``."""
+def make(problem, z0, starts=None) -> Tuner:
+    """L-BFGS on the problem's training batch from the variables ``z0`` (and, as one batch with
+    it, from the flat points ``starts``, ``(S, n)``, if given)."""
     import jax
     import jax.numpy as jnp
     from jax.flatten_util import ravel_pytree
 
     cfg = problem.cfg
     x0, unravel = ravel_pytree(z0)
-    constraints, evaluate, X = programs(problem, x0, unravel, cfg.lbfgs.starts)
+    more = np.zeros((0, x0.size)) if starts is None else np.asarray(starts, float)
+    constraints, evaluate, X = programs(problem, x0, unravel, cfg.lbfgs.starts + len(more))
 
     def compile_programs():
         constraints.compile(X)
         evaluate.compile(X)
 
+    def points():
+        X0 = start_points(x0, cfg, lambda Xs: constraints(jnp.pad(Xs, ((0, len(more)), (0, 0)))))
+        return np.concatenate([X0, more]) if len(more) else X0
+
+    settings = Settings.from_config(cfg.lbfgs)
+    if problem.goals and cfg.lbfgs.feasibility_axes:
+        settings = settings._replace(variable_axes=tuple(problem.variable_axes(z0)),
+                                     row_axes=problem.goal_row_axes())  # fmt: skip
     return Tuner(
-        Settings.from_config(cfg.lbfgs), constraint_fn=lambda Xs: constraints(jnp.asarray(Xs)),
+        settings, constraint_fn=lambda Xs: constraints(jnp.asarray(Xs)),
         evaluate_fn=lambda Xs: _evaluations(evaluate(jnp.asarray(Xs))),
-        points=lambda: start_points(x0, cfg, constraints),
+        points=points,
         unravel=lambda x: jax.tree.map(np.asarray, unravel(jnp.asarray(x))),
         batch=cfg.training.batch, compile=compile_programs,
     )  # fmt: skip
@@ -948,5 +996,11 @@ SPEC = Spec(
     "lbfgs", "L-BFGS on the gradient through the rollout (the default)", make,
     budget=("lbfgs", "iterations"), section="lbfgs", settings=LbfgsConfig,
     section_doc="L-BFGS, the default method",
-    parallel=lambda cfg: (cfg.lbfgs.starts, f", {cfg.lbfgs.starts} starts"), check=_check,
+    parallel=lambda cfg: (_points(cfg), f", {_points(cfg)} starts"), check=_check, starts=True,
 )  # fmt: skip
+
+
+def _points(cfg) -> int:
+    """The points of one evaluation: the perturbed starts of ``lbfgs.starts`` and the job's
+    ``training.starts`` beside them."""
+    return cfg.lbfgs.starts + cfg.training.starts - 1

@@ -20,7 +20,7 @@ class Spec(NamedTuple):
 
     name: str  # its value of optimizer.method
     doc: str  # one line, for the help of the command line and docs/config.md
-    make: Callable[[Any, Any], Any]  # (problem, z0) -> tuning.driver.Method
+    make: Callable[..., Any]  # (problem, z0, starts=None) -> tuning.driver.Method
     budget: tuple[str, str]  # (section, key) of its budget in the config (what --steps sets)
     #: the config section of its own settings and that section's declaration (a
     #: :class:`tuning.keys.Section`), if it has one; a method may read another's section
@@ -34,6 +34,8 @@ class Spec(NamedTuple):
     forward_only: bool = False
     #: its progress counts rollouts (a CMA-ES generation counts its batch), not steps
     counts_rollouts: bool = False
+    #: it runs from several starting points (``make(problem, z0, starts=X)``, ``training.starts``)
+    starts: bool = False
     #: ``check(cfg) -> message or None``: what of a validated config it cannot honour (goals it
     #: cannot keep, an aggregate it does not minimise), refused before any output
     check: Callable[[Any], str | None] = lambda cfg: None
