@@ -275,9 +275,12 @@ def test_evaluate_bounds_the_probability_of_violating_each_goal(tmp_path):
     from tuning.evaluate import statistics
 
     bounds = [[400.0, 300.0], [1e6, 1e6], [465.0, 1e6]]
+    # one goal per stat (a metric and stat given twice is refused); the count is per scenario
+    stats = [{"stat": "max"}, {"stat": "quantile", "alpha": 0.9}, {"stat": "mean"}]
     cfg = config.load(None, {
         "simulation": {"horizon": 0.2}, "evaluation": {"scenarios": 8, "chunk": 4, "seed": 3},
-        "goals": [{"metric": "max_abs_control", "stat": "max", "bound": b} for b in bounds],
+        "goals": [{"metric": "max_abs_control", "bound": b, **stat}
+                  for b, stat in zip(bounds, stats, strict=True)],
     })  # fmt: skip
     sets = evaluate.load_gain_sets([], "dob", include_paper=True)
     doc = evaluate.evaluate(cfg, sets, tmp_path, engine=evaluate.make_engine(cfg), plots=False)

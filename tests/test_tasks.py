@@ -511,11 +511,8 @@ def test_waypoints_that_overflow_the_reference_are_refused():
 
 
 def _region_error(overrides) -> str:
-    from tuning import tasks
-
-    cfg = config.load(None, overrides)
-    with pytest.raises(ConfigError) as e:
-        tasks.check_config(cfg, ConfigError)
+    with pytest.raises(ConfigError) as e:  # loading a config checks its task (config.validate)
+        config.load(None, overrides)
     msg = str(e.value)
     assert "\n" not in msg, msg
     return msg
@@ -588,9 +585,10 @@ def test_the_region_is_any_plants_out_of_range():
 def test_a_reference_beyond_a_urdf_joint_limit_is_refused():
     urdf = {
         "plant": {"urdf": str(ROOT / "robots" / "planar3.urdf")},
-        "simulation": {"horizon": 2.0},
+        "simulation": {"horizon": 4.0},
     }
-    ref = {"kind": "waypoints", "times": [0.0, 1.0, 2.0],
+    # slow enough to stay within the elbow's 4 rad/s: min-jerk peaks at 1.875 * 2.7 / 2 rad/s
+    ref = {"kind": "waypoints", "times": [0.0, 2.0, 4.0],
            "positions": [[0.0, 0.0, 0.0], [0.0, 2.7, 0.0], [0.0, 0.0, 0.0]]}  # fmt: skip
     msg = _region_error({**urdf, "task": {"reference": ref}})
     assert "axis 'elbow' (q = 2.6" in msg and "shoulder" not in msg, msg
