@@ -86,20 +86,23 @@ def test_the_certificate_seed_defaults_apart_from_training_and_heldout():
     assert cfg.certificate.seed == 3
 
 
-def test_a_chance_goals_cvar_is_the_mean_of_its_worst_normalised_values():
+def test_a_chance_goals_constraint_is_its_smoothed_count_of_violations():
     g = goals.Goal("max_abs_control", "quantile", 0.98, (10.0, 4.0))
     rng = np.random.default_rng(0)
     m = rng.uniform(0, 12, (50, 2))
     ok = rng.uniform(size=50) > 0.1
-    for k in (1, 3, 7):
+    for allow in (0.0, 2.5, 7.0):
         v = np.where(ok[:, None], m / np.array([10.0, 4.0]), goals.DIVERGED_VALUE)
-        expected = 1 - np.sort(v, axis=0)[::-1][:k].mean(axis=0)
-        c = goals.quantile_constraint(g, jnp.asarray(m), jnp.asarray(ok), k)
-        np.testing.assert_allclose(np.asarray(c), expected, rtol=1e-14)
-    # positive only when at most k - 1 scenarios exceed the bound
+        count = np.sum(1.0 / (1.0 + np.exp(-(v - 1.0) / goals.SMOOTH)), axis=0)
+        expected = 1 - count / (allow + 0.5)
+        c = goals.quantile_constraint(g, jnp.asarray(m), jnp.asarray(ok), allow)
+        np.testing.assert_allclose(np.asarray(c), expected, rtol=1e-13)
+    # positive when at most `allow` scenarios are beyond the bound (clear of it)
     m = np.array([[5.0, 1.0]] * 10 + [[11.0, 1.0]] * 2)
     ok = np.ones(12, bool)
-    assert goals.quantile_constraint(g, jnp.asarray(m), jnp.asarray(ok), 2)[0] < 0
-    assert goals.quantile_constraint(g, jnp.asarray(m), jnp.asarray(ok), 12)[0] > 0
-    assert goals.worst(0.0105, 2, 1024) == 1 + 5  # 21 of 2000 allowed, half per input
-    assert goals.worst(0.0105, 2, 16) == 1
+    assert goals.quantile_constraint(g, jnp.asarray(m), jnp.asarray(ok), 1.0)[0] < 0
+    assert goals.quantile_constraint(g, jnp.asarray(m), jnp.asarray(ok), 2.0)[0] > 0
+    assert goals.quantile_constraint(g, jnp.asarray(m), jnp.asarray(~ok), 11.0)[0] < 0  # diverged
+    # the tuner aims at a share of what the certificate allows: 21 of 2000 for alpha 0.98
+    rate = certificate.allowed_violations(0.98, 2000) / 2000
+    assert goals.allowed(rate, 1024) == pytest.approx(goals.SAFETY * 21 / 2000 * 1024)

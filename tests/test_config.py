@@ -80,6 +80,7 @@ def test_file_then_overrides_are_merged(tmp_path):
         "batch": 2, "heldout_batch": 64, "measurement_noise": zeros, "continuation": False,
         "worst_case_rounds": 0, "worst_cases": 4, "starts": 1, "start_spread": 1.4,
         "goal_continuation": True, "goal_rounds": 3, "goal_scenarios": 1024,
+        "goal_iterations": 30,
     }  # fmt: skip
     assert cfg.seed == 4
 
@@ -662,7 +663,8 @@ def test_dobjax_config_prints_the_effective_config(capsys, plant):
 @pytest.mark.parametrize("path", CONFIG_FILES, ids=[p.name for p in CONFIG_FILES])
 def test_dobjax_config_round_trips_every_shipped_config(capsys, path):
     code, out, err = _cli(capsys, ["config", "--config", str(path)])
-    assert code == 0 and err == "", err
+    # a published URDF's unused elements are one note on stderr (docs/urdf.md), nothing else
+    assert code == 0 and all(line.startswith("note: ") for line in err.splitlines()), err
     printed = _strict(out)
     assert config.load(None, printed) == config.load(path)
     assert json.dumps(printed) == json.dumps(config.load(path).to_dict())  # types, key order

@@ -7,9 +7,9 @@ and a bound per axis/input:
 
 - ``"quantile"`` (a chance goal): a plant drawn from the distribution meets the bound on every
   axis/input, and does not diverge, with probability at least ``alpha``. It is the population's
-  statement, kept by the tuner as a CVaR (:func:`quantile_constraint`: the mean of the worst
-  ``K`` normalised values of a goal batch, a diverged scenario at twice the bound) and judged by
-  the certificate of :mod:`tuning.certificate` on fresh scenarios;
+  statement, kept by the tuner as a smoothed count of the scenarios beyond the bound on a goal
+  batch (:func:`quantile_constraint`), at most a share of those its certificate allows, and
+  judged by the certificate of :mod:`tuning.certificate` on fresh scenarios;
 - ``"mean"``: the mean over the plants, estimated by the training batch and corrected by a
   shift per axis (the goal rounds of :mod:`tuning.stages` measure it on a larger pool);
 - ``"max"`` and ``"cvar"`` (at ``alpha``: the mean of the worst ``ceil((1 - alpha) B)``):
@@ -55,7 +55,7 @@ STATS = ("mean", "max", "cvar", "quantile")
 WITH_ALPHA = ("cvar", "quantile")
 #: The largest bound a metric can have beyond which a goal says nothing (a share of the horizon).
 RANGE = {"saturated_fraction": 1.0}
-#: A diverged scenario's normalised value in a chance goal's CVaR: beyond the bound, constant.
+#: A diverged scenario's normalised value in a chance goal's count: beyond the bound, constant.
 DIVERGED_VALUE = 2.0
 #: The keys of a goal's object.
 KEYS = ("metric", "stat", "alpha", "bound")
@@ -175,38 +175,44 @@ def stat(m: Array, ok: Array, how: str, alpha: float) -> Array:
     raise ValueError(f"unknown statistic {how!r}")
 
 
-def worst(rate: float, axes: int, batch: int) -> int:
-    """How many of a chance goal's worst normalised values its CVaR averages over a batch of
-    ``batch`` scenarios: one more than the violations it may allow there, when the certificate
-    allows a share ``rate`` of its scenarios to violate (:func:`tuning.certificate.
-    allowed_violations` over the certificate's scenarios) and each of ``axes`` axes/inputs
-    takes an equal part of it (a union bound)."""
-    return 1 + math.floor(rate * batch / max(axes, 1) + 1e-9)
+#: The width of a chance goal's smoothed indicator, in units of its bound: a scenario within a
+#: few hundredths of the bound counts in part (:func:`quantile_constraint`).
+SMOOTH = 0.05
+#: The share of the violations its certificate allows that the tuner aims a chance goal at:
+#: the rest is left for the sampling error between the batch it tunes on and the certificate's.
+SAFETY = 0.8
 
 
-def quantile_constraint(g: Goal, m: Array, ok: Array, k: int) -> Array:
-    """``(n,)`` a chance goal's constraints on a batch: ``1 - `` the mean of the ``k`` largest
-    normalised values ``m / bound`` of each axis/input, a diverged scenario at
-    :data:`DIVERGED_VALUE` (beyond the bound, without gradient). Positive only when at most
-    ``k - 1`` scenarios of the batch exceed the bound there (a CVaR bounds the quantile)."""
+def allowed(rate: float, batch: int) -> float:
+    """The violations a chance goal's constraint allows on a batch of ``batch`` scenarios, when
+    its certificate allows a share ``rate`` of its own (:func:`tuning.certificate.
+    allowed_violations` over the certificate's scenarios): :data:`SAFETY` of that share."""
+    return SAFETY * rate * batch
+
+
+def quantile_constraint(g: Goal, m: Array, ok: Array, allow: float) -> Array:
+    """``(n,)`` a chance goal's constraints on a batch: ``1 - count / (allow + 1/2)``, ``count``
+    the smoothed number of scenarios beyond the bound on each axis/input (a logistic of
+    ``(m / bound - 1) / SMOOTH``; a diverged scenario counts 1, without gradient). Positive
+    roughly when at most ``allow`` scenarios of the batch exceed the bound there."""
     b = jnp.asarray(g.bound, m.dtype)[None, :]
     v = jnp.where(ok[:, None], m / b, jnp.asarray(DIVERGED_VALUE, m.dtype))
-    k = min(int(k), v.shape[0])
-    return 1.0 - jnp.mean(jax.lax.top_k(v.T, k)[0], axis=1)
+    count = jnp.sum(jax.nn.sigmoid((v - 1.0) / SMOOTH), axis=0)
+    return 1.0 - count / (jnp.asarray(allow, m.dtype) + 0.5)
 
 
-def statistics(goals: Sequence[Goal], metrics, ok: Array, *, worst_k=None, tail=None) -> Array:
+def statistics(goals: Sequence[Goal], metrics, ok: Array, *, allow=None, tail=None) -> Array:
     """``(k,)`` every goal's statistic, axis by axis, from per-scenario
     :class:`~dobjax.metrics.Metrics` (leading batch axis) and the mask of the scenarios that did
-    not diverge; a chance goal's is its CVaR of :func:`quantile_constraint` in the metric's
-    units, of ``worst_k[i]`` values (by default the worst one), over ``tail`` (a goal batch's
-    ``(metrics, ok)``) when given."""
+    not diverge. A chance goal's is its bound times ``1 - `` its :func:`quantile_constraint`
+    (at or below the bound exactly when the constraint holds), allowing ``allow[i]`` violations
+    (none by default), over ``tail`` (a goal batch's ``(metrics, ok)``) when given."""
     out = []
     for i, g in enumerate(goals):
         if g.stat == "quantile":
-            k = 1 if worst_k is None else worst_k[i]
+            a = 0.0 if allow is None else allow[i]
             m, good = (metrics, ok) if tail is None else tail
-            c = quantile_constraint(g, getattr(m, g.metric), good, k)
+            c = quantile_constraint(g, getattr(m, g.metric), good, a)
             out.append((1.0 - c) * jnp.asarray(g.bound, c.dtype))
         else:
             out.append(stat(getattr(metrics, g.metric), ok, g.stat, g.alpha))
@@ -218,12 +224,12 @@ def bounds(goals: Sequence[Goal]) -> np.ndarray:
     return np.asarray([b for g in goals for b in g.bound], float)
 
 
-def values(goals: Sequence[Goal], metrics, ok: Array, *, worst_k=None, shift=None,
+def values(goals: Sequence[Goal], metrics, ok: Array, *, allow=None, shift=None,
            tail=None) -> Array:  # fmt: skip
     """``(k,)`` the constraints ``1 - (stat + shift) / bound`` (positive where a goal is met);
     ``shift`` (k,) a constant added to each statistic (a mean goal's correction from a larger
-    pool of scenarios; zero by default), ``worst_k`` and ``tail`` as in :func:`statistics`."""
-    s = statistics(goals, metrics, ok, worst_k=worst_k, tail=tail)
+    pool of scenarios; zero by default), ``allow`` and ``tail`` as in :func:`statistics`."""
+    s = statistics(goals, metrics, ok, allow=allow, tail=tail)
     if shift is not None:
         s = s + jnp.asarray(shift, s.dtype)
     return 1.0 - s / jnp.asarray(bounds(goals), s.dtype)
@@ -303,10 +309,13 @@ def heldout_detail(g: Goal, m: np.ndarray, ok: np.ndarray) -> dict:
 def unmet(goals: Sequence[Goal], training, names: Sequence[str]) -> str | None:
     """The reason a run ends with when its result misses a goal on the training batch: each
     goal missed, on which axis/input, its value against the bound and by how much; None when
-    every goal is met. ``names`` are the axes (or inputs) of the plant."""
+    every goal is met. A chance goal is judged by its certificate, not here. ``names`` are the
+    axes (or inputs) of the plant."""
     tr = split(goals, training)
     missed = []
     for g, vals in zip(goals, tr, strict=True):
+        if g.stat == "quantile":  # a chance goal's verdict is its certificate's
+            continue
         for j, (v, b) in enumerate(zip(vals, g.bound, strict=True)):
             if not v <= b:
                 what = f"u{j + 1}" if g.metric in INPUT_METRICS else names[j]

@@ -64,13 +64,13 @@ class GoalBatch(NamedTuple):
     """What the goal rounds (:mod:`tuning.stages`) measured of the goals on the goal pool.
 
     ``tail``: the pool's scenarios where a chance goal's CVaR is taken (None: the training
-    batch); ``index`` their indices in the pool; ``worst_k``: per goal, the number of worst
-    normalised values its CVaR averages; ``shift``: per goal row, a constant added to a mean
-    goal's training mean (the pool's mean minus the training batch's, plus a margin)."""
+    batch); ``index`` their indices in the pool; ``allow``: per goal, the violations a chance
+    goal's constraint allows on it (0 for the others); ``shift``: per goal row, a constant added
+    to a mean goal's training mean (the pool's mean minus the training batch's)."""
 
     tail: Any
     index: tuple[int, ...]
-    worst_k: tuple[int, ...]
+    allow: tuple[float, ...]
     shift: tuple[float, ...]
 
 
@@ -189,20 +189,24 @@ class Problem:
 
     @functools.cached_property
     def training(self):
-        """The training batch: ``training.batch`` scenarios of the seed, then the extra ones."""
-        train = self.sample(keys(self.cfg.seed)[0])
-        return train if self.extra is None else concat(train, self.extra)
+        """The training batch: ``training.batch`` scenarios of the seed, then the extra ones
+        (drawn as constants even when first read inside a traced function)."""
+        with jax.ensure_compile_time_eval():
+            train = self.sample(keys(self.cfg.seed)[0])
+            return train if self.extra is None else concat(train, self.extra)
 
     @functools.cached_property
     def pool(self):
         """The goal pool: ``training.goal_scenarios`` fresh scenarios of :data:`POOL_STREAM`."""
-        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), POOL_STREAM)
-        return self.sample(key, self.cfg.training.goal_scenarios)
+        with jax.ensure_compile_time_eval():
+            key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), POOL_STREAM)
+            return self.sample(key, self.cfg.training.goal_scenarios)
 
     @functools.cached_property
     def heldout(self):
         """The held-out batch: ``training.heldout_batch`` scenarios of seed + 1."""
-        return self.sample(keys(self.cfg.seed)[1], self.cfg.training.heldout_batch)
+        with jax.ensure_compile_time_eval():
+            return self.sample(keys(self.cfg.seed)[1], self.cfg.training.heldout_batch)
 
     # -- the start and the structural constraints
 
@@ -302,32 +306,79 @@ class Problem:
         return cost, info
 
     def _goal_loss(self, z, batch):
-        """``(cost, LossInfo, c)`` from one rollout of the batch (and of the goal batch's tail
-        after it): ``c`` the goals' constraints ``1 - stat / bound``
-        (:func:`tuning.goals.values`)."""
+        """``(cost, LossInfo, c)``: ``c`` the goals' constraints ``1 - stat / bound``
+        (:func:`tuning.goals.values`) in their order, from the rollout of the batch (which gives
+        the cost too) and, for the chance goals of a goal batch, of its tail
+        (:meth:`goal_rows`, :meth:`tail_rows`)."""
+        cost, info, c = self.goal_rows(z, batch)
+        if not self.on_tail():
+            return cost, info, c
+        return cost, info, self.assemble(c, self.tail_rows(z))
+
+    def on_tail(self) -> tuple[bool, ...] | tuple[()]:
+        """Per goal, whether its constraints come from the goal batch's tail (a chance goal,
+        once the goal rounds measured the pool); ``()`` when none does."""
         gb = self.goal_batch
-        tail = None if gb is None else gb.tail
-        n = size(batch)
-        both = batch if tail is None else concat(batch, tail)
-        cost, info, out = self._rollouts(z, both, self._record, None if tail is None else n)
+        if gb is None or gb.tail is None:
+            return ()
+        return tuple(g.stat == "quantile" for g in self.goals)
+
+    def _subset(self, pick: tuple[bool, ...], n: int):
+        """The goals where ``pick``, their worst counts and their rows' shifts."""
+        gb, k = self.goal_batch, self.allow(n)
+        shift = None if gb is None else np.asarray(gb.shift, float)
+        goals, worst, rows, i = [], [], [], 0
+        for g, kk, p in zip(self.goals, k, pick, strict=True):
+            if p:
+                goals.append(g)
+                worst.append(kk)
+                rows += list(range(i, i + len(g.bound)))
+            i += len(g.bound)
+        return tuple(goals), tuple(worst), None if shift is None else shift[rows]
+
+    def goal_rows(self, z, batch):
+        """``(cost, LossInfo, c)`` from one rollout of the batch: ``c`` the constraints of the
+        goals taken on it (all but a goal batch's chance goals), in their order."""
+        tail = self.on_tail()
+        pick = tuple(not t for t in tail) if tail else (True,) * len(self.goals)
+        cost, info, out = self._rollouts(z, batch, self._record)
+        goals, worst, shift = self._subset(pick, size(batch))
+        if not goals:
+            return cost, info, jnp.zeros((0,), cost.dtype)
         m = jax.vmap(from_summary)(out["summary"], out["inputs"])
         ok = ~out["summary"].diverged
-        worst_k, shift = self.worst_k(n), None if gb is None else gb.shift
-        if tail is None:
-            return cost, info, goallib.values(self.goals, m, ok, worst_k=worst_k, shift=shift)
-        first = jax.tree.map(lambda a: a[:n], (m, ok))
-        rest = jax.tree.map(lambda a: a[n:], (m, ok))
-        c = goallib.values(self.goals, *first, worst_k=worst_k, shift=shift, tail=rest)
-        return cost, info, c
+        return cost, info, goallib.values(goals, m, ok, allow=worst, shift=shift)
 
-    def worst_k(self, n: int) -> tuple[int, ...]:
-        """Per goal, how many worst values a chance goal's CVaR averages: the goal batch's, or
-        on a training batch of ``n`` scenarios :func:`tuning.goals.worst` of the share of
-        violations its certificate allows (1 for the other goals)."""
+    def tail_rows(self, z):
+        """The constraints of the chance goals on the goal batch's tail, in their order."""
+        tail = self.goal_batch.tail
+        _, _, out = self._rollouts(z, tail, self._record)
+        goals, worst, _ = self._subset(self.on_tail(), size(tail))
+        m = jax.vmap(from_summary)(out["summary"], out["inputs"])
+        return goallib.values(goals, m, ~out["summary"].diverged, allow=worst)
+
+    def assemble(self, rows, tail_rows):
+        """The goal constraints in the goals' order from :meth:`goal_rows`' and
+        :meth:`tail_rows`' (one per axis/input of each goal)."""
+        parts, i, j = [], 0, 0
+        for g, t in zip(self.goals, self.on_tail(), strict=True):
+            k = len(g.bound)
+            if t:
+                parts.append(tail_rows[j : j + k])
+                j += k
+            else:
+                parts.append(rows[i : i + k])
+                i += k
+        return jnp.concatenate(parts)
+
+    def allow(self, n: int) -> tuple[float, ...]:
+        """Per goal, the violations a chance goal's constraint allows: the goal batch's, or on a
+        training batch of ``n`` scenarios :func:`tuning.goals.allowed` of the share its
+        certificate allows (0 for the other goals)."""
         if self.goal_batch is not None:
-            return self.goal_batch.worst_k
-        return tuple(goallib.worst(self.allowed_rate(g), len(g.bound), n)
-                     if g.stat == "quantile" else 1 for g in self.goals)  # fmt: skip
+            return self.goal_batch.allow
+        return tuple(goallib.allowed(self.allowed_rate(g), n) if g.stat == "quantile" else 0.0
+                     for g in self.goals)  # fmt: skip
 
     def allowed_rate(self, goal) -> float:
         """The share of the certificate's scenarios that may violate a chance goal and still

@@ -433,6 +433,10 @@ class TrainingConfig(Section):
         1024, Number(positive=True, whole=True),
         "the goal pool of the goal rounds: fresh scenarios of the training seed's own stream",
     )  # fmt: skip
+    goal_iterations: int = key(
+        30, Number(positive=True, whole=True, limit=(MAX_ITERATIONS, "a row per step")),
+        "most iterations (L-BFGS) or steps of each goal round's tune",
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -213,11 +214,15 @@ class Unconstrained:
 
 #: The pool goals: the statistics the goal rounds measure on the goal pool.
 POOL_STATS = ("quantile", "mean")
-#: A chance goal's goal batch holds, per axis/input, this many times the worst values its CVaR
-#: averages (so that the worst of the pool stay in it while the gains move).
-TAIL_FACTOR = 3
-#: A mean goal's margin above the pool's mean: this many of its standard errors (99%, one-sided).
-Z_MEAN = 2.3263478740408408
+#: A chance goal's goal batch holds, per axis/input, the pool's scenarios nearest and beyond the
+#: bound: this many times the violations it allows there, at least :data:`TAIL_MIN`.
+TAIL_FACTOR = 4
+TAIL_MIN = 16
+#: A mean goal's margin above the pool's mean, in its standard errors: none. The tuner keeps the
+#: pool's mean (``training.goal_scenarios`` plants) at the bound, so a fresh population's mean is
+#: within about one standard error of it (under 1% on the default job); a margin of 2.33 (99%,
+#: one-sided) made the default job's variation goal unreachable (docs/requirements.md).
+Z_MEAN = 0.0
 
 
 def pool_goals(problem: Problem) -> bool:
@@ -235,21 +240,21 @@ def measure(problem: Problem, z, previous: GoalBatch | None = None):
     n_pool = int(pool["diverged"].size)
     ok = ~pool["diverged"]
     index = set() if previous is None else set(previous.index)
-    worst_k, shift, rows, met = [], [], [], True
+    allow, shift, rows, met = [], [], [], True
     for g in problem.goals:
         b = np.asarray(g.bound, float)
         row = {**goallib.as_json(g)}
         if g.stat == "quantile":
-            k = goallib.worst(problem.allowed_rate(g), len(b), n_pool)
+            a = goallib.allowed(problem.allowed_rate(g), n_pool)
             v = np.where(ok[:, None], pool[g.metric] / b, goallib.DIVERGED_VALUE)
-            top = np.sort(v, axis=0)[::-1]
-            cvar = top[:k].mean(axis=0)
+            take = max(TAIL_MIN, math.ceil(TAIL_FACTOR * (a + 1)))
             for j in range(v.shape[1]):
-                index.update(int(i) for i in np.argsort(-v[:, j], kind="stable")[: TAIL_FACTOR * k])
-            violations = int(np.sum(np.any(v > 1.0, axis=1)))
-            row.update(worst=k, cvar=(cvar * b).tolist(), violations=violations)
-            met &= bool(np.all(cvar <= 1.0))
-            worst_k.append(k)
+                index.update(int(i) for i in np.argsort(-v[:, j], kind="stable")[:take])
+            beyond = np.sum(v > 1.0, axis=0)
+            row.update(allowed=a, beyond=beyond.tolist(),
+                       violations=int(np.sum(np.any(v > 1.0, axis=1))))  # fmt: skip
+            met &= bool(np.all(beyond <= a))
+            allow.append(a)
             shift += [0.0] * len(b)
         elif g.stat == "mean":
             m = pool[g.metric][ok]
@@ -259,17 +264,17 @@ def measure(problem: Problem, z, previous: GoalBatch | None = None):
             d = mean + margin - train[g.metric][t_ok].mean(axis=0)
             row.update(pool_mean=mean.tolist(), margin=margin.tolist(), shift=d.tolist())
             met &= bool(np.all(mean + margin <= b))
-            worst_k.append(1)
+            allow.append(0.0)
             shift += d.tolist()
         else:
-            worst_k.append(1)
+            allow.append(0.0)
             shift += [0.0] * len(b)
         rows.append(row)
     index = tuple(sorted(index))
     tail = None
     if index:
         tail = jax.tree.map(lambda a: jnp.asarray(a)[np.asarray(index)], problem.pool)
-    gb = GoalBatch(tail, index, tuple(worst_k), tuple(float(v) for v in shift))
+    gb = GoalBatch(tail, index, tuple(float(a) for a in allow), tuple(float(v) for v in shift))
     record = {"pool": n_pool, "tail": len(index), "met_on_pool": met, "goals": rows}
     return gb, met, record
 
@@ -282,11 +287,11 @@ def goal_batch_of(problem: Problem, entry: dict | None) -> GoalBatch | None:
     tail = None
     if index:
         tail = jax.tree.map(lambda a: jnp.asarray(a)[np.asarray(index)], problem.pool)
-    return GoalBatch(tail, index, tuple(entry["worst_k"]), tuple(entry["shift"]))
+    return GoalBatch(tail, index, tuple(entry["allow"]), tuple(entry["shift"]))
 
 
 def _goal_entry(gb: GoalBatch) -> dict:
-    return {"index": list(gb.index), "worst_k": list(gb.worst_k), "shift": list(gb.shift)}
+    return {"index": list(gb.index), "allow": list(gb.allow), "shift": list(gb.shift)}
 
 
 #: The bandwidth factors of the per-axis designs the goals' start is composed from: the plant's
@@ -302,6 +307,7 @@ class _Screen(NamedTuple):
     diverged: np.ndarray  # training scenarios that diverged
     violation: np.ndarray  # the goals' total shortfall (0: every goal met)
     error: np.ndarray  # (S, n) each axis's weighted squared RMS error
+    short: np.ndarray  # (S, k) each goal constraint's shortfall (0 where it holds)
 
 
 def _screen(problem: Problem, unravel, X: np.ndarray) -> _Screen:
@@ -310,19 +316,20 @@ def _screen(problem: Problem, unravel, X: np.ndarray) -> _Screen:
     Xj = jnp.asarray(X)
     if problem.goal_loss is not None:
         _, info, c = jax.jit(jax.vmap(lambda x: problem.goal_loss(unravel(x), train)))(Xj)
-        violation = np.sum(np.maximum(-np.asarray(c), 0.0), axis=1)
+        short = np.maximum(-np.asarray(c), 0.0)
     else:
         _, info = jax.jit(jax.vmap(lambda x: problem.batch_loss(unravel(x), train)))(Xj)
-        violation = np.zeros(len(X))
+        short = np.zeros((len(X), 0))
     w = np.asarray(problem.weights[0])[None, :]
     return _Screen(np.all(np.asarray(con(Xj)) > 0, axis=1), np.asarray(info.diverged),
-                   violation, w * np.asarray(info.rms_error) ** 2)  # fmt: skip
+                   short.sum(axis=1), w * np.asarray(info.rms_error) ** 2, short)  # fmt: skip
 
 
-def _score(ev: _Screen, i: int, axis: int | None = None) -> tuple:
-    """Within the constraints and not diverging, then every goal met (on every axis: they
-    couple), then the lowest violation, then the lowest error (of ``axis``, or in all)."""
-    v = float(ev.violation[i])
+def _score(ev: _Screen, i: int, rows=None, axis: int | None = None) -> tuple:
+    """Within the constraints and not diverging, then the goals met, then the lowest
+    violation, then the lowest error: of the goal constraints ``rows`` (a mask; all of them by
+    default) and of ``axis`` (all axes by default)."""
+    v = float(ev.violation[i] if rows is None else ev.short[i][rows].sum())
     e = float(ev.error[i].sum() if axis is None else ev.error[i, axis])
     return (not ev.feasible[i], int(ev.diverged[i]) > 0, v > 0, v if v > 0 else e)
 
@@ -376,10 +383,11 @@ def candidates(problem: Problem, z, state: dict, count: int) -> tuple[Any, np.nd
             labels.append((problem.spec.axes[a], label))
             points.append(np.where(axis == a, d, base))
     single = _screen(problem, unravel, np.stack(points))
+    row_axes = np.asarray(problem.goal_row_axes(), int)
     ranked = []
-    for a in range(n):
+    for a in range(n):  # each axis by its own goals (input a drives axis a) and its own error
         mine = [i for i, (ax, _) in enumerate(labels) if ax == problem.spec.axes[a]]
-        ranked.append(sorted(mine, key=lambda i, a=a: _score(single, i, a)))
+        ranked.append(sorted(mine, key=lambda i, a=a: _score(single, i, row_axes == a, a)))
 
     def compose(pick):
         x = base.copy()
@@ -394,7 +402,11 @@ def candidates(problem: Problem, z, state: dict, count: int) -> tuple[Any, np.nd
     ev = _Screen(*(np.concatenate([u, v]) for u, v in zip(single, both, strict=True)))
     labels += [("all", f"composition {j + 1}") for j in range(len(composed))]
     points += composed
-    kept: list[int] = []
+    # the first start is the composition of every axis's best (the feasibility phase brings an
+    # axis whose goals it still misses inside), unless it leaves the structural constraints or
+    # diverges; the others are the best of every point by every goal and axis
+    first = len(single.feasible)
+    kept = [first] if ev.feasible[first] and not ev.diverged[first] else []
     for i in sorted(range(len(points)), key=lambda i: _score(ev, i)):
         if len(kept) < count and not any(np.array_equal(points[i], points[j]) for j in kept):
             kept.append(i)
@@ -407,6 +419,27 @@ def candidates(problem: Problem, z, state: dict, count: int) -> tuple[Any, np.nd
     return unravel(jnp.asarray(points[kept[0]])), rest, record
 
 
+def _budgeted_config(cfg):
+    """The config of a goal round's tune: the method's budget at most
+    ``training.goal_iterations``."""
+    import dataclasses as dc
+
+    section, key = methods.get(cfg.optimizer.method).budget
+    now = getattr(getattr(cfg, section), key)
+    cap = cfg.training.goal_iterations
+    if now <= cap:
+        return cfg
+    return dc.replace(cfg, **{section: dc.replace(getattr(cfg, section), **{key: cap})})
+
+
+def _budgeted(problem: Problem) -> Problem:
+    """The problem with the goal round's budget (:func:`_budgeted_config`)."""
+    cfg = _budgeted_config(problem.cfg)
+    if cfg is problem.cfg:
+        return problem
+    return Problem(cfg, extra=problem.extra, goal_batch=problem.goal_batch)
+
+
 @dataclass(frozen=True)
 class GoalTune:
     """Round ``r`` of the goals (module docstring)."""
@@ -415,7 +448,7 @@ class GoalTune:
     final: bool = False  # the job's last tune: its checkpoint is the job's
 
     def steps(self, cfg) -> int:
-        return progress_steps(cfg)
+        return progress_steps(_budgeted_config(cfg))
 
     def checkpoint(self, out: Path) -> Path:
         return checkpoint_path(out if self.final else _side(out, f"goals{self.r}"))
@@ -441,12 +474,20 @@ class GoalTune:
             count = problem.cfg.training.starts
             z, starts, screened = candidates(problem, z, state, count)
             starts = starts if len(starts) else None
-        outcome = tune_once(problem, z, self.checkpoint(ctx.out), resume=ctx.resume,
-                            progress=ctx.progress(f"goals {self.r}: "),
-                            stop_after=ctx.stop_after, starts=starts)  # fmt: skip
+        outcome = tune_once(
+            _budgeted(problem), z, self.checkpoint(ctx.out), resume=ctx.resume,
+            progress=ctx.progress(f"goals {self.r}: "), stop_after=ctx.stop_after,
+            starts=starts,
+        )  # fmt: skip
         if outcome is None:
             return None
         new = {**state, "tunes": [*state.get("tunes", []), record_of(outcome)]}
+        sm = outcome.summary
+        new["goal_tunes"] = [*state.get("goal_tunes", []), {
+            "round": self.r, "iterations": sm.get("iterations"), "reason": outcome.reason,
+            "final_cost": sm.get("final_cost"), "final_violation": sm.get("final_violation"),
+            "starts": sm.get("starts"), "wall_s": sm["_wall_s"],
+        }]  # fmt: skip
         if record is not None:
             new["goal_rounds"] = [*rounds, {**record, "tuned": True}]
             new["goal_batch"] = _goal_entry(gb)

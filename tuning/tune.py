@@ -109,8 +109,8 @@ def _certified(doc: dict, state: dict, problem: Problem) -> None:
             ([training_reason[len("goal_unmet: "):] + " (training batch)"] if training_reason
              else []) + missed
         )  # fmt: skip
-    h["goal_stages"] = {k: state[k] for k in ("unconstrained_summary", "starts", "goal_rounds")
-                        if k in state}  # fmt: skip
+    kept = ("unconstrained_summary", "starts", "goal_rounds", "goal_tunes")
+    h["goal_stages"] = {k: state[k] for k in kept if k in state}
 
 
 def stages_of(cfg: Config) -> int:

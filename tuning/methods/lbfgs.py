@@ -101,6 +101,11 @@ class LbfgsConfig(Section):
         Number(nonneg=True, within=(0.0, SPREAD_MAX, SPREAD)),
         "standard deviation of the starts' perturbations of the free variables",
     )
+    goal_stall_tol: float = key(
+        1e-3, Number(nonneg=True),
+        "with goals, once inside them: the relative decrease that counts as progress (a "
+        "goal's boundary is curved, and steps along it are short)",
+    )  # fmt: skip
     feasibility_axes: bool = key(
         True, Flag(),
         "with goals, a start outside them moves only the variables of the axes (inputs) whose "
@@ -208,6 +213,7 @@ class Settings(NamedTuple):
     grad_growth: float = GRAD_GROWTH
     stall_tol: float = _DEFAULT.stall_tol
     stall_iterations: int = _DEFAULT.stall_iterations
+    goal_stall_tol: float = _DEFAULT.goal_stall_tol
     #: the axis of each free variable and of each goal constraint: the feasibility phase then
     #: moves only the variables of the axes whose goals the start misses (None: every variable)
     variable_axes: tuple | None = None
@@ -579,6 +585,14 @@ def iterate(st: Start, settings: Settings):
         found = yield from _mapped(
             _search(sv, d, 1.0, settings, count, view.accept, correct), view.trial, seen
         )
+        if (found is not None and pairs and st.outside_goals and not restarted
+                and st.f - found.trial.ev.cost <= settings.stall_tol * abs(st.f)):  # fmt: skip
+            # the feasibility phase's merit has kinks (a peak over time, the worst of a goal
+            # batch): a memory that learnt a kink's curvature gives steps that barely move;
+            # once more from a fresh memory before the stall test sees it
+            S, Y, pairs = np.zeros_like(S), np.zeros_like(Y), 0
+            restarted = True
+            continue
         if found is not None or pairs == 0:
             break
         # the quasi-Newton direction found no decrease: once more from a fresh memory
@@ -632,11 +646,21 @@ def iterate(st: Start, settings: Settings):
         reason = "iterations"
     elif float(np.linalg.norm(pg)) <= settings.grad_tol:
         reason = "grad_tol"
-    elif np.isfinite(costs[0]) and costs[0] - costs[-1] <= settings.stall_tol * abs(costs[0]):
+    elif np.isfinite(costs[0]) and costs[0] - costs[-1] <= _stall_tol(new, settings) * abs(
+        costs[0]
+    ):  # fmt: skip
         reason = "stalled"
     new = new._replace(reason=reason)
     return new, _row(new, pg, step=found.t, trials=count[0], wolfe=found.wolfe,
                      restarted=restarted)  # fmt: skip
+
+
+def _stall_tol(st: Start, settings: Settings) -> float:
+    """The stall test's relative decrease: ``goal_stall_tol`` once a start with goals meets
+    them, ``stall_tol`` otherwise."""
+    if st.gc.size and not st.outside_goals:
+        return max(settings.stall_tol, settings.goal_stall_tol)
+    return settings.stall_tol
 
 
 def _row(st: Start, pg, *, step: float, trials: int, wolfe: bool, restarted: bool) -> dict:
@@ -887,20 +911,30 @@ def programs(problem, x0, unravel, starts: int):
     if problem.goal_loss is not None:
 
         def both(x):
-            cost, info, c = problem.goal_loss(unravel(x), train)
+            cost, info, c = problem.goal_rows(unravel(x), train)
             return jnp.concatenate([cost[None], c]), info
+
+        def tail(x):
+            return problem.tail_rows(unravel(x))
 
         @jax.jit
         def evaluate(X):  # with goals: the goals' constraints and their Jacobian
-            """One forward rollout per point and a reverse pass per row of ``[cost, c]``."""
+            """One forward rollout per point and a reverse pass per row of ``[cost, c]``; with
+            a goal batch, one more rollout of its tail and a reverse pass per chance goal's
+            row."""
 
             def one(x):
                 out, vjp, info = jax.vjp(both, x, has_aux=True)
                 rows = jax.vmap(lambda e: vjp(e)[0])(jnp.eye(out.size, dtype=out.dtype))
-                return out, rows, info
+                c, J = out[1:], rows[1:]
+                if problem.on_tail():
+                    ct, vjp_t = jax.vjp(tail, x)
+                    Jt = jax.vmap(lambda e: vjp_t(e)[0])(jnp.eye(ct.size, dtype=ct.dtype))
+                    c, J = problem.assemble(c, ct), problem.assemble(J, Jt)
+                return out[0], rows[0], info, c, J
 
-            out, rows, info = jax.vmap(one)(X)
-            return out[:, 0], rows[:, 0], info.diverged, info.rms_error, out[:, 1:], rows[:, 1:]
+            cost, g, info, c, J = jax.vmap(one)(X)
+            return cost, g, info.diverged, info.rms_error, c, J
 
     X = jnp.zeros((starts, x0.size), x0.dtype)
     key = {"config": problem.cfg.to_dict(), "starts": starts,
