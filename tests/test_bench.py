@@ -99,6 +99,7 @@ def test_bench_out_is_a_folder_is_a_one_line_error(tmp_path, monkeypatch, capsys
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow  # compiles the benchmark's split gradient (15 s)
 def test_grad_split_gives_the_gradient_of_value_and_grad():
     # the forward pass and the pullback jitted apart give value_and_grad's gradient bit for bit
     r = workers._worker_grad_split({"batch": 2, "horizon": 0.01, "dt": DT, "min_time_s": 0.0})

@@ -45,6 +45,14 @@ def pairs() -> list[tuple[str, object]]:
     return [(c, p) for p in PLANTS for c in registry.NAMES if registry.available(c, p)]
 
 
+def marked_pairs() -> list:
+    """:func:`pairs`, those of a URDF robot marked ``slow``: their gradient program compiles in
+    25 s or more, and CI runs them in its slow step (the default run checks the URDF dynamics
+    and their gradients in tests/test_urdf.py and tests/test_urdf_config.py)."""
+    return [pytest.param(c, p, marks=pytest.mark.slow) if _label(p) == "urdf" else (c, p)
+            for c, p in pairs()]  # fmt: skip
+
+
 def test_the_contract_covers_every_registered_entry():
     covered = {(c, _label(p)) for c, p in pairs()}
     for c in registry.NAMES:  # every controller on the arm, the plant of the paper
@@ -56,7 +64,7 @@ def test_the_contract_covers_every_registered_entry():
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize(("controller", "plant"), pairs(), ids=lambda v: _label(v))
+@pytest.mark.parametrize(("controller", "plant"), marked_pairs(), ids=lambda v: _label(v))
 def test_every_controller_and_plant_jits_vmaps_and_differentiates(controller, plant):
     cfg = config.load(None, {**SHORT, "plant": plant, "controller": controller})
     problem = Problem.of(cfg)
@@ -141,6 +149,7 @@ def test_every_method_is_a_choice_of_the_config_and_the_command_line():
         methods.get("newton")
 
 
+@pytest.mark.expensive  # draws and compares three batches (3 s)
 def test_problem_batches_are_the_seeds_and_extra_scenarios_join_the_training_batch():
     cfg = config.load(None, SHORT)
     p = Problem.of(cfg)

@@ -174,6 +174,9 @@ CASES = [
     ("arm", "dob", 5e-3, 0, "exact", None, "results/tuned_dob_T5ms_from_tuned_dob_T10ms.json"),
     ("arm", "dob", 1e-3, 1, "euler", (1500.0, 1200.0), "results/tuned_dob_deployable.json"),
 ]
+#: The cases of the default run: every controller on the arm, the DOB on both plants and each
+#: of the loop's options; the two-link arm's other controllers run in CI's slow step (10 s each).
+SLOW_CASES = {("two_link", "computed_torque"), ("two_link", "sliding_mode")}
 
 
 def _export(plant, name, period, delay, disc, limit, path, samples=2000):
@@ -187,7 +190,11 @@ def _export(plant, name, period, delay, disc, limit, path, samples=2000):
 
 @needs_cc
 @pytest.mark.expensive
-@pytest.mark.parametrize("case", CASES, ids=lambda c: "-".join(str(v) for v in c[:5]))
+@pytest.mark.parametrize(
+    "case",
+    [pytest.param(c, marks=pytest.mark.slow) if c[:2] in SLOW_CASES else c for c in CASES],
+    ids=lambda c: "-".join(str(v) for v in c[:5]),
+)
 def test_the_golden_replay_and_the_closed_loop(case, tmp_path):
     """``make test`` (cc -std=c99 -Wall -Wextra -Werror -pedantic) replays the golden samples
     to 1e-9, and the C closed around dobjax's plant gives dobjax.simulate's trajectory to 1e-9

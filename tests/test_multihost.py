@@ -21,7 +21,8 @@ from helpers import ROOT, cli_env
 
 from tuning import cli
 
-pytestmark = pytest.mark.expensive
+# processes of their own, tens of seconds each to start: CI runs them in its slow step
+pytestmark = [pytest.mark.expensive, pytest.mark.slow]
 
 TUNED = str(ROOT / "results" / "tuned_dob.json")
 N, CHUNK = 64, 24  # three chunks of 12 per process, the last padded by 8

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 from helpers import ROOT, cli_env
 
-pytestmark = pytest.mark.expensive
+# processes of their own, tens of seconds each to start: CI runs them in its slow step
+pytestmark = [pytest.mark.expensive, pytest.mark.slow]
 
 SCRIPT = textwrap.dedent(
     """

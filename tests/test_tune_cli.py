@@ -202,6 +202,7 @@ def test_tune_writes_a_gain_set(work, tuned):
     assert not [p.name for p in d.iterdir() if p.name.endswith(".tmp")]
 
 
+@pytest.mark.slow  # the whole of dobjax reproduce (14 s)
 def test_reproduce_accepts_the_gain_set(work, tuned):
     """``dobjax reproduce --gains FILE --horizon 0.5`` runs the tuned gains beside the paper's.
 

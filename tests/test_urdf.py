@@ -337,6 +337,7 @@ def test_gradient_of_a_rollout_wrt_a_link_mass():
     assert grads.mass.shape == (2, 3) and bool(jnp.all(jnp.isfinite(grads.inertia)))
 
 
+@pytest.mark.expensive  # compiles the batched URDF dynamics and their gradient (4 s)
 def test_jit_and_vmap_over_a_batch_of_params():
     plant, nominal = from_urdf(PLANAR3)
     scales = jnp.array([0.8, 1.0, 1.3, 1.7])

@@ -372,6 +372,7 @@ def test_an_error_after_the_figures_leaves_nothing(work, capsys, monkeypatch):
     assert tree(work) == before
 
 
+@pytest.mark.slow  # the whole of dobjax reproduce (13 s)
 def test_reproduce_error_while_writing_leaves_no_folder(work, capsys, monkeypatch):
     from tuning import plots
     from tuning.errors import UsageError

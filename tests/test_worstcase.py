@@ -60,6 +60,7 @@ DISTRIBUTIONS = {
 # ----------------------------------------------------------------------------- the box
 
 
+@pytest.mark.expensive  # compiles the box maps of both distributions (2 to 6 s)
 @pytest.mark.parametrize("name", sorted(DISTRIBUTIONS))
 def test_unit_of_inverts_scenario_at_on_sampled_scenarios(name):
     dist = DISTRIBUTIONS[name]()
@@ -72,6 +73,7 @@ def test_unit_of_inverts_scenario_at_on_sampled_scenarios(name):
     assert bool(jnp.all(jax.vmap(lambda s: sampling.inside(dist, s))(batch)))
 
 
+@pytest.mark.expensive  # compiles the draws of both distributions (2 s)
 @pytest.mark.parametrize("name", sorted(DISTRIBUTIONS))
 def test_draws_are_scenario_at_of_the_uniform_draws(name):
     dist = DISTRIBUTIONS[name]()
