@@ -33,13 +33,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dobjax import SampledData, SaveTrajectory, simulate
+from dobjax import SampledData, SaveTrajectory
 from dobjax.loop import ActuatorLimit, ClosedLoop
 from dobjax.sampling import sample_scenarios
 from dobjax.scenario import Scenario, initial_state, reference_at
 from tuning import config, gainset, io
 from tuning.errors import UsageError
 from tuning.export.generate import ExportError, Generated, flat_reference, generate
+from tuning.problem import Rollout
 
 FORMAT = "dobjax-export/1"
 #: The golden file's default length: consecutive samples of the Python controller.
@@ -163,9 +164,9 @@ def golden_samples(loop: ClosedLoop, gains, scenario: Scenario, dt: float, sampl
     period = loop.part(SampledData).period
     m = round(period / dt)
     horizon = samples * m * dt
-    traj = jax.jit(
-        lambda g: simulate(loop, g, scenario, horizon=horizon, dt=dt, record=SaveTrajectory())
-    )(gains)
+    traj = jax.jit(lambda g: Rollout(loop, horizon, dt)(g, scenario, record=SaveTrajectory()))(
+        gains
+    )
     if bool(traj.diverged):
         raise ExportError(
             f"the golden scenario diverged at t = {float(traj.diverged_at):.4g} s: the gains do "
@@ -441,7 +442,7 @@ def closed_loop_difference(export: Export, lib_path: Path, horizon: float = 5.0)
     loop, scenario, dt = export.loop, export.scenario, export.dt
     sampled = loop.part(SampledData)
     run = jax.jit(
-        lambda lp, g: simulate(lp, g, scenario, horizon=horizon, dt=dt, record=SaveTrajectory()),
+        lambda lp, g: Rollout(lp, horizon, dt)(g, scenario, record=SaveTrajectory()),
         static_argnums=0,
     )  # fmt: skip
     python = run(loop, export.gains)
