@@ -46,11 +46,12 @@ def pairs() -> list[tuple[str, object]]:
 
 
 def marked_pairs() -> list:
-    """:func:`pairs`, those of a URDF robot marked ``slow``: their gradient program compiles in
-    25 s or more, and CI runs them in its slow step (the default run checks the URDF dynamics
-    and their gradients in tests/test_urdf.py and tests/test_urdf_config.py)."""
-    return [pytest.param(c, p, marks=pytest.mark.slow) if _label(p) == "urdf" else (c, p)
-            for c, p in pairs()]  # fmt: skip
+    """:func:`pairs`, marked ``slow`` (CI runs them in its slow step) beyond the default run's:
+    every controller on the arm and the DOB on every other plant. A URDF robot's gradient
+    program compiles in 25 s or more (the default run checks the URDF dynamics and their
+    gradients in tests/test_urdf.py and tests/test_urdf_config.py)."""
+    return [(c, p) if _label(p) == "arm" or (c == "dob" and _label(p) != "urdf")
+            else pytest.param(c, p, marks=pytest.mark.slow) for c, p in pairs()]  # fmt: skip
 
 
 def test_the_contract_covers_every_registered_entry():

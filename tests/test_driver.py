@@ -333,6 +333,8 @@ def _same_run(whole, resumed, saved):
     assert resumed["heldout"]["tuned"] == whole["heldout"]["tuned"]
 
 
+# the whole tune command twice (15 s); tests/test_contract.py resumes each method by default
+@pytest.mark.slow
 @pytest.mark.expensive
 @pytest.mark.skipif(not HAVE_CMA, reason="the cma package is not installed")
 def test_cmaes_stopped_after_its_first_checkpoint_and_resumed_gives_the_same_gains(tmp_path):
@@ -345,6 +347,8 @@ def test_cmaes_stopped_after_its_first_checkpoint_and_resumed_gives_the_same_gai
     _same_run(whole, resumed, saved)
 
 
+# the whole tune command twice (15 s); tests/test_contract.py resumes each method by default
+@pytest.mark.slow
 @pytest.mark.expensive
 def test_adam_stopped_after_its_first_checkpoint_and_resumed_gives_the_same_gains(tmp_path):
     whole, resumed, saved = _interrupted_and_resumed(tmp_path, "adam", steps=3)

@@ -145,6 +145,7 @@ def test_checkpoint_round_trip():
     np.testing.assert_array_equal(a.starts[0].B, b.starts[0].B)
 
 
+@pytest.mark.slow  # a whole tune (16 s)
 @pytest.mark.expensive
 def test_tune_max_is_the_epigraph(tmp_path):
     """``dobjax tune`` with the method ``"epigraph"`` lowers the worst training cost; the

@@ -174,9 +174,10 @@ CASES = [
     ("arm", "dob", 5e-3, 0, "exact", None, "results/tuned_dob_T5ms_from_tuned_dob_T10ms.json"),
     ("arm", "dob", 1e-3, 1, "euler", (1500.0, 1200.0), "results/tuned_dob_deployable.json"),
 ]
-#: The cases of the default run: every controller on the arm, the DOB on both plants and each
-#: of the loop's options; the two-link arm's other controllers run in CI's slow step (10 s each).
-SLOW_CASES = {("two_link", "computed_torque"), ("two_link", "sliding_mode")}
+#: The cases of the default run: the DOB on both plants and each of the loop's options, computed
+#: torque and sliding mode on the arm; the adaptive law (15 s) and the two-link arm's other
+#: controllers run in CI's slow step.
+SLOW_CASES = {("two_link", "computed_torque"), ("two_link", "sliding_mode"), ("arm", "adaptive")}
 
 
 def _export(plant, name, period, delay, disc, limit, path, samples=2000):

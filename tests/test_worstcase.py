@@ -365,6 +365,7 @@ def test_a_waypoint_task_with_steps_and_ramps_goes_through_its_entry(tmp_path):
     assert [t["kind"] for t in entry["disturbance"]["terms"]] == ["steps", "ramps"]
 
 
+@pytest.mark.slow  # three plants, a URDF robot among them (15 s)
 @pytest.mark.expensive  # samples scenarios (a compile per distribution) and reads a URDF robot
 def test_scenario_entries_rebuild_every_task_kind_on_every_plant_exactly(tmp_path):
     """worst_case.json's scenarios (sampled, jittered, and as the box's ascent makes them) go
