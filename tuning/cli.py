@@ -402,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_reproduce)
 
     t = sub.add_parser(
-        "tune", help="tune a controller's gains: L-BFGS on the gradients (or Adam, or CMA-ES)"
+        "tune", help=f"tune a controller's gains by a method of {', '.join(config.METHODS)}"
     )
     t.add_argument("--config", default=None, help="JSON config merged over the defaults")
     t.add_argument("--plant", choices=plants.names(), help="default arm (or the config's)")
