@@ -294,9 +294,14 @@ def test_cold_points_keep_or_drop_the_continuation(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_a_tiny_sweep_meets_tighter_bounds_with_a_lower_metric(tmp_path, tiny_config):
+def test_a_tiny_sweep_meets_tighter_bounds_with_a_lower_metric(tmp_path):
+    # a mean goal is kept on the goal pool's mean (docs/requirements.md), which two training
+    # plants estimate roughly: the tuner gets a small pool and the iterations to move there
+    cfg = tmp_path / "tiny.json"
+    over = {"lbfgs": {"iterations": 15}, "training": {**TINY["training"], "goal_scenarios": 32}}
+    cfg.write_text(json.dumps({**TINY, **over}))
     out = tmp_path / "p.json"
-    args = ["--config", str(tiny_config), "--metric", "control_variation_per_s", "--fractions",
+    args = ["--config", str(cfg), "--metric", "control_variation_per_s", "--fractions",
             "0.9,0.7", "--out", str(out)]  # fmt: skip
     assert pareto.main(args) == 0
     pts = strict_json(out)["points"]
