@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tuning import io, methods, registry
+from tuning import errors, io, methods, registry
 from tuning.errors import UsageError, UserError
 
 PROG = "dobjax compare"
@@ -63,6 +63,7 @@ class RunError(UserError):
     def __init__(self, message: str, code: int):
         super().__init__(message)
         self.code = code
+        self.exit_code = 2 if code == 2 else 1
 
 
 def run_one(work: Path, controller: str, method: str, seed: int, extra: list[str], label: str):
@@ -399,19 +400,8 @@ def main(argv: list[str] | None = None) -> int:
 
     configure_jax()
     args = build_parser().parse_args(argv)
-    from dobjax.design import DesignError
-
-    try:
-        return args.func(args)
-    except RunError as e:  # a tune's own error, passed on; a crash of it is exit 1
-        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2 if e.code == 2 else 1
-    except (UserError, DesignError, OSError) as e:
-        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    # a tune's own error (RunError) is passed on: its exit 2, or exit 1 for a crash of it
+    return errors.report(PROG, lambda: args.func(args))
 
 
 if __name__ == "__main__":

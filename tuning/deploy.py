@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -48,7 +47,7 @@ from tuning.runtime import configure_jax
 configure_jax()  # as the command line does, before JAX is imported
 
 from tuning import config as cfglib  # noqa: E402
-from tuning import evaluate, gainset, io, tune  # noqa: E402
+from tuning import errors, evaluate, gainset, io, tune  # noqa: E402
 from tuning.errors import UsageError, UserError  # noqa: E402
 from tuning.parameterisation import MAX_POLE_PERIOD  # noqa: E402
 from tuning.schema import Config  # noqa: E402
@@ -421,16 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    from dobjax.design import DesignError
-
-    try:
-        return _main(args)
-    except (UserError, DesignError, OSError) as e:
-        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    return errors.report(PROG, lambda: _main(args))
 
 
 def _main(args) -> int:

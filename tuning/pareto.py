@@ -47,6 +47,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from tuning import errors
 from tuning.errors import UsageError, UserError
 
 PROG = "dobjax pareto"
@@ -572,16 +573,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_jax()
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    from dobjax.design import DesignError
-
-    try:
-        return _main(args, argv)
-    except (UserError, DesignError, OSError) as e:
-        print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+    return errors.report(PROG, lambda: _main(args, argv))
 
 
 def _main(args, argv: list[str]) -> int:
