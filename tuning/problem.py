@@ -63,10 +63,11 @@ POOL_STREAM = 5
 class GoalBatch(NamedTuple):
     """What the goal rounds (:mod:`tuning.stages`) measured of the goals on the goal pool.
 
-    ``tail``: the pool's scenarios where a chance goal's CVaR is taken (None: the training
-    batch); ``index`` their indices in the pool; ``allow``: per goal, the violations a chance
-    goal's constraint allows on it (0 for the others); ``shift``: per goal row, a constant added
-    to a mean goal's training mean (the pool's mean minus the training batch's)."""
+    ``tail``: the pool's scenarios where a chance goal's smoothed count is taken (None: the
+    training batch); ``index`` their indices in the pool; ``allow``: per goal, the violations
+    a chance goal's constraint allows on it (0 for the others); ``shift``: per goal row, a
+    constant added to a mean goal's training mean (the pool's mean minus the training
+    batch's)."""
 
     tail: Any
     index: tuple[int, ...]

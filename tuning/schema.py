@@ -413,8 +413,8 @@ class TrainingConfig(Section):
     )  # fmt: skip
     starts: int = key(
         1, Number(positive=True, whole=True, limit=(256, "run as one batch of rollouts")),
-        "starting points: the start, with goals its per-axis blends with the unconstrained "
-        "optimum, then points spread over the gains' log box (L-BFGS runs them as one batch)",
+        "starting points: the start (with goals, the composition of each axis's best design), "
+        "then the next best candidates (L-BFGS runs them as one batch)",
     )  # fmt: skip
     start_spread: float = key(
         1.4, Number(positive=True, within=(0.0, SPREAD_MAX, SPREAD)),
@@ -422,8 +422,8 @@ class TrainingConfig(Section):
     )  # fmt: skip
     goal_continuation: bool = key(
         True, Flag(),
-        "with goals: tune without them first and start from that optimum too (its axes blended "
-        "with the start's)",
+        "with goals: tune without them first; that optimum is a candidate design of every axis "
+        "and the others' base",
     )  # fmt: skip
     goal_rounds: int = key(
         3, Number(nonneg=True, whole=True, limit=(100, "each round is a tune")),
