@@ -315,6 +315,32 @@ def _rollout_cost(plant, nominal, steps=100, dt=2e-3):
     return cost
 
 
+def test_input_response_is_the_mass_matrix_solve(tmp_path):
+    """``Plant.input_response`` (the DOB's anti-windup drive, ``M^-1 w``) equals numpy's solve
+    with the mass matrix that RNEA gives column by column (``M e_j = RNEA(q, 0, e_j) - G``) and
+    the difference of two forward-dynamics calls, on the spatial chain;
+    ``acceleration_change`` is exactly zero for equal inputs."""
+    path = tmp_path / "spatial.urdf"
+    path.write_text(SPATIAL)
+    plant, nominal = from_urdf(path)
+    n = plant.dof
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        x = jnp.asarray(rng.uniform(-0.15, 0.15, 2 * n))
+        u, w = jnp.asarray(rng.normal(size=n)), jnp.asarray(rng.normal(size=n))
+        rest = x.at[1::2].set(0.0)
+        g = plant.inverse(nominal, rest, jnp.zeros(n))
+        m = np.stack([np.asarray(plant.inverse(nominal, rest, e) - g) for e in jnp.eye(n)], 1)
+        got = np.asarray(plant.input_response(nominal, x, w))
+        np.testing.assert_allclose(got, np.linalg.solve(m, np.asarray(w)), rtol=1e-11, atol=1e-12)
+        zero = jnp.zeros(n)
+        acc = plant.accelerations
+        diff = acc(nominal, x, u + w, zero) - acc(nominal, x, u, zero)
+        np.testing.assert_allclose(plant.acceleration_change(nominal, x, u, u + w), diff,
+                                   rtol=1e-10, atol=1e-12)  # fmt: skip
+        assert np.all(np.asarray(plant.acceleration_change(nominal, x, u, u)) == 0.0)
+
+
 @pytest.mark.slow  # 16 s compiling the gradients: in .ci/run's -m slow step
 def test_gradient_of_a_rollout_wrt_a_link_mass():
     plant, nominal = from_urdf(PLANAR3)

@@ -870,9 +870,12 @@ class UrdfPlant:
         def inverse(params, x, v):
             return rigid_plant.inverse(rigid(params), x, v)
 
+        def response(params, x, w):
+            return rigid_plant.input_response(rigid(params), x, w)
+
         self.plant = make_plant(
             name, n, dynamics, inverse, axes=rigid_plant.axes,
-            out_of_range=rigid_plant.out_of_range,
+            out_of_range=rigid_plant.out_of_range, input_response=response,
         )  # fmt: skip
 
     def rigid(self, p) -> rigid_body.RigidBodyParams:

@@ -123,9 +123,8 @@ def dob(
         u_sat = jnp.clip(u, -limit, limit)
         if nominal == "double_integrator":
             return u_sat
-        zero = jnp.zeros_like(u)
-        lost = plant.accelerations(model, x, u_sat, zero) - plant.accelerations(model, x, u, zero)
-        return v + lost  # below the limit the two accelerations are the same numbers
+        # below the limit the change is exactly zero (Plant.acceleration_change)
+        return v + plant.acceleration_change(model, x, u, u_sat)
 
     def init(gains, t0, x0, r0):
         del t0, r0

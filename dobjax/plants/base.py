@@ -8,7 +8,12 @@ A :class:`Plant` holds, for ``n`` degrees of freedom and the state
 - ``inverse(params, x, v) -> u``: the nominal-model inverse of the computed-torque law
   (Section 3.2): the input that makes the model ``params`` accelerate as ``q'' = v`` when
   undisturbed. Through it every such plant becomes ``n`` double integrators plus a lumped
-  disturbance, and the DOB of Eqs. (2)-(5) applies per axis.
+  disturbance, and the DOB of Eqs. (2)-(5) applies per axis;
+- optionally ``input_response(params, x, w) -> M(q)^-1 w``: the change of ``q''`` that a change
+  ``w`` of the input makes, for a plant whose acceleration is affine in ``u``
+  (``M(q) q'' + h(q, q') = u - d``). The DOB's anti-windup needs that change at every
+  controller step (:meth:`Plant.acceleration_change`); without the hook it is the difference of
+  two ``dynamics`` calls.
 
 ``x`` reaches both as a ``(2n,)`` array or as the tuple of its ``2n`` components (the rollout
 splits it once per stage, :func:`dobjax.fastmath.unstack`); read it with ``x[i]``. ``params`` is
@@ -39,6 +44,7 @@ class Plant(NamedTuple):
     inverse: Callable[[Any, Any, Array], Array]  # (params, x, v) -> u giving q'' = v
     axes: tuple[str, ...] = ()  # a name per position, for files and tables ("q1", ... if empty)
     out_of_range: Callable[[Array], Array] | None = None  # (x) -> bool: left the valid region
+    input_response: Callable[[Any, Any, Array], Array] | None = None  # (params, x, w) -> M^-1 w
 
     def axis_names(self) -> tuple[str, ...]:
         return self.axes or tuple(f"q{i + 1}" for i in range(self.dof))
@@ -46,6 +52,15 @@ class Plant(NamedTuple):
     def accelerations(self, params, x, u, d) -> Array:
         """``q''`` of the plant, shape ``(n,)``: the odd components of ``dynamics``."""
         return jnp.asarray(self.dynamics(params, x, u, d))[1::2]
+
+    def acceleration_change(self, params, x, u, u_new) -> Array:
+        """``q''(u_new) - q''(u)`` undisturbed, shape ``(n,)``: ``input_response`` of
+        ``u_new - u`` where the plant has one (one solve with the mass matrix), else the
+        difference of two :meth:`accelerations`. Either is exactly zero where ``u_new == u``."""
+        if self.input_response is not None:
+            return jnp.asarray(self.input_response(params, x, jnp.asarray(u_new) - u))
+        zero = jnp.zeros_like(u)
+        return self.accelerations(params, x, u_new, zero) - self.accelerations(params, x, u, zero)
 
 
 def positions(x) -> tuple:
@@ -61,6 +76,7 @@ def make_plant(
     *,
     axes: tuple[str, ...] = (),
     out_of_range=None,
+    input_response=None,
 ) -> Plant:
     """A :class:`Plant`, checked: ``dof`` a positive integer, one axis name per position."""
     if isinstance(dof, bool) or not isinstance(dof, int) or dof < 1:
@@ -69,4 +85,6 @@ def make_plant(
         raise ValueError(f"plant {name!r} has {dof} degrees of freedom but {len(axes)} axis names")
     if not (callable(dynamics) and callable(inverse)):
         raise ValueError(f"plant {name!r} needs callable dynamics and inverse")
-    return Plant(name, dof, dynamics, inverse, tuple(axes), out_of_range)
+    if input_response is not None and not callable(input_response):
+        raise ValueError(f"plant {name!r}: input_response must be callable or None")
+    return Plant(name, dof, dynamics, inverse, tuple(axes), out_of_range, input_response)

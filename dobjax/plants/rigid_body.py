@@ -56,6 +56,7 @@ __all__ = [
     "RigidBodyParams",
     "bias",
     "forward",
+    "input_response",
     "inverse_dynamics",
     "mass_and_bias",
     "mass_matrix",
@@ -330,6 +331,13 @@ def forward(chain: Chain, params: RigidBodyParams, q, qd, u, d) -> Array:
     return cho_solve((jnp.linalg.cholesky(m), True), rhs)
 
 
+def input_response(chain: Chain, params: RigidBodyParams, q, w) -> Array:
+    """``M(q)^-1 w``: the change of ``q''`` that an input change ``w`` makes (the mass matrix
+    alone, no bias), by a Cholesky solve."""
+    m = mass_matrix(chain, params, q)
+    return cho_solve((jnp.linalg.cholesky(m), True), jnp.asarray(w))
+
+
 def _split(x, n: int) -> tuple[Array, Array]:
     q = jnp.stack([x[2 * i] for i in range(n)])
     qd = jnp.stack([x[2 * i + 1] for i in range(n)])
@@ -355,6 +363,7 @@ def state_bounds(chain: Chain) -> tuple[tuple[float, float], ...]:
 def plant(chain: Chain, name: str = "rigid_body") -> tuple[Plant, RigidBodyParams]:
     """The :class:`Plant` of ``chain`` (state ``[q1, q1', ..., qn, qn']``, axes named after the
     joints) and its nominal parameters. ``inverse(params, x, v)`` is RNEA at ``q'' = v``;
+    ``input_response(params, x, w)`` is ``M^-1 w`` (:func:`input_response`);
     ``out_of_range`` flags a state outside :func:`state_bounds` (a joint beyond its position
     limits or its speed limit) or a state component beyond :data:`RUNAWAY`."""
     n = chain.dof
@@ -370,11 +379,20 @@ def plant(chain: Chain, name: str = "rigid_body") -> tuple[Plant, RigidBodyParam
         q, qd = _split(x, n)
         return rnea(geometry, params, q, qd, jnp.asarray(v))
 
+    def response(params, x, w):
+        q, _ = _split(x, n)
+        return input_response(geometry, params, q, w)
+
     def out_of_range(x):
         xs = jnp.stack(list(x)) if isinstance(x, tuple) else jnp.asarray(x)
         beyond = jnp.any(xs < bounds[:, 0]) | jnp.any(xs > bounds[:, 1])
         return beyond | (jnp.max(jnp.abs(xs)) > RUNAWAY)
 
+    # Each function is a ``jax.jit``: a rollout step calls them a dozen times (the plant at
+    # every stage, the controller's model, the anti-windup), and a jitted function is traced,
+    # differentiated and batched once per argument shape instead of at every call. XLA inlines
+    # the calls, so the compiled step is the same.
     axes = chain.names if len(chain.names) == n else ()
-    made = make_plant(name, n, dynamics, inverse, axes=axes, out_of_range=out_of_range)
+    made = make_plant(name, n, jax.jit(dynamics), jax.jit(inverse), axes=axes,
+                      out_of_range=out_of_range, input_response=jax.jit(response))  # fmt: skip
     return made, chain.params
