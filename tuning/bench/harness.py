@@ -7,10 +7,15 @@ starts the fresh processes of the memory and compile cases (:mod:`tuning.bench.w
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -58,6 +63,8 @@ SIZES: dict[bool, dict[str, Any]] = {
             batch=64,
             horizon=1.0,
         ),
+        # dobjax tune on this config from the command line, cold (an empty compilation cache)
+        cold_tune="configs/urdf_arm7.json",
         min_time_s=1.0,  # repeat a timing until this much time is spent (at least twice)
         max_repeats=5,
     ),
@@ -80,6 +87,7 @@ SIZES: dict[bool, dict[str, Any]] = {
             batch=2,
             horizon=0.05,
         ),
+        cold_tune=None,  # a whole tune: full sizes only
         min_time_s=0.0,
         max_repeats=2,
     ),
@@ -295,6 +303,39 @@ def bench_plants(sz, say) -> list[dict]:
     ]
 
 
+def bench_cold_tune(sz, say) -> dict[str, Any] | None:
+    """``dobjax tune --config C`` as a user runs it, in a fresh process with an empty compilation
+    cache (``DOBJAX_CACHE_DIR``), from the repository's root: its wall time, compilation
+    included, and what the gain file says of the held-out batch (the RMS error cut per axis,
+    start over tuned, and the diverged count). None where the sizes name no config."""
+    path = sz.get("cold_tune")
+    if not path:
+        return None
+    say(f"cold tune: dobjax tune --config {path}")
+    with tempfile.TemporaryDirectory() as folder:
+        cache, out = Path(folder) / "cache", Path(folder) / "gains.json"
+        cache.mkdir()
+        env = {**os.environ, "DOBJAX_CACHE_DIR": str(cache)}
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-m", "tuning.cli", "tune", "--config", path, "--out", str(out)],
+            capture_output=True, text=True, env=env, cwd=machine.ROOT,
+        )  # fmt: skip
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0 or not out.exists():
+            tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+            raise workers.WorkerError(f"cold tune failed (exit {proc.returncode}): {tail}")
+        doc = json.loads(out.read_text())
+    start, tuned = doc["heldout"]["start"], doc["heldout"]["tuned"]
+    cut = [a / b for a, b in zip(start["rms_error"], tuned["rms_error"], strict=True)]
+    return {
+        "config": path, "dof": len(cut), "wall_s": wall,
+        "iterations": doc["history"]["iterations"], "method": doc["history"]["method"],
+        "heldout_n": tuned["n"], "diverged": tuned["diverged"],
+        "rms_error_cut": cut, "min_rms_error_cut": min(cut),
+    }  # fmt: skip
+
+
 def run_bench(
     quick: bool = False, *, progress: Callable[[str], None] | None = None
 ) -> dict[str, Any]:
@@ -345,6 +386,7 @@ def run_bench(
     doc["memory"] = timed("memory", bench_memory, sz, dt, say)
     doc["compile_s"], doc["compile_detail"] = timed("compile", bench_compile, sz, dt, say)
     doc["plants"] = timed("plants", bench_plants, sz, say)
+    doc["cold_tune"] = timed("cold_tune", bench_cold_tune, sz, say)
     doc["machine"]["load_average_end"] = machine.load()
     doc["section_s"] = sections
     doc["wall_s"] = time.perf_counter() - t_start

@@ -124,6 +124,7 @@ def table(doc: dict[str, Any]) -> str:
         f"| tuning step | {c['tune_step_cold']:.3g} | {c['tune_step_warm']:.3g} |",
     ]
     lines += plants_table(doc.get("plants"))
+    lines += cold_tune_line(doc.get("cold_tune"))
     return "\n".join(lines)
 
 
@@ -148,6 +149,19 @@ def plants_table(rows: list[dict] | None) -> list[str]:
             f"{r['forward_compile_s']:.3g} / {r['grad_compile_s']:.3g} |"
         )
     return out
+
+
+def cold_tune_line(row: dict | None) -> list[str]:
+    """The cold tune's line (``cold_tune``), or none where it was not run."""
+    if not row:
+        return []
+    return [
+        "",
+        f"`dobjax tune --config {row['config']}` cold ({row['dof']} joints, {row['method']}, "
+        f"{row['iterations']} iterations, empty cache): {row['wall_s']:.1f} s wall; held-out "
+        f"RMS error cut {row['min_rms_error_cut']:.3g}x or more on every joint, "
+        f"{row['diverged']}/{row['heldout_n']} diverged.",
+    ]
 
 
 if __name__ == "__main__":
