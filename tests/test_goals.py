@@ -213,6 +213,41 @@ def test_the_goals_jacobian_matches_finite_differences():
     assert np.all(np.isfinite(grad)) and math.isfinite(float(cost[0]))
 
 
+@pytest.mark.expensive
+def test_a_mean_goal_with_a_tail_estimates_the_pool_s_mean():
+    """With a goal pool measured (``tuning.stages.measure``), a mean goal's statistic is the
+    training batch's mean shifted to the pool's bulk plus the pool's largest values simulated
+    themselves (``Problem.mean_shares``): at the point measured it is the pool's mean to
+    rounding, and the evaluate program's Jacobian of it (bulk and tail rows added) matches
+    central differences, float64."""
+    from jax.flatten_util import ravel_pytree
+
+    from tuning import stages
+
+    goal = {"metric": "control_variation_per_s", "stat": "mean", "bound": [4000, 3000]}
+    cfg = _job([goal], training={**TINY_JOB["training"], "goal_scenarios": 24})
+    obj = Problem.of(cfg)
+    z0 = obj.start()
+    gb, _, record = stages.measure(obj, z0)
+    assert 0 < len(gb.index) <= 2 * stages.MEAN_TAIL and gb.tail is not None
+    p = obj.with_goal_batch(gb)
+    estimate = p.goal_statistics(z0, p.training)
+    np.testing.assert_allclose(estimate, record["goals"][0]["pool_mean"], rtol=1e-11)
+    w_bulk, w_tail = p.mean_shares()
+    assert w_tail == len(gb.index) / 24 and w_bulk + w_tail == 1.0
+    x0, unravel = ravel_pytree(z0)
+    _, evaluate, _ = lbfgs.programs(p, x0, unravel, 1)
+    *_, c, J = (np.asarray(a) for a in evaluate(x0[None]))
+    con = jax.jit(lambda x: p.goal_loss(unravel(x), p.training)[2])
+    np.testing.assert_allclose(np.asarray(con(x0)), c[0], rtol=1e-12)
+    h, rng = 1e-6, np.random.default_rng(2)
+    for _ in range(2):
+        v = rng.standard_normal(x0.size)
+        v /= np.linalg.norm(v)
+        fd = (np.asarray(con(x0 + h * v)) - np.asarray(con(x0 - h * v))) / (2 * h)
+        np.testing.assert_allclose(J[0] @ v, fd, rtol=1e-5, atol=1e-8)
+
+
 def _start_value(cfg, metric: str, stat: str):
     """The paper's gains' statistic of ``metric`` on ``cfg``'s training batch (a goal below it
     binds at the start)."""

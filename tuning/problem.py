@@ -317,12 +317,22 @@ class Problem:
         return cost, info, self.assemble(c, self.tail_rows(z))
 
     def on_tail(self) -> tuple[bool, ...] | tuple[()]:
-        """Per goal, whether its constraints come from the goal batch's tail (a chance goal,
-        once the goal rounds measured the pool); ``()`` when none does."""
+        """Per goal, whether (part of) its constraints come from the goal batch's tail, once the
+        goal rounds measured the pool: a chance goal's whole (its smoothed count there), a mean
+        goal's tail share (:meth:`mean_shares`); ``()`` when there is no tail."""
         gb = self.goal_batch
         if gb is None or gb.tail is None:
             return ()
-        return tuple(g.stat == "quantile" for g in self.goals)
+        return tuple(g.stat in ("quantile", "mean") for g in self.goals)
+
+    def mean_shares(self) -> tuple[float, float]:
+        """``(w_bulk, w_tail) = ((N - K) / N, K / N)`` for a pool of ``N`` scenarios and a tail of
+        ``K``: a mean goal's estimate of the pool's mean is ``w_bulk (training mean + shift) +
+        w_tail (tail mean)``, the training batch standing for the pool's bulk (its shift measured
+        on the pool less the tail) and the tail simulated itself, so that the few plants where
+        the metric is largest move the estimate as they move the pool's mean."""
+        n, k = size(self.pool), len(self.goal_batch.index)
+        return (n - k) / n, k / n
 
     def _subset(self, pick: tuple[bool, ...], n: int):
         """The goals where ``pick``, their worst counts and their rows' shifts."""
@@ -337,35 +347,52 @@ class Problem:
             i += len(g.bound)
         return tuple(goals), tuple(worst), None if shift is None else shift[rows]
 
+    def _mean_scale(self, goals, share: float, dtype):
+        """Per row of ``goals``: ``share`` for a mean goal's, 1 for the others'."""
+        return jnp.asarray(
+            [share if g.stat == "mean" else 1.0 for g in goals for _ in g.bound], dtype
+        )
+
     def goal_rows(self, z, batch):
         """``(cost, LossInfo, c)`` from one rollout of the batch: ``c`` the constraints of the
-        goals taken on it (all but a goal batch's chance goals), in their order."""
+        goals taken on it (all but a goal batch's chance goals; a mean goal's bulk share where
+        there is a tail), in their order."""
         tail = self.on_tail()
-        pick = tuple(not t for t in tail) if tail else (True,) * len(self.goals)
+        pick = (tuple(g.stat != "quantile" for g in self.goals) if tail
+                else (True,) * len(self.goals))  # fmt: skip
         cost, info, out = self._rollouts(z, batch, self._record)
         goals, worst, shift = self._subset(pick, size(batch))
         if not goals:
             return cost, info, jnp.zeros((0,), cost.dtype)
         m = jax.vmap(from_summary)(out["summary"], out["inputs"])
         ok = ~out["summary"].diverged
-        return cost, info, goallib.values(goals, m, ok, allow=worst, shift=shift)
+        c = goallib.values(goals, m, ok, allow=worst, shift=shift)
+        if tail:
+            c = c * self._mean_scale(goals, self.mean_shares()[0], c.dtype)
+        return cost, info, c
 
     def tail_rows(self, z):
-        """The constraints of the chance goals on the goal batch's tail, in their order."""
+        """The constraints of the chance goals on the goal batch's tail and the mean goals'
+        tail shares, in their order."""
         tail = self.goal_batch.tail
         _, _, out = self._rollouts(z, tail, self._record)
         goals, worst, _ = self._subset(self.on_tail(), size(tail))
         m = jax.vmap(from_summary)(out["summary"], out["inputs"])
-        return goallib.values(goals, m, ~out["summary"].diverged, allow=worst)
+        c = goallib.values(goals, m, ~out["summary"].diverged, allow=worst)
+        return c * self._mean_scale(goals, self.mean_shares()[1], c.dtype)
 
     def assemble(self, rows, tail_rows):
         """The goal constraints in the goals' order from :meth:`goal_rows`' and
-        :meth:`tail_rows`' (one per axis/input of each goal)."""
+        :meth:`tail_rows`' (one per axis/input of each goal; a mean goal's two shares added)."""
         parts, i, j = [], 0, 0
         for g, t in zip(self.goals, self.on_tail(), strict=True):
             k = len(g.bound)
-            if t:
+            if t and g.stat == "quantile":
                 parts.append(tail_rows[j : j + k])
+                j += k
+            elif t:
+                parts.append(rows[i : i + k] + tail_rows[j : j + k])
+                i += k
                 j += k
             else:
                 parts.append(rows[i : i + k])

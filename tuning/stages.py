@@ -229,6 +229,11 @@ def pool_goals(problem: Problem) -> bool:
     return any(g.stat in POOL_STATS for g in problem.goals)
 
 
+#: Per input, the pool's scenarios with the largest value of a mean goal's metric that the goal
+#: batch's tail holds (:meth:`tuning.problem.Problem.mean_shares`).
+MEAN_TAIL = 8
+
+
 def measure(problem: Problem, z, previous: GoalBatch | None = None):
     """The goal pool at the variables ``z``: the :class:`GoalBatch` of the next tune (the tail
     of every chance goal, grown from ``previous``; every mean goal's shift), whether the pool
@@ -240,6 +245,20 @@ def measure(problem: Problem, z, previous: GoalBatch | None = None):
     n_pool = int(pool["diverged"].size)
     ok = ~pool["diverged"]
     index = set() if previous is None else set(previous.index)
+    for g in problem.goals:  # the tail: every chance goal's and every mean goal's
+        b = np.asarray(g.bound, float)
+        if g.stat == "quantile":
+            a = goallib.allowed(problem.allowed_rate(g), n_pool)
+            v = np.where(ok[:, None], pool[g.metric] / b, goallib.DIVERGED_VALUE)
+            take = max(TAIL_MIN, math.ceil(TAIL_FACTOR * (a + 1)))
+        elif g.stat == "mean":  # the largest values, which move the pool's mean most
+            v, take = np.where(ok[:, None], pool[g.metric], -np.inf), MEAN_TAIL
+        else:
+            continue
+        for j in range(v.shape[1]):
+            index.update(int(i) for i in np.argsort(-v[:, j], kind="stable")[:take])
+    bulk = ok.copy()
+    bulk[list(index)] = False
     allow, shift, rows, met = [], [], [], True
     for g in problem.goals:
         b = np.asarray(g.bound, float)
@@ -247,9 +266,6 @@ def measure(problem: Problem, z, previous: GoalBatch | None = None):
         if g.stat == "quantile":
             a = goallib.allowed(problem.allowed_rate(g), n_pool)
             v = np.where(ok[:, None], pool[g.metric] / b, goallib.DIVERGED_VALUE)
-            take = max(TAIL_MIN, math.ceil(TAIL_FACTOR * (a + 1)))
-            for j in range(v.shape[1]):
-                index.update(int(i) for i in np.argsort(-v[:, j], kind="stable")[:take])
             beyond = np.sum(v > 1.0, axis=0)
             row.update(allowed=a, beyond=beyond.tolist(),
                        violations=int(np.sum(np.any(v > 1.0, axis=1))))  # fmt: skip
@@ -261,7 +277,9 @@ def measure(problem: Problem, z, previous: GoalBatch | None = None):
             mean, std = m.mean(axis=0), m.std(axis=0, ddof=1)
             margin = Z_MEAN * std / np.sqrt(max(len(m), 1))
             t_ok = ~train["diverged"]
-            d = mean + margin - train[g.metric][t_ok].mean(axis=0)
+            # the training batch stands for the pool less the tail (Problem.mean_shares)
+            rest = pool[g.metric][bulk].mean(axis=0) if bulk.any() else mean
+            d = rest + margin - train[g.metric][t_ok].mean(axis=0)
             row.update(pool_mean=mean.tolist(), margin=margin.tolist(), shift=d.tolist())
             met &= bool(np.all(mean + margin <= b))
             allow.append(0.0)
@@ -334,12 +352,24 @@ def _score(ev: _Screen, i: int, rows=None, axis: int | None = None) -> tuple:
     return (not ev.feasible[i], int(ev.diverged[i]) > 0, v > 0, v if v > 0 else e)
 
 
+def _tracking_mask(z) -> np.ndarray:
+    """Which of ``z``'s flat variables (:func:`jax.flatten_util.ravel_pytree`'s order) are the
+    tracking gains (the leaf ``log_k`` of every controller's parameterisation)."""
+    parts = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(z)[0]:
+        name = getattr(path[-1], "name", getattr(path[-1], "key", None)) if path else None
+        parts.append(np.full(np.size(leaf), name == "log_k"))
+    return np.concatenate(parts) if parts else np.zeros(0, bool)
+
+
 def candidates(problem: Problem, z, state: dict, count: int) -> tuple[Any, np.ndarray, list]:
     """The starts of the goals' tune, composed axis by axis (the goals of input ``i`` depend
     mostly on the gains of axis ``i``, which it drives).
 
     Each axis's candidate designs are the start's, the unconstrained optimum's, the per-axis
-    designs of :data:`BANDWIDTHS` and points of the gains' log box around the start
+    designs of :data:`BANDWIDTHS`, their tracking loops under the unconstrained optimum's
+    observer and weights (a slower loop on a fast observer: the basin where a variation goal
+    and the tracking error meet best) and points of the gains' log box around the start
     (``training.start_spread``), each tried in the loop of the others' base (the unconstrained
     optimum where there is one, else the start), in one evaluation on the goal problem. The
     compositions of every axis's best (and of one axis's second best with the others' best) are
@@ -359,13 +389,20 @@ def candidates(problem: Problem, z, state: dict, count: int) -> tuple[Any, np.nd
         designs.append(("unconstrained", np.asarray(state["unconstrained"])))
     base_label, base = designs[-1]
     entry = registry.get(cfg.controller)
+    tracking = _tracking_mask(z)
     if entry.per_axis is not None:
         for r in BANDWIDTHS:
             try:  # a design whose correction gain has no solution (Eq. 5) is no candidate
                 zr = problem.param.from_gains(entry.per_axis((r,) * n))
             except DesignError:
                 continue
-            designs.append((f"bandwidth {r:g}", np.asarray(ravel_pytree(zr)[0])))
+            xr = np.asarray(ravel_pytree(zr)[0])
+            designs.append((f"bandwidth {r:g}", xr))
+            if "unconstrained" in state and tracking.any():
+                # the per-axis tracking loop of that bandwidth under the unconstrained
+                # optimum's observer and weights
+                mix = np.where(tracking, xr, designs[1][1])
+                designs.append((f"bandwidth {r:g} tracking, unconstrained observer", mix))
     con = jax.jit(jax.vmap(lambda x: problem.constraints(unravel(x))))
     rng = np.random.default_rng([cfg.seed, 0xB0C5])
     spread = cfg.training.start_spread
@@ -474,6 +511,10 @@ class GoalTune:
             count = problem.cfg.training.starts
             z, starts, screened = candidates(problem, z, state, count)
             starts = starts if len(starts) else None
+            if gb is not None:  # the pool again at the start composed: its tail and shifts
+                gb, _, again = measure(problem, z, gb)
+                record = {**record, "at_start": again}
+                problem = problem.with_goal_batch(gb)
         outcome = tune_once(
             _budgeted(problem), z, self.checkpoint(ctx.out), resume=ctx.resume,
             progress=ctx.progress(f"goals {self.r}: "), stop_after=ctx.stop_after,
