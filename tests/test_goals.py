@@ -213,7 +213,7 @@ def test_the_goals_jacobian_matches_finite_differences():
     assert np.all(np.isfinite(grad)) and math.isfinite(float(cost[0]))
 
 
-@pytest.mark.expensive
+@pytest.mark.slow  # 38 s compiling the goal programs with a tail: in .ci/run's -m slow step
 def test_a_mean_goal_with_a_tail_estimates_the_pool_s_mean():
     """With a goal pool measured (``tuning.stages.measure``), a mean goal's statistic is the
     training batch's mean shifted to the pool's bulk plus the pool's largest values simulated

@@ -315,6 +315,7 @@ def _rollout_cost(plant, nominal, steps=100, dt=2e-3):
     return cost
 
 
+@pytest.mark.expensive  # compiles the spatial chain's three plant functions (3 s)
 def test_input_response_is_the_mass_matrix_solve(tmp_path):
     """``Plant.input_response`` (the DOB's anti-windup drive, ``M^-1 w``) equals numpy's solve
     with the mass matrix that RNEA gives column by column (``M e_j = RNEA(q, 0, e_j) - G``) and
