@@ -188,6 +188,7 @@ def _state(q, qd):
 # (1) the two-link arm
 
 
+@pytest.mark.expensive  # compiles the URDF plant's programs (2 s)
 def test_two_link_urdf_is_the_textbook_model():
     plant, params = from_urdf(TWO_LINK)
     assert plant.dof == 2 and plant.axes == ("q1", "q2")
@@ -220,6 +221,7 @@ def test_two_link_urdf_is_the_textbook_model():
 # (2) against the Lagrangian reference
 
 
+@pytest.mark.expensive  # compiles RNEA for two chains (3.3 s)
 @pytest.mark.parametrize("source", ["planar3", "spatial"])
 def test_rnea_against_the_lagrangian(source, tmp_path):
     if source == "planar3":

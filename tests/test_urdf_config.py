@@ -65,6 +65,7 @@ def test_the_spec_is_built_once_per_file_version(tmp_path):
     assert b is not a and b.nominal.m2 == 3.5
 
 
+@pytest.mark.expensive  # compiles the URDF plant's programs (2.4 s)
 def test_scalar_parameters_give_the_chain_parameters():
     s, u = spec(), spec().plant
     chain, _ = urdf.read_chain(PLANAR3)
@@ -102,6 +103,7 @@ def test_mass_and_bias_are_mass_matrix_and_bias():
     np.testing.assert_allclose(h, rigid_body.bias(chain, chain.params, q, qd), atol=1e-13)
 
 
+@pytest.mark.expensive  # compiles the URDF plant's programs (3.1 s)
 def test_gradient_wrt_the_scalar_parameters_matches_finite_differences():
     u = spec().plant
     x = jnp.array([0.3, 0.1, -0.5, 0.2, 0.8, -0.1])
