@@ -53,6 +53,9 @@ METRICS = (
 STATS = ("mean", "max", "cvar", "quantile")
 #: The statistics that take ``alpha``: the CVaR's level and the chance goal's probability.
 WITH_ALPHA = ("cvar", "quantile")
+#: The statistics the goal rounds keep on the goal pool (:mod:`tuning.stages`): a chance goal's
+#: count and a mean goal's mean.
+POOL_STATS = ("quantile", "mean")
 #: The largest bound a metric can have beyond which a goal says nothing (a share of the horizon).
 RANGE = {"saturated_fraction": 1.0}
 #: A diverged scenario's normalised value in a chance goal's count: beyond the bound, constant.

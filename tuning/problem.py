@@ -66,8 +66,8 @@ class GoalBatch(NamedTuple):
     ``tail``: the pool's scenarios where a chance goal's smoothed count is taken (None: the
     training batch); ``index`` their indices in the pool; ``allow``: per goal, the violations
     a chance goal's constraint allows on it (0 for the others); ``shift``: per goal row, a
-    constant added to a mean goal's training mean (the pool's mean minus the training
-    batch's)."""
+    constant added to a mean goal's training mean (the mean of the pool less the tail, minus
+    the training batch's: :meth:`Problem.mean_shares`)."""
 
     tail: Any
     index: tuple[int, ...]
@@ -323,7 +323,7 @@ class Problem:
         gb = self.goal_batch
         if gb is None or gb.tail is None:
             return ()
-        return tuple(g.stat in ("quantile", "mean") for g in self.goals)
+        return tuple(g.stat in goallib.POOL_STATS for g in self.goals)
 
     def mean_shares(self) -> tuple[float, float]:
         """``(w_bulk, w_tail) = ((N - K) / N, K / N)`` for a pool of ``N`` scenarios and a tail of

@@ -44,6 +44,7 @@ from jax.flatten_util import ravel_pytree
 
 from tuning import config as cfglib
 from tuning import driver, gainset, methods
+from tuning import goals as goallib
 from tuning.problem import GoalBatch, Problem, concat, size
 
 #: The layout of the job's state between stages (``meta["format"]``).
@@ -212,8 +213,6 @@ class Unconstrained:
         return z, {**state, "unconstrained": _flat(outcome.z), "unconstrained_summary": summary}
 
 
-#: The pool goals: the statistics the goal rounds measure on the goal pool.
-POOL_STATS = ("quantile", "mean")
 #: A chance goal's goal batch holds, per axis/input, the pool's scenarios nearest and beyond the
 #: bound: this many times the violations it allows there, at least :data:`TAIL_MIN`.
 TAIL_FACTOR = 4
@@ -226,7 +225,7 @@ Z_MEAN = 0.0
 
 
 def pool_goals(problem: Problem) -> bool:
-    return any(g.stat in POOL_STATS for g in problem.goals)
+    return any(g.stat in goallib.POOL_STATS for g in problem.goals)
 
 
 #: Per input, the pool's scenarios with the largest value of a mean goal's metric that the goal
@@ -238,34 +237,33 @@ def measure(problem: Problem, z, previous: GoalBatch | None = None):
     """The goal pool at the variables ``z``: the :class:`GoalBatch` of the next tune (the tail
     of every chance goal, grown from ``previous``; every mean goal's shift), whether the pool
     already meets every pool goal, and the round's record."""
-    from tuning import goals as goallib
-
     gains = problem.param.to_gains(z)
     pool, train = problem.metrics(gains, problem.pool), problem.metrics(gains, problem.training)
     n_pool = int(pool["diverged"].size)
     ok = ~pool["diverged"]
     index = set() if previous is None else set(previous.index)
-    for g in problem.goals:  # the tail: every chance goal's and every mean goal's
+    chance = {}  # per chance goal: its allowed count and its normalised values on the pool
+    for i, g in enumerate(problem.goals):  # the tail: every chance goal's and every mean goal's
         b = np.asarray(g.bound, float)
         if g.stat == "quantile":
             a = goallib.allowed(problem.allowed_rate(g), n_pool)
             v = np.where(ok[:, None], pool[g.metric] / b, goallib.DIVERGED_VALUE)
+            chance[i] = a, v
             take = max(TAIL_MIN, math.ceil(TAIL_FACTOR * (a + 1)))
         elif g.stat == "mean":  # the largest values, which move the pool's mean most
             v, take = np.where(ok[:, None], pool[g.metric], -np.inf), MEAN_TAIL
         else:
             continue
         for j in range(v.shape[1]):
-            index.update(int(i) for i in np.argsort(-v[:, j], kind="stable")[:take])
+            index.update(int(k) for k in np.argsort(-v[:, j], kind="stable")[:take])
     bulk = ok.copy()
     bulk[list(index)] = False
     allow, shift, rows, met = [], [], [], True
-    for g in problem.goals:
+    for i, g in enumerate(problem.goals):
         b = np.asarray(g.bound, float)
         row = {**goallib.as_json(g)}
         if g.stat == "quantile":
-            a = goallib.allowed(problem.allowed_rate(g), n_pool)
-            v = np.where(ok[:, None], pool[g.metric] / b, goallib.DIVERGED_VALUE)
+            a, v = chance[i]
             beyond = np.sum(v > 1.0, axis=0)
             row.update(allowed=a, beyond=beyond.tolist(),
                        violations=int(np.sum(np.any(v > 1.0, axis=1))))  # fmt: skip
@@ -590,7 +588,7 @@ def plan(cfg, start_json=None) -> list:
         return stages
     if t.goal_continuation:
         stages.append(Unconstrained())
-    extra = t.goal_rounds if any(g.stat in POOL_STATS for g in goals) else 0
+    extra = t.goal_rounds if any(g.stat in goallib.POOL_STATS for g in goals) else 0
     for r in range(extra + 1):
         stages.append(GoalTune(r, final=(r == extra and not rounds)))
     for r in range(rounds):
