@@ -246,6 +246,14 @@ def test_a_mean_goal_with_a_tail_estimates_the_pool_s_mean():
         v /= np.linalg.norm(v)
         fd = (np.asarray(con(x0 + h * v)) - np.asarray(con(x0 - h * v))) / (2 * h)
         np.testing.assert_allclose(J[0] @ v, fd, rtol=1e-5, atol=1e-8)
+    # a later round's goal batch (its shifts moved) is a program of its own, not the cached
+    # one of this round: its constraints move by the bulk's share of the shift
+    moved = gb._replace(shift=tuple(v + 100.0 for v in gb.shift))
+    p2 = obj.with_goal_batch(moved)
+    assert p2.program_key() != p.program_key()
+    _, evaluate2, _ = lbfgs.programs(p2, x0, unravel, 1)
+    c2 = np.asarray(evaluate2(x0[None])[4])[0]
+    np.testing.assert_allclose(c[0] - c2, w_bulk * 100.0 / np.asarray(goal["bound"]), rtol=1e-9)
 
 
 def _start_value(cfg, metric: str, stat: str):

@@ -177,6 +177,20 @@ class Problem:
         """The problem without its goals (the unconstrained tune before the goals)."""
         return Problem(dataclasses.replace(self.cfg, goals=()), extra=self.extra)
 
+    def program_key(self) -> dict:
+        """What, besides the code, decides a tuner's compiled program on this problem (the key
+        of the program cache, :func:`tuning.programs.cached_jit`): the config, the training
+        batch and, after a goal round measured the pool, the goal batch (its tail and its
+        mean goals' shifts are constants of the program)."""
+        from tuning.programs import batch_digest
+
+        key = {"config": self.cfg.to_dict(), "batch": batch_digest(self.training)}
+        gb = self.goal_batch
+        if gb is not None:
+            key["goal_batch"] = {"index": list(gb.index), "allow": list(gb.allow),
+                                 "shift": list(gb.shift)}  # fmt: skip
+        return key
+
     # -- the batches
 
     def sample(self, key, n: int | None = None):

@@ -343,8 +343,7 @@ def make(problem, z0) -> Tuner:
     state = init_state(z0, optimizer, goals=problem.goal_loss is not None)
     step = make_step(problem, optimizer, train, constraints=cfg.constraints)
     step = programs.cached_jit(
-        step, (state,), key={"program": "tune_step", "config": cfg.to_dict(),
-                             "batch": programs.batch_digest(train)},
+        step, (state,), key={"program": "tune_step", **problem.program_key()},
         compiler_options=programs.quick_compile_options(),
     )  # fmt: skip
     return Tuner(step, state, z0, steps=cfg.optimizer.steps, batch=cfg.training.batch)

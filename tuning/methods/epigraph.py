@@ -474,7 +474,7 @@ def programs(problem, x0, unravel):
         rms = jnp.sum(ok * info.rms_error, axis=0) / jnp.maximum(jnp.sum(ok), 1.0)
         return J, G, diverged, rms
 
-    key = {"config": problem.cfg.to_dict(), "batch": progs.batch_digest(train)}
+    key = problem.program_key()
     constraints = progs.cached_jit(
         constraints, (x0,), key={"program": "epigraph_constraints", **key}
     )

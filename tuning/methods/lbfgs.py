@@ -937,8 +937,7 @@ def programs(problem, x0, unravel, starts: int):
             return cost, g, info.diverged, info.rms_error, c, J
 
     X = jnp.zeros((starts, x0.size), x0.dtype)
-    key = {"config": problem.cfg.to_dict(), "starts": starts,
-           "batch": progs.batch_digest(train)}  # fmt: skip
+    key = {**problem.program_key(), "starts": starts}
     constraints = progs.cached_jit(constraints, (X,), key={"program": "lbfgs_constraints", **key})
     evaluate = progs.cached_jit(
         evaluate, (X,), key={"program": "lbfgs_evaluate", **key},
