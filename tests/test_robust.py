@@ -58,3 +58,40 @@ def test_each_round_adds_the_worst_cases_found(tmp_path, capsys):
     assert doc["config"]["training"]["worst_case_rounds"] == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["robust.json", "t.json"]
     assert "round 1:" in capsys.readouterr().err
+
+
+@pytest.mark.expensive  # compiles the pool's forward batch and the goal's ascent (15 s)
+def test_with_goals_the_rounds_climb_the_goal_most_violated(monkeypatch):
+    """With a goal of one scenario, a robust round's worst cases are the goal pool's scenarios
+    furthest beyond a goal (a diverged one first), climbed on that goal's normalised value:
+    the ascent keeps its best point, never below the start, and the scenario found, simulated
+    again, has the value the ascent reports. With mean goals only there are none (the tracking
+    cost's worst cases are the round's)."""
+    import numpy as np
+
+    from tuning import robust, worstcase
+    from tuning.problem import Problem
+
+    monkeypatch.setattr(worstcase, "STEPS", 3)
+    peak = {"metric": "max_abs_control", "stat": "quantile", "alpha": 0.9, "bound": [900, 700]}
+    cfg = config.load(None, {**TINY, "training": {**TINY["training"], "goal_scenarios": 12},
+                             "goals": [peak]})  # fmt: skip
+    p = Problem.of(cfg)
+    z = p.start()
+    found, record = robust.goal_worst_cases(p, z, 2)
+    m = p.metrics(p.param.to_gains(z), p.pool)
+    v = np.max(np.asarray(m["max_abs_control"]) / np.asarray(peak["bound"]), axis=1)
+    v = np.where(m["diverged"], np.inf, v)
+    assert record["pool_starts"] == [int(i) for i in np.argsort(-v, kind="stable")[:2]]
+    for start, end in zip(record["start_values"], record["found_values"], strict=True):
+        assert start is None or end >= start
+    again = p.metrics(p.param.to_gains(z), found)
+    for row, (c, value, div) in enumerate(
+        zip(record["climbed"], record["found_values"], record["found_diverged"], strict=True)
+    ):
+        if not div:
+            got = again["max_abs_control"][row, c["index"]] / peak["bound"][c["index"]]
+            assert got == pytest.approx(value, rel=1e-9)
+    mean = {"metric": "control_variation_per_s", "stat": "mean", "bound": [6800, 3300]}
+    only_mean = Problem.of(config.load(None, {**TINY, "goals": [mean]}))
+    assert robust.goal_worst_cases(only_mean, z, 1) is None

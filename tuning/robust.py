@@ -64,6 +64,70 @@ def worst_cases(problem: Problem, z, k: int) -> tuple[Any, dict[str, Any]]:
     return found, record
 
 
+#: The goals whose value is a scenario's own (a mean goal's is the population's).
+PER_SCENARIO = ("max", "cvar", "quantile")
+
+
+def goal_worst_cases(problem: Problem, z, k: int) -> tuple[Any, dict[str, Any]] | None:
+    """With goals, the ``k`` worst cases of the goals under the variables ``z``: the goal
+    pool's (``training.goal_scenarios``) scenarios that violate a goal most, each climbed to a
+    worst case of the distribution's box by the ascent of that goal's normalised value (its
+    metric on the input or axis where the scenario is furthest beyond the bound, over the
+    bound: :func:`tuning.worstcase.ascend`); a diverged pool scenario ranks first. A scenario's
+    value is its largest of ``metric / bound`` over the goals of one scenario (``max``,
+    ``cvar``, ``quantile``); None when the problem has none of them (the tracking cost's worst
+    cases are then the round's: :func:`worst_cases`). The certificate's scenarios are never
+    used: they must stay fresh to certify."""
+    goals = [(i, g) for i, g in enumerate(problem.goals) if g.stat in PER_SCENARIO]
+    if not goals:
+        return None
+    pool, dist = problem.pool, problem.dist
+    gains = problem.param.to_gains(z)
+    m = problem.metrics(gains, pool)
+    ok = ~np.asarray(m["diverged"])
+    n = ok.size
+    value = np.full(n, -np.inf)
+    which = [(0, 0)] * n  # per scenario: (goal index, input/axis) of its largest value
+    for i, g in goals:
+        v = np.asarray(m[g.metric], float) / np.asarray(g.bound, float)
+        best = np.argmax(v, axis=1)
+        top = v[np.arange(n), best]
+        for s in np.flatnonzero(top > value):
+            value[s], which[s] = top[s], (i, int(best[s]))
+    value = np.where(ok, value, np.inf)
+    order = [int(i) for i in np.lexsort((np.arange(n), -value))[:k]]
+    scenarios, noise = (pool.scenarios, pool.noise) if isinstance(pool, NoisyBatch) else (
+        pool, None)  # fmt: skip
+    gains_np = jax.tree.map(np.asarray, gains)
+    found_u, found_value, found_div, climbed = {}, {}, {}, {}
+    groups: dict[tuple[int, int], list[int]] = {}
+    for s in order:
+        groups.setdefault(which[s], []).append(s)
+    for (i, j), members in groups.items():
+        g = problem.goals[i]
+        starts = [sampling.unit_of(dist, _row(scenarios, s)) for s in members]
+        noises = None if noise is None else [_row(noise, s) for s in members]
+        ascents = worstcase.ascend(problem, [gains_np] * len(members), starts, noises,
+                                   goal=(g.metric, j, float(g.bound[j])))  # fmt: skip
+        for s, a in zip(members, ascents, strict=True):
+            found_u[s], found_value[s], found_div[s] = a.u, a.cost, a.diverged
+            climbed[s] = {"goal": i, "index": j}
+    found = jax.vmap(lambda u: sampling.scenario_at(dist, u))(
+        jax.tree.map(lambda *a: jnp.stack(a), *[found_u[s] for s in order])
+    )
+    if noise is not None:
+        found = NoisyBatch(found, jax.tree.map(lambda a: a[np.asarray(order)], noise))
+    record = {
+        "searched": "goals",
+        "pool_starts": order,
+        "climbed": [climbed[s] for s in order],
+        "start_values": [float(value[s]) if np.isfinite(value[s]) else None for s in order],
+        "found_values": [float(found_value[s]) for s in order],
+        "found_diverged": [bool(found_div[s]) for s in order],
+    }
+    return found, record
+
+
 def heldout_worst(problem: Problem, z) -> dict[str, Any]:
     """The largest per-scenario cost ``J`` of the held-out batch under ``z`` (the penalty for a
     diverged scenario), and where it is."""

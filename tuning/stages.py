@@ -162,7 +162,9 @@ class Ideal(Tune):
 @dataclass(frozen=True)
 class RobustRound:
     """Round ``r`` of the robust rounds: the ``training.worst_cases`` worst cases of the tuned
-    gains (:func:`tuning.robust.worst_cases`) join the training batch."""
+    gains join the training batch: with goals of one scenario, the goals' worst cases from the
+    pool (:func:`tuning.robust.goal_worst_cases`), else the tracking cost's
+    (:func:`tuning.robust.worst_cases`)."""
 
     r: int
 
@@ -173,7 +175,9 @@ class RobustRound:
         from tuning import robust
 
         row = robust.round_row(problem, z, self.r, state["tunes"][-1])
-        found, record = robust.worst_cases(problem, z, problem.cfg.training.worst_cases)
+        k = problem.cfg.training.worst_cases
+        searched = robust.goal_worst_cases(problem, z, k) if problem.goals else None
+        found, record = robust.worst_cases(problem, z, k) if searched is None else searched
         row.update(record)
         extra = found if problem.extra is None else concat(problem.extra, found)
         return z, {**state, "robust_rounds": [*state.get("robust_rounds", []), row],

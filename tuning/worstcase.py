@@ -42,6 +42,7 @@ import optax
 from jax.flatten_util import ravel_pytree
 
 from dobjax import sampling
+from dobjax.metrics import from_summary
 from dobjax.scenario import (
     Disturbance,
     DisturbanceSum,
@@ -57,7 +58,7 @@ from dobjax.simulation import Checkpoint, SaveSummary
 from tuning import io, plants, plots
 from tuning.checkpointing import checkpoint_policy
 from tuning.objective import scenario_cost
-from tuning.problem import Problem
+from tuning.problem import OUTCOME_RECORD, Problem
 
 FORMAT = "dobjax-worst-case/1"
 #: Steps of the ascent from each start (each one gradient of one rollout per start).
@@ -100,8 +101,11 @@ def cost_of(problem: Problem, gains, scenario: Scenario, noise=None) -> tuple[fl
     return costs_of(problem, [gains], [scenario], [noise])[0]
 
 
-def _value_and_grad(problem: Problem, batch: int):
-    """``(gains, u, noise) -> ((J, (diverged, diverged_at)), dJ/du)``, batched and jitted."""
+def _value_and_grad(problem: Problem, batch: int, goal=None):
+    """``(gains, u, noise) -> ((J, (diverged, diverged_at)), dJ/du)``, batched and jitted; with
+    ``goal = (metric, j, bound)`` the value climbed is that metric's entry ``j`` over
+    ``bound`` (a goal's normalised value, :func:`tuning.robust.goal_worst_cases`) in place of
+    ``J``."""
     r = problem.rollout
     adjoint = Checkpoint.of(checkpoint_policy(problem.cfg.simulation.checkpoint, batch,
                                               r.horizon, r.dt))  # fmt: skip
@@ -110,7 +114,16 @@ def _value_and_grad(problem: Problem, batch: int):
         s = _summary(problem, gains, sampling.scenario_at(problem.dist, u), noise, adjoint)
         return scenario_cost(s, *problem.weights), (s.diverged, s.diverged_at)
 
-    return jax.jit(jax.vmap(jax.value_and_grad(J, argnums=1, has_aux=True)))
+    def V(gains, u, noise):
+        metric, j, bound = goal
+        out = problem.rollout(gains, sampling.scenario_at(problem.dist, u), noise,
+                              record=OUTCOME_RECORD, adjoint=adjoint)  # fmt: skip
+        s = out["summary"]
+        value = getattr(from_summary(s, out["inputs"]), metric)[j] / bound
+        return value, (s.diverged, s.diverged_at)
+
+    f = J if goal is None else V
+    return jax.jit(jax.vmap(jax.value_and_grad(f, argnums=1, has_aux=True)))
 
 
 class Ascent(NamedTuple):
@@ -138,14 +151,16 @@ def _stack(trees):
 
 def ascend(
     problem: Problem, gains: list, starts: list, noises: list | None = None, *,
-    steps: int | None = None, step_size: float | None = None, progress=None,
+    steps: int | None = None, step_size: float | None = None, progress=None, goal=None,
 ) -> list[Ascent]:  # fmt: skip
     """Projected gradient ascent of ``J`` from every start at once (the module docstring).
 
     ``gains``, ``starts`` (:class:`~dobjax.sampling.Unit` points) and ``noises``
     (:class:`~dobjax.scenario.MeasurementNoise` each, or None for none) are per start.
     ``progress(done, total)`` is called after every step. ``steps`` and ``step_size`` default
-    to :data:`STEPS` and :data:`STEP_SIZE` (read at the call).
+    to :data:`STEPS` and :data:`STEP_SIZE` (read at the call). ``goal = (metric, j, bound)``
+    climbs a goal's normalised value in place of ``J`` (:func:`_value_and_grad`; the
+    ``cost`` of each :class:`Ascent` is then that value).
     """
     steps = STEPS if steps is None else steps
     step_size = STEP_SIZE if step_size is None else step_size
@@ -154,7 +169,7 @@ def ascend(
     B = len(starts)
     if B == 0:
         return []
-    vg = _value_and_grad(problem, B)
+    vg = _value_and_grad(problem, B, goal)
     g_batch = _stack(gains)
     nz_batch = None if noises is None or noises[0] is None else _stack(noises)
     _, unravel = ravel_pytree(starts[0])
