@@ -6,6 +6,11 @@ record at ``(t, y)`` (the control, the estimates). A step is
 recording costs no extra evaluation; ``f_rest(t, y) -> y_dot``, if given, serves the later
 stages (a cheaper field that does not build ``aux``). The measured orders (1, 2, 4) are tested
 in tests/test_integrate.py.
+
+:func:`explicit_rk_rolled` is the same step with the stages after the first in one
+``lax.scan``: the field is traced and compiled once for them instead of once per stage, for a
+plant whose dynamics are a large program (the rigid-body chain, :mod:`dobjax.plants.rigid_body`);
+it equals :func:`explicit_rk` to rounding.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 VectorField = Callable[[Any, Any], tuple[Any, Any]]
 
@@ -86,3 +92,43 @@ def explicit_rk(tableau: Tableau, f, t, y, dt):
             aux = aux_i
         ks.append(k_i)
     return _combine(y, dt, ks, list(tableau.b)), aux
+
+
+def explicit_rk_rolled(tableau: Tableau, first, rest, t, y, dt, xs):
+    """One step of ``tableau`` as :func:`explicit_rk`, the stages after the first in one
+    ``lax.scan``.
+
+    ``first(t, y) -> (y_dot, aux)`` is stage 0; ``rest(t, y, x) -> y_dot`` every later stage,
+    ``x`` that stage's slice of ``xs`` (a pytree whose leaves have one row per later stage: the
+    inputs at its node). Stage ``i`` adds ``(dt a_ij) k_j`` over every earlier ``j``, the zero
+    coefficients included (they add zero), so the result equals :func:`explicit_rk`'s to
+    rounding (the products are the same; only the order of the additions of zero differs).
+    """
+    s = len(tableau.nodes)
+    k0, aux = first(t, y)
+    if s == 1:
+        return _combine(y, dt, [k0], list(tableau.b)), aux
+    dtype = jnp.result_type(*jax.tree.leaves(y))
+    # rows 1..s-1 of a, padded with zeros to the s - 1 earlier stages each may combine
+    a = jnp.asarray([[*row, *([0.0] * (s - 1 - len(row)))] for row in tableau.a[1:]], dtype)
+    nodes = jnp.asarray(tableau.nodes[1:], dtype)
+    # the stages' slopes, k_0 set, one row per stage
+    ks0 = jax.tree.map(lambda k: jnp.zeros((s, *jnp.shape(k)), jnp.result_type(k)).at[0].set(k), k0)
+
+    def stage(ks, inp):
+        i, a_i, c_i, x = inp
+
+        def node(yl, kl):
+            out = yl
+            for j in range(s - 1):
+                out = out + (dt * a_i[j]) * kl[j]
+            return out
+
+        yi = jax.tree.map(node, y, ks)
+        ki = rest(t + c_i * dt, yi, x)
+        return jax.tree.map(lambda kl, kn: kl.at[i].set(kn), ks, ki), None
+
+    index = jnp.arange(1, s)
+    ks, _ = jax.lax.scan(stage, ks0, (index, a, nodes, xs))
+    return _combine(y, dt, [jax.tree.map(lambda kl, j=j: kl[j], ks) for j in range(s)],
+                    list(tableau.b)), aux  # fmt: skip

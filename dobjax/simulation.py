@@ -264,6 +264,12 @@ def _continuous(controller, gains, scenario, plant, tableau, dt, sensor, limit) 
     dynamics = _field(controller, gains, scenario.params, noise, plant, limit)
 
     def step(y, t, k, inputs, with_sample):
+        if plant.rolled_stages and len(tableau.nodes) > 1:
+            later = jax.tree.map(lambda *a: jnp.stack(a), *(inputs[c] for c in tableau.nodes[1:]))
+            return integrate.explicit_rk_rolled(
+                tableau, lambda t_, y_: dynamics(t_, y_, inputs[tableau.nodes[0]], k, with_sample),
+                lambda t_, y_, x: dynamics(t_, y_, x, k, False)[0], t, y, dt, later,
+            )  # fmt: skip
         return integrate.explicit_rk(
             tableau,
             lambda i, t_, y_: dynamics(t_, y_, inputs[tableau.nodes[i]], k, with_sample and i == 0),
@@ -391,7 +397,14 @@ def _sampled(controller, gains, scenario, plant, tableau, dt, m, sampled, sensor
             d = inputs[tableau.nodes[i]][2]
             return plant.dynamics(params, unstack(x_), u, d), None
 
-        x_new, _ = integrate.explicit_rk(tableau, f, t, y[0], dt)
+        if plant.rolled_stages and len(tableau.nodes) > 1:
+            later = jnp.stack([inputs[c][2] for c in tableau.nodes[1:]])
+            x_new, _ = integrate.explicit_rk_rolled(
+                tableau, lambda t_, x_: f(0, t_, x_),
+                lambda t_, x_, d: plant.dynamics(params, unstack(x_), u, d), t, y[0], dt, later,
+            )  # fmt: skip
+        else:
+            x_new, _ = integrate.explicit_rk(tableau, f, t, y[0], dt)
         sample = Sample(u, jnp.zeros_like(u), hold.estimate, r) if with_sample else None
         return (x_new, c_new, hold), sample
 

@@ -100,6 +100,32 @@ def test_one_step_formulas():
     np.testing.assert_allclose(float(y1), 0.7**2 - 0.5**2, rtol=1e-14)
 
 
+@pytest.mark.parametrize("name", list(ORDERS))
+def test_the_rolled_stages_are_the_unrolled_step(name):
+    """``explicit_rk_rolled`` (the stages after the first in one scan) is ``explicit_rk`` to
+    rounding, with the first stage's aux, for each method, and so are their gradients."""
+    tableau = integrate.TABLEAUS[name]
+    s0 = {"y": Y0, "z": (Z0,)}
+    nodes = jnp.asarray(tableau.nodes[1:])
+
+    def unrolled(s, dt):
+        return integrate.explicit_rk(tableau, lambda i, t_, y_: field(t_, y_), 0.3, s, dt)
+
+    def rolled(s, dt):
+        return integrate.explicit_rk_rolled(
+            tableau, field, lambda t_, y_, x: field(t_, y_)[0], 0.3, s, dt, nodes
+        )
+
+    for dt in (0.01, 0.3):
+        a, aux_a = jax.jit(unrolled)(s0, dt)
+        b, aux_b = jax.jit(rolled)(s0, dt)
+        for u, v in zip(jax.tree.leaves((a, aux_a)), jax.tree.leaves((b, aux_b)), strict=True):
+            np.testing.assert_allclose(v, u, rtol=1e-15, atol=1e-16)
+    grad = {f.__name__: jax.jit(jax.grad(lambda y, f=f: f({"y": y, "z": (Z0,)}, 0.2)[0]["z"][0]))
+            for f in (unrolled, rolled)}  # fmt: skip
+    np.testing.assert_allclose(grad["rolled"](Y0), grad["unrolled"](Y0), rtol=1e-14)
+
+
 # ----------------------------------------------------------------------------- DOB closed loop
 
 DOB_HORIZON = 0.5

@@ -159,3 +159,30 @@ def test_a_bad_record_is_refused():
     loop = ClosedLoop(DOB.controller)
     with pytest.raises(TypeError, match="record must have init, update and finish"):
         simulate(loop, DOB.gains, paper.scenario(), horizon=HORIZON, dt=DT, record=object())
+
+
+@pytest.mark.expensive  # compiles 8 rollouts and gradients (25 s)
+@pytest.mark.parametrize("integrator", ["rk4", "heun"])
+def test_a_plant_with_rolled_stages_simulates_as_unrolled(integrator):
+    """A plant with ``rolled_stages`` (its integrator's later stages one loop, as the
+    rigid-body chain has) gives the rollout and its gradient of the unrolled stages to
+    rounding, continuous and sampled-data."""
+    from dobjax.plants import ARM
+
+    sc = paper.scenario()
+    rolled = ARM._replace(rolled_stages=True)
+    for parts in ((), (SampledData(2e-3, 1),)):
+
+        def final(plant, gains, parts=parts):
+            loop = ClosedLoop(DOB.controller, plant=plant, parts=parts)
+            end = simulate(loop, gains, sc, horizon=0.05, dt=DT, integrator=integrator,
+                           record=SaveFinal())  # fmt: skip
+            return end.x
+
+        a = jax.jit(lambda g: final(ARM, g))(DOB.gains)
+        b = jax.jit(lambda g: final(rolled, g))(DOB.gains)
+        np.testing.assert_allclose(b, a, rtol=1e-13, atol=1e-15)
+        grads = [jax.jit(jax.grad(lambda g, p=p: jnp.sum(final(p, g) ** 2)))(DOB.gains)
+                 for p in (ARM, rolled)]  # fmt: skip
+        for u, v in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1]), strict=True):
+            np.testing.assert_allclose(v, u, rtol=1e-11, atol=1e-13)

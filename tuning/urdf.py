@@ -876,6 +876,7 @@ class UrdfPlant:
         self.plant = make_plant(
             name, n, dynamics, inverse, axes=rigid_plant.axes,
             out_of_range=rigid_plant.out_of_range, input_response=response,
+            rolled_stages=rigid_plant.rolled_stages,
         )  # fmt: skip
 
     def rigid(self, p) -> rigid_body.RigidBodyParams:

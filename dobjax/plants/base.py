@@ -45,6 +45,9 @@ class Plant(NamedTuple):
     axes: tuple[str, ...] = ()  # a name per position, for files and tables ("q1", ... if empty)
     out_of_range: Callable[[Array], Array] | None = None  # (x) -> bool: left the valid region
     input_response: Callable[[Any, Any, Array], Array] | None = None  # (params, x, w) -> M^-1 w
+    #: the integrator's stages after the first compiled once, in a loop
+    #: (:func:`dobjax.integrate.explicit_rk_rolled`): for dynamics that are a large program
+    rolled_stages: bool = False
 
     def axis_names(self) -> tuple[str, ...]:
         return self.axes or tuple(f"q{i + 1}" for i in range(self.dof))
@@ -77,6 +80,7 @@ def make_plant(
     axes: tuple[str, ...] = (),
     out_of_range=None,
     input_response=None,
+    rolled_stages: bool = False,
 ) -> Plant:
     """A :class:`Plant`, checked: ``dof`` a positive integer, one axis name per position."""
     if isinstance(dof, bool) or not isinstance(dof, int) or dof < 1:
@@ -87,4 +91,5 @@ def make_plant(
         raise ValueError(f"plant {name!r} needs callable dynamics and inverse")
     if input_response is not None and not callable(input_response):
         raise ValueError(f"plant {name!r}: input_response must be callable or None")
-    return Plant(name, dof, dynamics, inverse, tuple(axes), out_of_range, input_response)
+    return Plant(name, dof, dynamics, inverse, tuple(axes), out_of_range, input_response,
+                 bool(rolled_stages))  # fmt: skip

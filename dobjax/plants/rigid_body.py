@@ -391,8 +391,10 @@ def plant(chain: Chain, name: str = "rigid_body") -> tuple[Plant, RigidBodyParam
     # Each function is a ``jax.jit``: a rollout step calls them a dozen times (the plant at
     # every stage, the controller's model, the anti-windup), and a jitted function is traced,
     # differentiated and batched once per argument shape instead of at every call. XLA inlines
-    # the calls, so the compiled step is the same.
+    # the calls, so the compiled step is the same. The integrator's later stages are one loop
+    # (``rolled_stages``): the chain's dynamics are compiled once for them, not three times.
     axes = chain.names if len(chain.names) == n else ()
     made = make_plant(name, n, jax.jit(dynamics), jax.jit(inverse), axes=axes,
-                      out_of_range=out_of_range, input_response=jax.jit(response))  # fmt: skip
+                      out_of_range=out_of_range, input_response=jax.jit(response),
+                      rolled_stages=True)  # fmt: skip
     return made, chain.params
