@@ -29,6 +29,7 @@ larger training batch is :meth:`Problem.with_extra`, the ideal loop of a continu
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import time
@@ -518,9 +519,14 @@ class Problem:
         gains = problem.param.to_gains(z)
         gains0 = problem.param.to_gains(z_start)
         heldout = problem.heldout
-        start = problem.report(gains0, heldout)
-        tuned = problem.report(gains, heldout)
-        fine = problem.report(gains, heldout, dt=cfg.simulation.dt / 4)
+        # the quarter step's report is a program of its own: compiled and run in a second
+        # thread while this one compiles and runs the config's step (the same programs as one
+        # after the other, so the same numbers; on two cores in about 0.6 of the time)
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            quarter = pool.submit(problem.report, gains, heldout, dt=cfg.simulation.dt / 4)
+            start = problem.report(gains0, heldout)
+            tuned = problem.report(gains, heldout)
+            fine = quarter.result()
         step_change = None
         if tuned["rms_error"] is not None and fine["rms_error"] is not None:
             step_change = float(
