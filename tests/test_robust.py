@@ -95,3 +95,23 @@ def test_with_goals_the_rounds_climb_the_goal_most_violated(monkeypatch):
     mean = {"metric": "control_variation_per_s", "stat": "mean", "bound": [6800, 3300]}
     only_mean = Problem.of(config.load(None, {**TINY, "goals": [mean]}))
     assert robust.goal_worst_cases(only_mean, z, 1) is None
+
+
+@pytest.mark.slow  # a whole tune with a goal and a robust round: in .ci/run's -m slow step
+def test_a_robust_round_with_a_chance_goal_runs_the_whole_plan(tmp_path):
+    """With a chance goal, the robust round adds the goal's worst cases (climbed from the
+    pool) and the job still ends with the certificate."""
+    peak = {"metric": "max_abs_control", "stat": "quantile", "alpha": 0.9, "bound": [5000, 5000]}
+    job = {**TINY, "training": {**TINY["training"], "goal_scenarios": 8, "goal_rounds": 0},
+           "certificate": {"scenarios": 100}, "goals": [peak]}  # fmt: skip
+    cfg_file = tmp_path / "robust_goal.json"
+    cfg_file.write_text(json.dumps(job))
+    out = tmp_path / "t.json"
+    assert cli.main(["tune", "--config", str(cfg_file), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    rows = doc["history"]["robust_rounds"]
+    assert [r["training_batch"] for r in rows] == [2, 3]
+    assert rows[0]["searched"] == "goals" and len(rows[0]["pool_starts"]) == 1
+    assert rows[0]["found_values"][0] >= (rows[0]["start_values"][0] or 0.0)
+    assert doc["goals"][0]["certificate"]["scenarios"] == 100
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["robust_goal.json", "t.json"]
