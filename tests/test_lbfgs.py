@@ -178,6 +178,27 @@ def test_direction_keeps_the_nearly_active_constraints(c):
     assert np.linalg.norm(pg) <= np.linalg.norm(g) + 1e-12
 
 
+def test_the_direction_survives_dependent_constraints():
+    """Linearly dependent constraint rows (a goal and a structural constraint with parallel
+    gradients, as four starts of the goals' tune met) make the active-set loop cycle until its
+    budget ends, right after a constraint left the working set: the projected gradient is still
+    that of the working set the step was formed on (it once raised a shape mismatch)."""
+    rng = np.random.default_rng(0)
+    for _ in range(3000):
+        n, m = int(rng.integers(2, 5)), int(rng.integers(2, 6))
+        J = rng.standard_normal((m, n))
+        if rng.random() < 0.5:
+            J[1] = J[0] * rng.choice([1.0, -1.0, 2.0])
+        if rng.random() < 0.3:
+            J[2 % m] = J[0] + J[1]
+        g = rng.standard_normal(n)
+        scale = rng.uniform(0.1, 10.0)
+        c = rng.uniform(-0.1, 0.1, m)
+        d, pg = lbfgs.direction(g, lambda v, s=scale: s * v, c, J, active=np.inf, target=2e-3)
+        assert d.shape == pg.shape == (n,)
+        assert np.all(np.isfinite(d)) and np.all(np.isfinite(pg))
+
+
 def test_the_direction_turns_away_from_a_far_constraint_it_would_cross():
     """A constraint far from its bound (slack 1) that the first step along ``-g`` would cross
     (it falls by 20 per unit of ``x0``) enters the step's model: the first trial is the model's

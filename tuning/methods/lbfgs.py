@@ -323,8 +323,10 @@ def direction(
 def _kept(g, Hg, H, J, near, rhs_all):
     """The active-set loop of :func:`direction` for ``J_j d >= rhs_j``, ``j`` in ``near``."""
     W: list[int] = []
-    lam = np.zeros(0)
-    used: list[int] = []  # the working set of ``d`` and ``lam`` (W may grow after the last)
+    # the working set of ``d`` and its multipliers: W and the last lstsq's multipliers may
+    # move on after ``d`` was formed (a constraint joined, or one left and the loop ran out)
+    used: list[int] = []
+    lam_used = np.zeros(0)
     HJ = {j: H(J[j]) for j in near}
     for _ in range(2 * near.size + 1):
         if W:
@@ -335,17 +337,17 @@ def _kept(g, Hg, H, J, near, rhs_all):
                 W.pop(int(np.argmin(lam)))
                 continue
             d = -Hg + np.stack([HJ[j] for j in W], axis=1) @ lam
-            used = list(W)
+            used, lam_used = list(W), lam
         else:
             d = -Hg
-            used = []
+            used, lam_used = [], np.zeros(0)
         gap = J[near] @ d - rhs_all[near]
         gap[[k for k, j in enumerate(near) if j in W]] = 0.0
         worst = int(np.argmin(gap))
         if gap[worst] >= -1e-12 * (1.0 + np.abs(rhs_all[near]).max()):
             break
         W.append(int(near[worst]))
-    pg = g - (J[used].T @ lam if used else 0.0)
+    pg = g - (J[used].T @ lam_used if used else 0.0)
     return d, pg
 
 
