@@ -409,7 +409,8 @@ class TrainingConfig(Section):
     )  # fmt: skip
     worst_cases: int = key(
         4, Number(positive=True, whole=True, limit=(1024, "one ascent each, in one batch")),
-        "worst cases each robust round searches for and adds (from the costliest scenarios)",
+        "worst cases each robust round searches for and adds (from the costliest scenarios; "
+        "with a goal of one scenario, from the goal pool's worst violators)",
     )  # fmt: skip
     starts: int = key(
         1, Number(positive=True, whole=True, limit=(256, "run as one batch of rollouts")),

@@ -223,8 +223,7 @@ TAIL_FACTOR = 4
 TAIL_MIN = 16
 #: A mean goal's margin above the pool's mean, in its standard errors: none. The tuner keeps the
 #: pool's mean (``training.goal_scenarios`` plants) at the bound, so a fresh population's mean is
-#: within about one standard error of it (under 1% on the default job); a margin of 2.33 (99%,
-#: one-sided) made the default job's variation goal unreachable (docs/requirements.md).
+#: within about one standard error of it (under 1% on the default job; docs/requirements.md).
 Z_MEAN = 0.0
 
 
