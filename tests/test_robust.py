@@ -60,7 +60,7 @@ def test_each_round_adds_the_worst_cases_found(tmp_path, capsys):
     assert "round 1:" in capsys.readouterr().err
 
 
-@pytest.mark.expensive  # compiles the pool's forward batch and the goal's ascent (15 s)
+@pytest.mark.slow  # compiles the pool's forward batch and the goal's ascent (20-30 s)
 def test_with_goals_the_rounds_climb_the_goal_most_violated(monkeypatch):
     """With a goal of one scenario, a robust round's worst cases are the goal pool's scenarios
     furthest beyond a goal (a diverged one first), climbed on that goal's normalised value:

@@ -161,7 +161,7 @@ def test_a_bad_record_is_refused():
         simulate(loop, DOB.gains, paper.scenario(), horizon=HORIZON, dt=DT, record=object())
 
 
-@pytest.mark.expensive  # compiles 8 rollouts and gradients (25 s)
+@pytest.mark.slow  # compiles 8 rollouts and gradients (25 s): in .ci/run's -m slow step
 @pytest.mark.parametrize("integrator", ["rk4", "heun"])
 def test_a_plant_with_rolled_stages_simulates_as_unrolled(integrator):
     """A plant with ``rolled_stages`` (its integrator's later stages one loop, as the
