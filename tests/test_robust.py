@@ -35,13 +35,18 @@ def test_round_paths_sit_beside_the_output(tmp_path):
     assert stages.round_path(tmp_path / "t.json", 2, 2) == tmp_path / "t.json"
 
 
-@pytest.mark.slow  # a whole tune of two rounds (a minute): in .ci/run's -m slow step
-def test_each_round_adds_the_worst_cases_found(tmp_path, capsys):
-    cfg_file = tmp_path / "robust.json"
-    cfg_file.write_text(json.dumps(TINY))
+def _tune(tmp_path, job: dict, name: str) -> dict:
+    """``dobjax tune`` of ``job`` written to ``tmp_path / name``, its gain file read back."""
+    cfg_file = tmp_path / name
+    cfg_file.write_text(json.dumps(job))
     out = tmp_path / "t.json"
     assert cli.main(["tune", "--config", str(cfg_file), "--out", str(out)]) == 0
-    doc = json.loads(out.read_text())
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow  # a whole tune of two rounds (a minute): in .ci/run's -m slow step
+def test_each_round_adds_the_worst_cases_found(tmp_path, capsys):
+    doc = _tune(tmp_path, TINY, "robust.json")
     rows = doc["history"]["robust_rounds"]
     assert [r["round"] for r in rows] == [0, 1]
     assert [r["training_batch"] for r in rows] == [2, 3]  # the batch and one worst case
@@ -104,11 +109,7 @@ def test_a_robust_round_with_a_chance_goal_runs_the_whole_plan(tmp_path):
     peak = {"metric": "max_abs_control", "stat": "quantile", "alpha": 0.9, "bound": [5000, 5000]}
     job = {**TINY, "training": {**TINY["training"], "goal_scenarios": 8, "goal_rounds": 0},
            "certificate": {"scenarios": 100}, "goals": [peak]}  # fmt: skip
-    cfg_file = tmp_path / "robust_goal.json"
-    cfg_file.write_text(json.dumps(job))
-    out = tmp_path / "t.json"
-    assert cli.main(["tune", "--config", str(cfg_file), "--out", str(out)]) == 0
-    doc = json.loads(out.read_text())
+    doc = _tune(tmp_path, job, "robust_goal.json")
     rows = doc["history"]["robust_rounds"]
     assert [r["training_batch"] for r in rows] == [2, 3]
     assert rows[0]["searched"] == "goals" and len(rows[0]["pool_starts"]) == 1

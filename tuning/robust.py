@@ -37,24 +37,42 @@ def _row(batch, i: int):
     return jax.tree.map(lambda a: a[i], batch)
 
 
+def _split(batch):
+    """``(scenarios, noise or None)`` of a batch (scenarios, or a NoisyBatch)."""
+    return (batch.scenarios, batch.noise) if isinstance(batch, NoisyBatch) else (batch, None)
+
+
+def _climb(problem: Problem, batch, picks: list[int], gains, goal=None):
+    """:func:`tuning.worstcase.ascend` from the scenarios ``picks`` of ``batch`` (with their
+    measurement noise), all under ``gains``; ``goal`` as there."""
+    scenarios, noise = _split(batch)
+    starts = [sampling.unit_of(problem.dist, _row(scenarios, i)) for i in picks]
+    noises = None if noise is None else [_row(noise, i) for i in picks]
+    return worstcase.ascend(problem, [gains] * len(picks), starts, noises, goal=goal)
+
+
+def _found(problem: Problem, batch, order: list[int], points):
+    """The scenarios at the unit ``points`` found from ``batch``'s scenarios ``order``, with
+    those scenarios' measurement noise: a batch like ``batch``."""
+    found = jax.vmap(lambda u: sampling.scenario_at(problem.dist, u))(
+        jax.tree.map(lambda *a: jnp.stack(a), *points)
+    )
+    _, noise = _split(batch)
+    if noise is not None:
+        found = NoisyBatch(found, jax.tree.map(lambda a: a[np.asarray(order)], noise))
+    return found
+
+
 def worst_cases(problem: Problem, z, k: int) -> tuple[Any, dict[str, Any]]:
     """The ``k`` worst cases found from the costliest scenarios of the problem's training batch
     under the variables ``z`` (a batch like it: scenarios, or a
     :class:`~tuning.objective.NoisyBatch`), and what the round records of the search."""
-    train, dist = problem.training, problem.dist
+    train = problem.training
     J = problem.per_scenario(z, train)
     order = [int(i) for i in np.lexsort((np.arange(J.size), -J))[:k]]
-    scenarios, noise = (train.scenarios, train.noise) if isinstance(train, NoisyBatch) else (
-        train, None)  # fmt: skip
     gains = jax.tree.map(np.asarray, problem.param.to_gains(z))
-    starts = [sampling.unit_of(dist, _row(scenarios, i)) for i in order]
-    noises = None if noise is None else [_row(noise, i) for i in order]
-    ascents = worstcase.ascend(problem, [gains] * k, starts, noises)
-    found = jax.vmap(lambda u: sampling.scenario_at(dist, u))(
-        jax.tree.map(lambda *a: jnp.stack(a), *[a.u for a in ascents])
-    )
-    if noise is not None:
-        found = NoisyBatch(found, jax.tree.map(lambda a: a[np.asarray(order)], noise))
+    ascents = _climb(problem, train, order, gains)
+    found = _found(problem, train, order, [a.u for a in ascents])
     record = {
         "starts": order,
         "start_costs": [float(J[i]) for i in order],
@@ -81,7 +99,7 @@ def goal_worst_cases(problem: Problem, z, k: int) -> tuple[Any, dict[str, Any]] 
     goals = [(i, g) for i, g in enumerate(problem.goals) if g.stat in PER_SCENARIO]
     if not goals:
         return None
-    pool, dist = problem.pool, problem.dist
+    pool = problem.pool
     gains = problem.param.to_gains(z)
     m = problem.metrics(gains, pool)
     ok = ~np.asarray(m["diverged"])
@@ -96,8 +114,6 @@ def goal_worst_cases(problem: Problem, z, k: int) -> tuple[Any, dict[str, Any]] 
             value[s], which[s] = top[s], (i, int(best[s]))
     value = np.where(ok, value, np.inf)
     order = [int(i) for i in np.lexsort((np.arange(n), -value))[:k]]
-    scenarios, noise = (pool.scenarios, pool.noise) if isinstance(pool, NoisyBatch) else (
-        pool, None)  # fmt: skip
     gains_np = jax.tree.map(np.asarray, gains)
     found_u, found_value, found_div, climbed = {}, {}, {}, {}
     groups: dict[tuple[int, int], list[int]] = {}
@@ -105,18 +121,11 @@ def goal_worst_cases(problem: Problem, z, k: int) -> tuple[Any, dict[str, Any]] 
         groups.setdefault(which[s], []).append(s)
     for (i, j), members in groups.items():
         g = problem.goals[i]
-        starts = [sampling.unit_of(dist, _row(scenarios, s)) for s in members]
-        noises = None if noise is None else [_row(noise, s) for s in members]
-        ascents = worstcase.ascend(problem, [gains_np] * len(members), starts, noises,
-                                   goal=(g.metric, j, float(g.bound[j])))  # fmt: skip
+        ascents = _climb(problem, pool, members, gains_np, goal=(g.metric, j, float(g.bound[j])))
         for s, a in zip(members, ascents, strict=True):
             found_u[s], found_value[s], found_div[s] = a.u, a.cost, a.diverged
             climbed[s] = {"goal": i, "index": j}
-    found = jax.vmap(lambda u: sampling.scenario_at(dist, u))(
-        jax.tree.map(lambda *a: jnp.stack(a), *[found_u[s] for s in order])
-    )
-    if noise is not None:
-        found = NoisyBatch(found, jax.tree.map(lambda a: a[np.asarray(order)], noise))
+    found = _found(problem, pool, order, [found_u[s] for s in order])
     record = {
         "searched": "goals",
         "pool_starts": order,
