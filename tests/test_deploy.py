@@ -8,6 +8,8 @@ central finite differences, its summary agrees with the metrics of its trajector
 measurement noise of training is a function of the seed alone.
 """
 
+import threading
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -306,6 +308,8 @@ def test_continuation_tunes_the_ideal_loop_first_and_resumes_bit_for_bit(tmp_pat
     out = tmp_path / "b.json"
     assert tune.tune(cfg, out=out, stop_after=2) == {}
     assert tune.checkpoint_path(tune.stage_path(out)).exists()
+    # and leaves no held-out report compiling (tuning.problem.PreparedReport)
+    assert not [t for t in threading.enumerate() if t.name == "dobjax-report"]
     assert tune.tune(cfg, out=out, resume=True)["variables"] == doc["variables"]
     # interrupted in the second stage: the finished first stage is read back, not re-run
     tune.checkpoint_path(out).unlink()  # the finished run's (the command line removes it)

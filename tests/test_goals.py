@@ -187,6 +187,7 @@ def _job(goal_list, **more):
     return config.load(None, {**TINY_JOB, **more, "goals": goal_list})
 
 
+@pytest.mark.slow  # the goal programs compiled (20 s): in .ci/run's -m slow step
 @pytest.mark.expensive
 def test_the_goals_jacobian_matches_finite_differences():
     """The rows of L-BFGS's evaluate program with goals (one forward pass, a reverse pass per

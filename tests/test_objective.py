@@ -240,6 +240,7 @@ def _gradient_temp_bytes(policy: str) -> int:
     return vg.lower(z0, sample(obj, 0)).compile().memory_analysis().temp_size_in_bytes
 
 
+@pytest.mark.slow  # two gradient programs of 2000 steps compiled (16 s): in -m slow
 @pytest.mark.xla_memory
 def test_blocks_keep_a_fraction_of_the_carries_of_steps():
     """The "blocks" policy keeps one carry per block of BLOCK_STEPS steps, plus one block's

@@ -395,6 +395,7 @@ def test_summary_and_trajectory_agree_on_divergence(offset, at_zero):
     assert bool(from_summary(online).diverged) and bool(compute_metrics(traj).diverged)
 
 
+@pytest.mark.slow  # four gradient programs compiled (20 s): in .ci/run's -m slow step
 @pytest.mark.expensive
 def test_summary_checkpoint_gives_the_same_value_and_gradient():
     setup = SETUPS["dob"]

@@ -1,7 +1,7 @@
 """The tuning step on two CPU devices (``tuning.sharding.spread_batch``), in a subprocess
-that forces them: its cost and gradient are those of one device, the rollouts do run on both,
-and the exported step (``tuning.programs``) loads, runs and feeds its state back without a
-second compile."""
+that forces them: its cost and gradient, and the held-out report's metrics, are those of one
+device, the rollouts do run on both, and the exported step (``tuning.programs``) loads, runs
+and feeds its state back without a second compile."""
 
 import json
 import subprocess
@@ -45,6 +45,21 @@ SCRIPT = textwrap.dedent(
     problems.spread_batch = real
     out["value"] = [v2, v1]
     out["grad_rel"] = float(np.max(np.abs(g2 - g1)) / np.max(np.abs(g1)))
+
+    # the held-out report's batch (Problem.metrics) is spread too: the same numbers
+    gains = obj.param.to_gains(z0)
+    spread = obj._outcomes()(gains, train, None)
+    out["metrics_devices"] = len(spread["rms_error"].sharding.device_set)
+    problems.spread_batch = lambda tree: tree
+    problems._batch_outcomes.cache_clear()
+    single = obj._outcomes()(gains, train, None)
+    problems.spread_batch = real
+    problems._batch_outcomes.cache_clear()
+    out["metrics_rel"] = max(
+        float(np.max(np.abs(np.asarray(spread[k], float) - np.asarray(single[k], float))
+                     / np.maximum(np.abs(np.asarray(single[k], float)), 1e-300)))
+        for k in ("rms_error", "rms_control", "control_variation_per_s", "cost")
+    )
 
     optimizer = optimise.make_optimizer(cfg.optimizer)
     state = optimise.init_state(z0, optimizer)
@@ -98,6 +113,11 @@ def test_the_rollouts_run_on_both_devices(result):
 def test_a_leaf_without_the_batch_axis_is_left_alone(result):
     assert result["mixed_devices"][0] == 2  # the (4, 3) leaf is spread
     assert result["mixed_devices"][1] >= 1  # the scalar is accepted, wherever XLA puts it
+
+
+def test_the_report_s_batch_runs_on_both_devices_with_one_device_s_numbers(result):
+    assert result["metrics_devices"] == 2
+    assert result["metrics_rel"] < 1e-13
 
 
 def test_cost_and_gradient_are_those_of_one_device(result):

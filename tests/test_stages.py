@@ -76,3 +76,71 @@ def test_continuation_then_a_robust_round_resumes_bit_for_bit_from_every_stage(t
                         "continuation": {**_without_times(whole["history"]["continuation"]),
                                          "file": f"k{kill}.ideal.json"}},
         }  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the held-out report
+
+#: A small job for the held-out report: 50 steps, four held-out scenarios.
+REPORT = {"simulation": {"horizon": 0.05}, "training": {"batch": 2, "heldout_batch": 4}}
+
+
+def _record():
+    return {"summary": {}, "history": [], "wall_s": 0.0, "reason": "max_iterations"}
+
+
+def _report_threads():
+    import threading
+
+    return [t for t in threading.enumerate() if t.name == "dobjax-report"]
+
+
+def test_a_prepared_report_is_the_report_made_at_the_end():
+    """``Problem.prepare_report`` draws the held-out batch, compiles the report's programs and
+    reports the start in a thread while a job tunes: the document's held-out report is the
+    one made at the end, bit for bit."""
+    import jax
+
+    from tuning.problem import Problem
+
+    problem = Problem.of(config.load(None, REPORT))
+    z0 = problem.start()
+    z = jax.tree.map(lambda a: a * 1.01, z0)  # any other gains
+    plain = problem.document(_record(), z0, z)
+    with problem.prepare_report(z0) as prepared:
+        made = problem.document(_record(), z0, z, prepared=prepared)
+    assert made["heldout"] == plain["heldout"]
+    assert made["heldout"]["start"] != made["heldout"]["tuned"]
+    assert not _report_threads()
+
+
+def test_a_prepared_report_of_another_start_or_config_is_not_used():
+    import jax
+
+    from tuning.problem import Problem
+
+    problem = Problem.of(config.load(None, REPORT))
+    other = Problem.of(config.load(None, {**REPORT, "seed": 3}))
+    z0 = problem.start()
+    with problem.prepare_report(z0) as prepared:
+        assert prepared.serves(problem, z0)
+        assert not prepared.serves(problem, jax.tree.map(lambda a: a * 1.01, z0))
+        assert not prepared.serves(other, z0)
+        doc = other.document(_record(), z0, z0, prepared=prepared)
+    assert doc["heldout"] == other.document(_record(), z0, z0)["heldout"]
+
+
+def test_a_closed_report_stops_and_says_so():
+    """Closing asks the thread to stop after the piece it is in and waits for it (a failed or
+    interrupted job leaves no compile running); its result then says it was closed."""
+    from tuning.problem import Problem
+
+    problem = Problem.of(config.load(None, {**REPORT, "seed": 5}))
+    prepared = problem.prepare_report(problem.start())
+    prepared.close()
+    assert not _report_threads()
+    try:
+        _, start = prepared.result()  # it may have finished before the close
+    except RuntimeError as e:
+        assert "closed before it was done" in str(e)
+    else:
+        assert start["n"] == 4

@@ -131,14 +131,15 @@ def run(
     after that many steps (counted from the start, not from the resume) without a result, as
     an interruption would, leaving the checkpoint.
     """
+    # a checkpoint that cannot be resumed is refused before anything is compiled
+    saved = load(checkpoint, fingerprint) if resume and checkpoint.exists() else None
+    if saved is not None and saved.method != method.name:
+        raise _foreign(checkpoint)
     tc = time.perf_counter()
     method.compile()
     compile_s = time.perf_counter() - tc
     t0 = time.perf_counter()
-    if resume and checkpoint.exists():
-        saved = load(checkpoint, fingerprint)
-        if saved.method != method.name:
-            raise _foreign(checkpoint)
+    if saved is not None:
         state = _read(checkpoint, lambda: method.load(saved.arrays, saved.meta))
         history = saved.history
         t0 -= saved.wall_s

@@ -32,6 +32,7 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import functools
+import threading
 import time
 from typing import Any, NamedTuple
 
@@ -450,10 +451,19 @@ class Problem:
         """:meth:`outcome` of every scenario of a batch (host arrays with a leading batch
         axis), compiled once per loop and step and shared by every gain set."""
         scenarios, noise = _batch(batch)
-        run = _batch_outcomes(self.cfg.controller, self.cfg.plant, self.cfg.simulation,
-                              self.cfg.actuator, self.cfg.objective,
-                              self.rollout.dt if dt is None else dt)  # fmt: skip
-        return jax.tree.map(np.asarray, run(gains, scenarios, noise))
+        return jax.tree.map(np.asarray, self._outcomes(dt)(gains, scenarios, noise))
+
+    def _outcomes(self, dt: float | None = None):
+        """The jitted batch of :meth:`metrics` at the step ``dt`` (the config's by default)."""
+        return _batch_outcomes(self.cfg.controller, self.cfg.plant, self.cfg.simulation,
+                               self.cfg.actuator, self.cfg.objective,
+                               self.rollout.dt if dt is None else dt)  # fmt: skip
+
+    def prepare_report(self, z_start) -> PreparedReport:
+        """Starts, in a thread of its own, what the held-out report of :meth:`document` can do
+        before the tuned gains exist (:class:`PreparedReport`): a job calls it before it tunes,
+        so that this work fills the core the tuner's tracing and compiling leave idle."""
+        return PreparedReport(self, z_start)
 
     def report(self, gains, batch, *, dt: float | None = None) -> dict[str, Any]:
         """Per-axis mean RMS error, RMS control, control variation and divergence count; the
@@ -503,30 +513,28 @@ class Problem:
             entry.update(goallib.heldout_detail(g, m[g.metric], ~m["diverged"]))
         return entries, goallib.unmet(self.goals, training, self.spec.axes)
 
-    def document(self, record: dict, z_start, z) -> dict[str, Any]:
+    def document(self, record: dict, z_start, z, *,
+                 prepared: PreparedReport | None = None) -> dict[str, Any]:  # fmt: skip
         """The gain-set document of a finished tune on this problem: ``record`` is what the job
         kept of it (:func:`tuning.stages.record`: its summary, history and wall time), ``z`` its
-        variables, ``z_start`` the start the held-out report compares them with."""
+        variables, ``z_start`` the start the held-out report compares them with; ``prepared``
+        what :meth:`prepare_report` did of the report already (used when it is this config's
+        and start's)."""
         problem, cfg = self, self.cfg
         t0 = time.perf_counter()
+        if prepared is None or not prepared.serves(problem, z_start):
+            prepared = problem.prepare_report(z_start)
+        heldout, start = prepared.result()
         summary, history = dict(record["summary"]), record["history"]
         goal_doc = None
         if problem.goals:
-            goal_doc, missed = problem.goal_report(z)
+            goal_doc, missed = problem.goal_report(z, heldout)
             if missed is not None:  # the run ends with the goals it could not meet
                 summary = {**summary, "method_reason": record["reason"], "reason": missed}
         wall = record["wall_s"] + time.perf_counter() - t0
         gains = problem.param.to_gains(z)
-        gains0 = problem.param.to_gains(z_start)
-        heldout = problem.heldout
-        # the quarter step's report is a program of its own: compiled and run in a second
-        # thread while this one compiles and runs the config's step (the same programs as one
-        # after the other, so the same numbers; on two cores in about 0.6 of the time)
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:
-            quarter = pool.submit(problem.report, gains, heldout, dt=cfg.simulation.dt / 4)
-            start = problem.report(gains0, heldout)
-            tuned = problem.report(gains, heldout)
-            fine = quarter.result()
+        tuned = problem.report(gains, heldout)
+        fine = problem.report(gains, heldout, dt=cfg.simulation.dt / 4)
         step_change = None
         if tuned["rms_error"] is not None and fine["rms_error"] is not None:
             step_change = float(
@@ -556,6 +564,72 @@ class Problem:
     def trajectory(self, gains, scenario: Scenario, noise: MeasurementNoise | None = None):
         """The whole trajectory of one scenario (:class:`~dobjax.record.Trajectory`)."""
         return _jitted_trajectory(self.rollout)(gains, scenario, noise)
+
+
+class PreparedReport:
+    """The part of a held-out report (:meth:`Problem.document`) that needs no tuned gains, run
+    in a thread of its own: the held-out batch drawn, the report's programs at the config's
+    step and at a quarter of it compiled for its shapes (side by side), and the start's report
+    at the config's step. The same programs run as without it, so the numbers are the same.
+
+    :meth:`result` waits for it; :meth:`close` (also a context manager's exit) asks it to stop
+    after the piece it is in and waits for that: a job that fails or is interrupted does not
+    wait for the whole of it, and no compile is left running when the process exits.
+    """
+
+    def __init__(self, problem: Problem, z_start):
+        self.problem, self.z_start = problem, z_start
+        self._stop = threading.Event()
+        self._out: tuple | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="dobjax-report")
+        self._thread.start()
+
+    def _work(self):
+        try:
+            problem, dt = self.problem, self.problem.cfg.simulation.dt
+            gains0 = problem.param.to_gains(self.z_start)
+            heldout = problem.heldout
+            args = (gains0, *_batch(heldout))
+            if self._stop.is_set():
+                return
+            coarse, fine = (problem._outcomes(step).lower(*args) for step in (dt, dt / 4))
+            if self._stop.is_set():
+                return
+            with concurrent.futures.ThreadPoolExecutor(1) as pool:  # XLA lets go of the GIL
+                pending = pool.submit(fine.compile)
+                coarse.compile()
+                pending.result()
+            if self._stop.is_set():
+                return
+            self._out = (heldout, problem.report(gains0, heldout))
+        except BaseException as e:  # handed to the caller of result()
+            self._error = e
+
+    def serves(self, problem: Problem, z_start) -> bool:
+        """Whether this is the report of ``problem``'s config and batch from ``z_start``."""
+        same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), self.z_start, z_start)
+        return (problem.cfg.to_dict() == self.problem.cfg.to_dict()
+                and all(jax.tree.leaves(same)))  # fmt: skip
+
+    def result(self) -> tuple[Any, dict[str, Any]]:
+        """``(held-out batch, the start's report)``, once the thread is done."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        if self._out is None:
+            raise RuntimeError("the held-out report was closed before it was done")
+        return self._out
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def __enter__(self) -> PreparedReport:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def outcome(
@@ -594,6 +668,8 @@ def _batch_outcomes(controller, plant, simulation, actuator, objective, dt: floa
 
     @jax.jit
     def run(gains, scenarios, noise):
+        # over every core, as the tuning step and ``dobjax evaluate`` run their batches
+        scenarios, noise = spread_batch((scenarios, noise))
         if noise is None:
             return jax.vmap(lambda sc: one(gains, sc, None))(scenarios)
         return jax.vmap(lambda sc, nz: one(gains, sc, nz))(scenarios, noise)

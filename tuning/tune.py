@@ -51,13 +51,15 @@ def run(cfg: Config, *, init_z=None, out: Path, resume: bool = False, progress=N
     problem.check_start(z0)
     start_json = None if init_z is None else gainset.variables_to_json(init_z)
     plan = stages.plan(cfg, start_json)
-    result = stages.run(problem, plan, z0, out=out, resume=resume, progress=progress,
-                        stop_after=stop_after)  # fmt: skip
-    if result is None:
-        return None
-    final, z, state = result
-    last = state["tunes"][-1]
-    doc = final.document(last, z0, z)
+    # the held-out report's batch, programs and start row are made while the stages tune
+    with problem.prepare_report(z0) as prepared:
+        result = stages.run(problem, plan, z0, out=out, resume=resume, progress=progress,
+                            stop_after=stop_after)  # fmt: skip
+        if result is None:
+            return None
+        final, z, state = result
+        last = state["tunes"][-1]
+        doc = final.document(last, z0, z, prepared=prepared)
     if "continuation" in state:
         doc["history"]["continuation"] = state["continuation"]
     if "certificate" in state:
