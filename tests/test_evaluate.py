@@ -144,6 +144,10 @@ def test_every_output_is_written(run):
 def test_comparison_table_is_printed(run):
     lines = [ln for ln in run["stdout"].splitlines() if ln.startswith("|")]
     assert lines[0].startswith("| gain set | diverged | P(divergence) bound | RMS error mean")
+    # every quantity with its unit: the arm's angle and length, its torque and force
+    assert "RMS error mean (phi [rad], l [m])" in lines[0]
+    assert "mean RMS control (u1 [N m], u2 [N])" in lines[0]
+    assert "mean control variation (u1 [N m/s], u2 [N/s])" in lines[0]
     s = run["summary"]["gain_sets"]
     for label in ("paper", "tuned_dob"):
         row = next(ln for ln in lines if ln.startswith(f"| {label} |"))

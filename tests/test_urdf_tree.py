@@ -254,6 +254,8 @@ def test_bad_input_is_one_line_and_nothing_is_written(case, tmp_path):
     assert code == 2 and not out.exists(), lines
     assert len(lines) == 1 and "Traceback" not in lines[0], lines
     assert words in lines[0], lines[0]
+    if case in FILES:  # a problem of the file names the file
+        assert str(path) in lines[0], lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cfg.json", "robot.urdf"]
 
 

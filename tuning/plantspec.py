@@ -12,6 +12,9 @@ import numpy as np
 from dobjax.plants import Plant
 from dobjax.scenario import Scenario
 
+#: The unit of the generalised force that drives an axis of each unit.
+_EFFORT = {"rad": "N m", "m": "N"}
+
 
 class PlantSpec(NamedTuple):
     name: str
@@ -60,6 +63,28 @@ class PlantSpec(NamedTuple):
         if self.units is None:
             return list(self.axes)
         return [f"{a} [{u}]" for a, u in zip(self.axes, self.units, strict=True)]
+
+    @property
+    def input_labels(self) -> list[str]:
+        """Each input ``u1, u2, ...`` with its unit (``"u1 [N m]"``): the generalised force of
+        its axis, a torque for an angle and a force for a length; the bare name where the axis
+        has no unit of those two."""
+        return self._inputs("")
+
+    @property
+    def rate_labels(self) -> list[str]:
+        """Each input with the unit of its rate of change (``"u1 [N m/s]"``; ``[1/s]`` where
+        the input has no unit): a control variation per second."""
+        return self._inputs("/s")
+
+    def _inputs(self, per: str) -> list[str]:
+        units = self.units or ("",) * len(self.axes)
+        return [
+            f"u{i + 1} [{_EFFORT[u]}{per}]"
+            if u in _EFFORT
+            else f"u{i + 1}" + (" [1/s]" if per else "")
+            for i, u in enumerate(units)
+        ]
 
     def violation(self, times, states, what: str = "the reference") -> str | None:
         """The first state of a trajectory outside the plant's valid region, as one line naming

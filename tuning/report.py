@@ -19,8 +19,8 @@ def _fmt(v, digits=4):
 
 def heldout_table(docs: list[tuple[str, dict]]) -> str:
     rows = [
-        "| controller | gains | mean RMS error [phi rad, l m] | RMS control [u1, u2] "
-        "| control variation [1/s] | diverged |",
+        "| controller | gains | mean RMS error [phi rad, l m] | RMS control [u1 N m, u2 N] "
+        "| control variation [u1 N m/s, u2 N/s] | diverged |",
         "|---|---|---|---|---|---|",
     ]
     seen = set()  # each controller's paper row once (files of one controller share the start)

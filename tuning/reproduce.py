@@ -308,7 +308,7 @@ def metrics_table(results: dict[str, Result]) -> str:
     """A markdown table of the main metrics, one row per controller."""
     head = (
         "| controller | RMS error phi [rad] | RMS error l [m] | RMS after 1 s phi | l "
-        "| RMS u1 | RMS u2 | variation u1 [1/s] | u2 | diverged |"
+        "| RMS u1 [N m] | RMS u2 [N] | variation u1 [N m/s] | u2 [N/s] | diverged |"
     )
     rows = [head, "|" + "---|" * 10]
     for name, r in results.items():

@@ -129,11 +129,12 @@ def report(doc: dict[str, Any]) -> str:
     def fmt(v):
         return "n/a" if v is None else ", ".join(f"{x:.4g}" for x in v)
 
-    axes = ", ".join(plants.get(doc.get("plant", "arm")).axes)
-    controls = ", ".join(f"u{i + 1}" for i in range(len(h["start"]["rms_control"] or [0, 0])))
+    spec = plants.get(doc.get("plant", "arm"))
+    axes, controls = ", ".join(spec.axis_labels), ", ".join(spec.input_labels)
+    rates = ", ".join(spec.rate_labels)
     rows = [
-        f"| gains | mean RMS error [{axes}] | RMS control [{controls}] | variation [1/s] "
-        f"| peak control [{controls}] | saturated fraction | diverged |",
+        f"| gains | mean RMS error ({axes}) | RMS control ({controls}) | variation ({rates}) "
+        f"| peak control ({controls}) | saturated fraction | diverged |",
         "|---|---|---|---|---|---|---|",
     ]
     for label, key in (

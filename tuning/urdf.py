@@ -153,9 +153,9 @@ def _show(values) -> str:
     return "[" + ", ".join(f"{v:.4g}" for v in values) + "]"
 
 
-def _inertial(link: ET.Element) -> Inertial | None:
+def _inertial(link: ET.Element, path: Path) -> Inertial | None:
     """The link's :class:`Inertial` in its own frame, or None without an ``<inertial>``."""
-    where = f"link {link.get('name')!r} inertial"
+    where = f"{path}: link {link.get('name')!r} inertial"
     inertial = link.find("inertial")
     if inertial is None:
         return None
@@ -323,7 +323,7 @@ def read_model(path) -> Model:
             raise UrdfError(f"{path}: a <link> without a name")
         if name in inertials:
             raise UrdfError(f"{path}: link {name!r} is defined twice")
-        inertials[name] = _inertial(link)
+        inertials[name] = _inertial(link, path)
     if not inertials:
         raise UrdfError(f"{path}: no <link>")
     joints: dict[str, Joint] = {}

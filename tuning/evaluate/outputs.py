@@ -105,17 +105,34 @@ def _bound(b) -> str:
     return f"<= {b['upper']:.2g} ({100 * b['confidence']:.10g}%)"
 
 
+def _input_labels(plant, names) -> tuple[list[str], list[str]]:
+    """The inputs' names with their units (``u1 [N m]``) and with their rates' (``u1 [N m/s]``)
+    as the plant's spec gives them; the names alone (``u1 [1/s]`` for the rates) for a plant
+    this process does not know."""
+    from tuning import plants
+
+    bare = (list(names), [f"{n} [1/s]" for n in names])
+    try:
+        spec = plants.get(plant)
+    except ValueError:
+        return bare
+    if len(spec.input_labels) != len(names):
+        return bare
+    return spec.input_labels, spec.rate_labels
+
+
 def comparison_table(summary: dict[str, Any]) -> str:
     """Markdown: every gain set side by side (the divergences with the one-sided Clopper-Pearson
     bound on the probability of divergence, RMS error statistics per axis, ...)."""
-    named = summary.get("axes", {"error": ["phi", "l"], "control": ["u1", "u2"]})
-    axes = ", ".join(a.split(" ")[0] for a in named["error"])
-    controls = ", ".join(named["control"])
+    named = summary.get("axes", {"error": ["phi [rad]", "l [m]"], "control": ["u1", "u2"]})
+    axes = ", ".join(named["error"])
+    inputs, rates = _input_labels(summary.get("plant", "arm"), named["control"])
+    controls = ", ".join(inputs)
     rows = [
         "| gain set | diverged | P(divergence) bound "
-        f"| RMS error mean [{axes}] | p50 | p90 | p99 | max "
-        f"| mean RMS control [{controls}] | mean control variation [1/s] "
-        f"| peak control [{controls}] | mean saturated fraction "
+        f"| RMS error mean ({axes}) | p50 | p90 | p99 | max "
+        f"| mean RMS control ({controls}) | mean control variation ({', '.join(rates)}) "
+        f"| peak control ({controls}) | mean saturated fraction "
         "| most influential parameter (Spearman) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
