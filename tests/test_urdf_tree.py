@@ -83,6 +83,24 @@ def test_notes_list_what_the_model_does_not_use_once(capsys):
     assert "the payload is 0 to" in err[1] and "'plant.payload'" in err[1]
 
 
+def test_inertias_are_checked_where_they_move(tmp_path):
+    # a published file's oddities: an inertia that is not positive definite on the fixed base
+    # (it never moves, so it is not in the model) and one that breaks the triangle inequality
+    # on a moving link (no real body has it, yet the mass matrix stays positive definite)
+    odd = _edit(G, 'ixx="0.02" ixy="0"', 'ixx="0.02" ixy="0.05"')  # base_link: not definite
+    odd = _edit(odd, 'izz="0.004"', 'izz="0.03"')  # link1: 0.01 + 0.01 < 0.03
+    path = tmp_path / "odd.urdf"
+    path.write_text(odd)
+    r = reduced(path, **KEEP)
+    plain = reduced(GRIPPER, **KEEP)
+    np.testing.assert_array_equal(r.chain.params.mass, plain.chain.params.mass)
+    izz = plain.chain.params.inertia[0][2, 2] + 0.026
+    assert r.chain.params.inertia[0][2, 2] == pytest.approx(izz, rel=1e-14)
+    (note,) = [n for n in r.notes if "triangle" in n]
+    assert "of link 'link1' break the triangle inequality" in note and "used as written" in note
+    assert not [n for n in plain.notes if "triangle" in n]
+
+
 def test_config_keys_and_limits():
     ref = {"urdf": str(ARM7), "joints": ARM7_JOINTS, "tool": "tool0", "payload": [0, 7]}
     cfg = config.load(overrides={"plant": ref})
@@ -181,11 +199,12 @@ FILES = {
     "overflowing number": (_edit(G, 'xyz="0 0 0.3"', 'xyz="0 0 1e999"'), {}, "joint 'j3' origin xyz"),
     "huge number": (_edit(G, 'value="1.5"', 'value="1e300"'), {}, "beyond 1e+09"),
     "not positive definite": (
-        _edit(G, 'ixx="0.003" ixy="0"', 'ixx="0.003" ixy="0.01"'), {},
+        _edit(G, 'ixx="0.003" ixy="0"', 'ixx="0.003" ixy="0.01"'), KEEP,
         "link 'link3' inertial inertia: not positive definite",
     ),
-    "triangle inequality": (
-        _edit(G, 'izz="0.004"', 'izz="0.03"'), {}, "link 'link1' inertial inertia: principal",
+    "not positive definite, merged": (
+        _edit(G, 'ixx="0.001" ixy="0"', 'ixx="0.001" ixy="0.01"'), KEEP,
+        "link 'hand' inertial inertia: not positive definite",
     ),
     "zero axis": (_edit(G, '<axis xyz="0 1 0"/>', '<axis xyz="0 0 0"/>'), {}, "axis xyz has zero length"),
     "overflowing axis": (

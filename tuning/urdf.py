@@ -2,10 +2,9 @@
 
 :func:`read_model` parses the file (``xml.etree.ElementTree``) into a :class:`Model`: every
 link's inertial, every joint's origin, axis, limits, damping and ``mimic``, checked (finite
-numbers within :data:`MAX_NUMBER`, unit-able axes, symmetric positive-definite inertias that
-meet the triangle inequality, unique names, one root, no closed chain) and the elements the
-model does not use listed (:attr:`Model.unused`). :func:`reduce` turns a model and the
-:class:`Options` of a config (``plant.joints``, ``plant.lock``, ``plant.gravity``,
+numbers within :data:`MAX_NUMBER`, unit-able axes, unique names, one root, no closed chain) and
+the elements the model does not use listed (:attr:`Model.unused`). :func:`reduce` turns a model
+and the :class:`Options` of a config (``plant.joints``, ``plant.lock``, ``plant.gravity``,
 ``plant.tool``, ``plant.payload``) into the :class:`~dobjax.plants.rigid_body.Chain` of the kept
 joints:
 
@@ -14,7 +13,9 @@ joints:
   clipped into its limits), and a ``mimic`` joint follows its master's position;
 - every link is merged into the body of the last kept joint above it (its inertial rotated and
   moved by the parallel-axis theorem), whatever side of the chain it hangs on; what hangs on the
-  root before the first kept joint is the fixed base.
+  root before the first kept joint is the fixed base. The inertias of the links that move are
+  checked (positive definite; one that breaks the triangle inequality is noted, not refused);
+  those of the fixed base never enter the model and are not.
 
 :class:`UrdfPlant` makes that chain the commands' plant (scalar parameters, the default scenario
 and distribution, the effort limits as the actuator's), and :func:`plant_spec` its
@@ -132,21 +133,20 @@ class Inertial(NamedTuple):
     inertia: np.ndarray
 
 
-def _check_inertia(inertia: np.ndarray, where: str) -> None:
-    """Symmetric (URDF writes six numbers) and positive definite, with principal moments that
-    meet the triangle inequality. The limiting cases of real bodies pass: an inertia of zeros
-    (a point mass, a massless frame) and a thin rod's zero moment about its axis (the textbook
-    two-link arm's, robots/two_link.urdf), to rounding (:data:`TRIANGLE_RTOL` of the largest)."""
+def _check_inertia(inertia: np.ndarray, where: str) -> bool:
+    """A moving link's inertia (URDF writes six numbers, so it is symmetric) must be positive
+    (semi)definite: :class:`UrdfError` otherwise. True where its principal moments break the
+    triangle inequality (``I1 + I2 >= I3``: no real body has them, yet published files do, and
+    the mass matrix stays positive definite; the caller notes it), False otherwise.
+    The limiting cases of real bodies pass: an inertia of zeros (a point mass, a massless frame)
+    and a thin rod's zero moment about its axis (the textbook two-link arm's,
+    robots/two_link.urdf), to rounding (:data:`TRIANGLE_RTOL` of the largest)."""
     if not np.any(inertia):
-        return
+        return False
     moments = np.linalg.eigvalsh(inertia)
     if not np.all(np.isfinite(moments)) or moments[0] < -TRIANGLE_RTOL * abs(moments[2]):
         raise UrdfError(f"{where}: not positive definite (principal moments {_show(moments)})")
-    if moments[0] + moments[1] < moments[2] * (1 - TRIANGLE_RTOL):
-        raise UrdfError(
-            f"{where}: principal moments {_show(moments)} break the triangle inequality "
-            "(the two smaller ones sum to less than the largest)"
-        )
+    return bool(moments[0] + moments[1] < moments[2] * (1 - TRIANGLE_RTOL))
 
 
 def _show(values) -> str:
@@ -170,7 +170,7 @@ def _inertial(link: ET.Element, path: Path) -> Inertial | None:
         raise UrdfError(f"{where}: no <inertia>")
     ixx, ixy, ixz, iyy, iyz, izz = (_number(inertia_el, k, f"{where} inertia", 0.0) for k in _SIX)
     inertia = np.array([[ixx, ixy, ixz], [ixy, iyy, iyz], [ixz, iyz, izz]])
-    _check_inertia(inertia, f"{where} inertia")
+    # checked in reduce, for the links that move (those of the fixed base never enter the model)
     return Inertial(mass, com, rot @ inertia @ rot.T)
 
 
@@ -669,10 +669,13 @@ def reduce(model: Model, opts: Options | None = None) -> Reduced:
                 body_of[j.child], pose[j.child] = b, (rot @ r, trans + rot @ p)
             stack.append(j.child)
     parts: list[list[Inertial]] = [[] for _ in kept]
+    odd: list[str] = []  # moving links whose principal moments break the triangle inequality
     for link, b in body_of.items():
         inertial = model.inertials[link]
         if b < 0 or inertial is None:
             continue
+        if _check_inertia(inertial.inertia, f"{path}: link {link!r} inertial inertia"):
+            odd.append(link)
         rot, trans = pose[link]
         parts[b].append(Inertial(inertial.mass, trans + rot @ inertial.com,
                                  rot @ inertial.inertia @ rot.T))  # fmt: skip
@@ -712,6 +715,14 @@ def reduce(model: Model, opts: Options | None = None) -> Reduced:
     elif payload is not None and any(payload.com):
         tip = merged[-1].com + np.asarray(payload.com)
     notes = []
+    if odd:
+        many = f" and {len(odd) - 4} more" if len(odd) > 4 else ""
+        notes.append(
+            f"{path}: the principal moments of inertia of link{'s' if len(odd) > 1 else ''} "
+            + ", ".join(repr(k) for k in odd[:4])
+            + many
+            + " break the triangle inequality (no real body has them): used as written"
+        )
     if model.unused:
         listed = ", ".join(f"{k} x{v}" if v > 1 else k for k, v in model.unused.items())
         notes.append(f"{path}: not in the model (ignored): {listed}")
