@@ -101,6 +101,21 @@ def test_inertias_are_checked_where_they_move(tmp_path):
     assert not [n for n in plain.notes if "triangle" in n]
 
 
+def test_gazebo_limits_of_1e16_read_as_none(tmp_path):
+    # files converted from Gazebo's SDF write -1e16 and 1e16 for a joint without limits
+    path = tmp_path / "gazebo.urdf"
+    path.write_text(
+        _edit(G, 'lower="-2.0" upper="2.0" effort="150"', 'lower="-1e16" upper="1e16" effort="150"')
+    )
+    r = reduced(path, **KEEP)
+    assert r.chain.lower[1] == -np.inf and r.chain.upper[1] == np.inf
+    np.testing.assert_array_equal(
+        r.chain.lower[[0, 2]], reduced(GRIPPER, **KEEP).chain.lower[[0, 2]]
+    )
+    (unused,) = [n for n in r.notes if "not in the model" in n]
+    assert "position limits beyond 1e+09 (read as none)" in unused
+
+
 def test_config_keys_and_limits():
     ref = {"urdf": str(ARM7), "joints": ARM7_JOINTS, "tool": "tool0", "payload": [0, 7]}
     cfg = config.load(overrides={"plant": ref})

@@ -252,7 +252,21 @@ def _parse(path: Path) -> tuple[ET.Element, bytes]:
     return root, data
 
 
-def _joint(el: ET.Element, path: Path, links) -> Joint:
+def _bound(limit: ET.Element, key: str, where: str) -> float | None:
+    """A joint's ``lower`` or ``upper`` limit (0 where not given); None for one beyond
+    :data:`MAX_NUMBER` in magnitude, which reads as no limit (Gazebo's conversions write
+    -1e16 and 1e16 for a joint without one)."""
+    text = limit.get(key)
+    try:
+        value = float(text) if text is not None else 0.0
+    except ValueError:
+        value = math.nan  # _number names the problem
+    if math.isfinite(value) and abs(value) > MAX_NUMBER:
+        return None
+    return _number(limit, key, where, 0.0)
+
+
+def _joint(el: ET.Element, path: Path, links, note) -> Joint:
     name, kind = el.get("name"), el.get("type")
     where = f"{path}: joint {name!r}"
     if kind in _REFUSED:
@@ -287,8 +301,12 @@ def _joint(el: ET.Element, path: Path, links) -> Joint:
             raise UrdfError(f"{where} limit: negative effort or velocity")
         velocity = math.inf if velocity == 0 else velocity
         if kind != "continuous":
-            lower = _number(limit, "lower", f"{where} limit", 0.0)
-            upper = _number(limit, "upper", f"{where} limit", 0.0)
+            lower = _bound(limit, "lower", f"{where} limit")
+            upper = _bound(limit, "upper", f"{where} limit")
+            if lower is None or upper is None:
+                note(f"position limits beyond {MAX_NUMBER:g} (read as none)")
+                lower = -math.inf if lower is None else lower
+                upper = math.inf if upper is None else upper
             if lower == upper == 0.0:  # URDF's default: no range given
                 lower, upper = -math.inf, math.inf
             elif lower > upper:
@@ -340,7 +358,7 @@ def read_model(path) -> Model:
             raise UrdfError(f"{path}: a <joint> without a name")
         if name in joints:
             raise UrdfError(f"{path}: joint {name!r} is defined twice")
-        j = _joint(el, path, inertials)
+        j = _joint(el, path, inertials, note)
         if j.child in parent_of:
             raise UrdfError(f"{path}: link {j.child!r} has two parent joints (a closed chain)")
         parent_of[j.child] = name
