@@ -16,6 +16,16 @@ from dobjax.scenario import Scenario
 _EFFORT = {"rad": "N m", "m": "N"}
 
 
+def input_labels(units, per: str = "") -> list[str]:
+    """The inputs ``u1, u2, ...`` of axes in ``units`` (one per axis, "" or None where an axis
+    has none) with their units, or with their rates' for ``per="/s"`` (``[1/s]`` where the
+    input has no unit): the labels of :attr:`PlantSpec.input_labels` and ``rate_labels``."""
+    return [
+        f"u{i + 1} [{_EFFORT[u]}{per}]" if u in _EFFORT else f"u{i + 1}" + (" [1/s]" if per else "")
+        for i, u in enumerate(units)
+    ]
+
+
 class PlantSpec(NamedTuple):
     name: str
     plant: Plant
@@ -69,22 +79,13 @@ class PlantSpec(NamedTuple):
         """Each input ``u1, u2, ...`` with its unit (``"u1 [N m]"``): the generalised force of
         its axis, a torque for an angle and a force for a length; the bare name where the axis
         has no unit of those two."""
-        return self._inputs("")
+        return input_labels(self.units or ("",) * len(self.axes))
 
     @property
     def rate_labels(self) -> list[str]:
         """Each input with the unit of its rate of change (``"u1 [N m/s]"``; ``[1/s]`` where
         the input has no unit): a control variation per second."""
-        return self._inputs("/s")
-
-    def _inputs(self, per: str) -> list[str]:
-        units = self.units or ("",) * len(self.axes)
-        return [
-            f"u{i + 1} [{_EFFORT[u]}{per}]"
-            if u in _EFFORT
-            else f"u{i + 1}" + (" [1/s]" if per else "")
-            for i, u in enumerate(units)
-        ]
+        return input_labels(self.units or ("",) * len(self.axes), "/s")
 
     def violation(self, times, states, what: str = "the reference") -> str | None:
         """The first state of a trajectory outside the plant's valid region, as one line naming

@@ -110,8 +110,9 @@ def _input_labels(plant, names) -> tuple[list[str], list[str]]:
     as the plant's spec gives them; the names alone (``u1 [1/s]`` for the rates) for a plant
     this process does not know."""
     from tuning import plants
+    from tuning.plantspec import input_labels
 
-    bare = (list(names), [f"{n} [1/s]" for n in names])
+    bare = (list(names), input_labels([None] * len(names), "/s"))
     try:
         spec = plants.get(plant)
     except ValueError:
